@@ -1,0 +1,174 @@
+"""Typed, frozen configuration for the learner.
+
+One schema serves the CLI (``--set section.field=value``), the run directory
+(``config.json``) and, later, the REST API and the job store. Every field carries
+its default and the reason for it; a bad value fails when the config is built,
+with a message that names the field.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+METHODS = ("none",)
+"""Methods this build can train. The guidance methods (linear, naive, qfilter) join later."""
+
+
+class ConfigError(ValueError):
+    """A configuration value is invalid; the message names the field."""
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid", validate_default=True)
+
+
+class TD3Config(_Frozen):
+    """TD3 (Fujimoto et al. 2018) with the paper's settings (Bøhn et al., Sec. IV-A)."""
+
+    gamma: float = Field(0.98, gt=0.0, lt=1.0, description="Discount factor (paper: 0.98).")
+    tau: float = Field(
+        0.005, gt=0.0, le=1.0, description="Polyak rate of the target networks (TD3: 0.005)."
+    )
+    policy_delay: int = Field(
+        2, ge=1, description="Critic updates per actor and target update (TD3: 2)."
+    )
+    target_noise: float = Field(
+        0.2, ge=0.0, description="Std of the target policy smoothing noise (TD3: 0.2)."
+    )
+    target_noise_clip: float = Field(
+        0.5, ge=0.0, description="Clip of the target policy smoothing noise (TD3: 0.5)."
+    )
+    actor_lr: float = Field(1e-3, gt=0.0, description="Adam learning rate of the actor (paper).")
+    critic_lr: float = Field(1e-3, gt=0.0, description="Adam learning rate of the critics (paper).")
+    hidden: tuple[int, ...] = Field(
+        (400, 300), min_length=1, description="Hidden layer widths of actor and critics (paper)."
+    )
+    action_l2: float = Field(
+        0.01, ge=0.0, description="L2 penalty on the actor's output pre-activations (paper: 0.01)."
+    )
+    clip_target: bool = Field(
+        True,
+        description="Clip critic targets to the returns the task can produce, "
+        "[r_min/(1-gamma), r_max/(1-gamma)]; for the Fetch tasks [-1/(1-gamma), 0] (paper).",
+    )
+    batch_size: int = Field(100, ge=1, description="Minibatch size (paper: 100).")
+
+    @model_validator(mode="after")
+    def _widths_positive(self) -> TD3Config:
+        if any(w <= 0 for w in self.hidden):
+            raise ValueError("hidden: every layer width must be positive")
+        return self
+
+
+class ReplayConfig(_Frozen):
+    """Replay buffer with Hindsight Experience Replay (Andrychowicz et al. 2017)."""
+
+    capacity: int = Field(1_000_000, ge=1000, description="Transitions kept (paper: 1e6).")
+    her_k: int = Field(
+        4,
+        ge=0,
+        description="HER 'future' relabelling ratio k: a sampled transition gets a future "
+        "achieved goal with probability k/(k+1) (k=4 gives 0.8). 0 switches HER off.",
+    )
+    normalizer_clip: float = Field(
+        5.0, gt=0.0, description="Clip of normalised observations and goals (HER baselines: 5)."
+    )
+    normalizer_eps: float = Field(
+        0.01, gt=0.0, description="Floor of the normaliser's std (HER baselines: 0.01)."
+    )
+
+
+class ExplorationConfig(_Frozen):
+    """Behaviour policy: pi(s) + N(0, sigma), and with some probability a uniform action.
+
+    The paper says only 'Gaussian noise with parameters selected to suit the problem';
+    the defaults are those of the HER baselines for the Fetch tasks.
+    """
+
+    noise_std: float = Field(
+        0.2, ge=0.0, description="Std of the Gaussian action noise, in units of the action range."
+    )
+    random_eps: float = Field(
+        0.3, ge=0.0, le=1.0, description="Probability of a uniformly random action per step."
+    )
+
+
+class ScheduleConfig(_Frozen):
+    """When to train, evaluate and checkpoint, counted in environment steps."""
+
+    train_every: int = Field(
+        1000, ge=1, description="Environment steps collected per training round (paper: 1000)."
+    )
+    gradient_steps: int = Field(
+        1000, ge=0, description="Gradient steps per training round (paper: 1000)."
+    )
+    learning_starts: int = Field(
+        1000, ge=0, description="Environment steps collected before the first gradient step."
+    )
+    eval_every: int = Field(
+        20_000, ge=1, description="Evaluate on the task's test set every N env steps (paper: 20k)."
+    )
+    test_set_size: int = Field(
+        100,
+        ge=1,
+        le=10_000,
+        description="Evaluation episodes: the first N (initial state, goal) pairs of the task's "
+        "fixed test set (paper: 100).",
+    )
+    checkpoint_every: int = Field(
+        20_000, ge=1, description="Write a resumable checkpoint every N env steps, and at the end."
+    )
+
+
+class TrainConfig(_Frozen):
+    """One training run: task, method, budget, seed and every component's settings."""
+
+    task: str = Field("FetchReach-v4", min_length=1, description="Gymnasium environment id.")
+    method: Literal["none"] = Field(
+        "none", description="Guidance method; 'none' is plain TD3 + HER."
+    )
+    steps: int = Field(10_000, ge=1, description="Total environment steps of the run.")
+    seed: int = Field(0, ge=0, description="Seeds networks, replay sampling and training episodes.")
+    torch_threads: int = Field(
+        0, ge=0, description="Threads torch may use for training; 0 lets torch decide."
+    )
+    td3: TD3Config = Field(default_factory=TD3Config)
+    replay: ReplayConfig = Field(default_factory=ReplayConfig)
+    exploration: ExplorationConfig = Field(default_factory=ExplorationConfig)
+    schedule: ScheduleConfig = Field(default_factory=ScheduleConfig)
+
+    @classmethod
+    def build(cls, data: dict[str, Any]) -> TrainConfig:
+        """Validate ``data``; raise ConfigError with one line per bad field."""
+        try:
+            return cls.model_validate(data)
+        except ValidationError as exc:
+            raise ConfigError(_describe(exc)) from None
+
+    def with_overrides(self, overrides: dict[str, Any]) -> TrainConfig:
+        """Return a copy with dotted keys (``td3.gamma``) replaced, validated again."""
+        data = self.model_dump()
+        for dotted, value in overrides.items():
+            node = data
+            *parents, leaf = dotted.split(".")
+            for part in parents:
+                if not isinstance(node.get(part), dict):
+                    raise ConfigError(f"unknown setting '{dotted}'")
+                node = node[part]
+            if leaf not in node:
+                raise ConfigError(f"unknown setting '{dotted}'")
+            node[leaf] = value
+        return TrainConfig.build(data)
+
+
+def _describe(exc: ValidationError) -> str:
+    parts = []
+    for err in exc.errors():
+        where = ".".join(str(p) for p in err["loc"]) or "config"
+        msg = err["msg"].removeprefix("Value error, ")
+        if err["type"] == "extra_forbidden":
+            msg = "unknown setting"
+        parts.append(f"{where}: {msg}")
+    return "; ".join(parts)

@@ -1,0 +1,111 @@
+"""The learner: TD3 networks, normalisers and the HER buffer, trained from whole episodes."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from agent.config import TrainConfig
+from agent.episode import Episode
+from agent.normalizer import Normalizer
+from agent.policy import PolicySnapshot
+from agent.replay import Batch, HerReplayBuffer
+from agent.td3 import TD3Learner, TensorBatch
+from controllers.protocols import TaskShape
+
+
+class Learner:
+    """Consumes episodes, trains in rounds, and publishes its actor as a snapshot."""
+
+    def __init__(self, cfg: TrainConfig, task: TaskShape) -> None:
+        self.cfg = cfg
+        self.task = task
+        torch.set_flush_denormal(True)  # denormal Adam state slows CPU matmuls severalfold
+        torch.manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 0x5EED]))
+        bounds = None
+        if task.reward_range is not None:
+            lo, hi = task.reward_range
+            bounds = (lo / (1.0 - cfg.td3.gamma), hi / (1.0 - cfg.td3.gamma))
+        self.td3 = TD3Learner(cfg.td3, task.obs_dim + task.goal_dim, task.act_dim, bounds)
+        rc = cfg.replay
+        self.obs_norm = Normalizer(task.obs_dim, rc.normalizer_eps, rc.normalizer_clip)
+        self.goal_norm = Normalizer(task.goal_dim, rc.normalizer_eps, rc.normalizer_clip)
+        self.buffer = HerReplayBuffer(
+            rc.capacity, task.obs_dim, task.goal_dim, task.act_dim, task.reward_fn, rc.her_k
+        )
+        self.version = 0
+
+    def add_episodes(self, episodes: list[Episode]) -> None:
+        for episode in episodes:
+            self.buffer.add(episode)
+            self.obs_norm.update(episode.obs)
+            # Relabelled goals are achieved goals, so both kinds shape the goal statistics.
+            self.goal_norm.update(episode.desired_goal)
+            self.goal_norm.update(episode.achieved_goal)
+
+    def to_tensors(self, batch: Batch) -> TensorBatch:
+        """Normalise and concatenate a (possibly stacked) batch into network inputs."""
+        obs = self.obs_norm.normalize(batch.obs)
+        goal = self.goal_norm.normalize(batch.goal)
+        next_obs = self.obs_norm.normalize(batch.next_obs)
+        return TensorBatch(
+            x=torch.from_numpy(np.concatenate([obs, goal], axis=-1)),
+            action=torch.from_numpy(batch.action),
+            reward=torch.from_numpy(batch.reward),
+            next_x=torch.from_numpy(np.concatenate([next_obs, goal], axis=-1)),
+            terminated=torch.from_numpy(batch.terminated),
+        )
+
+    def train(self, gradient_steps: int) -> dict[str, float]:
+        """Run ``gradient_steps`` TD3 updates; return the round's mean of each metric."""
+        if gradient_steps == 0:
+            return {}
+        stacked = self.to_tensors(
+            self.buffer.sample(self.cfg.td3.batch_size, self.rng, n_batches=gradient_steps)
+        )
+        sums: dict[str, list[torch.Tensor]] = {}
+        for k in range(gradient_steps):
+            batch = TensorBatch(
+                x=stacked.x[k],
+                action=stacked.action[k],
+                reward=stacked.reward[k],
+                next_x=stacked.next_x[k],
+                terminated=stacked.terminated[k],
+            )
+            for name, value in self.td3.update(batch).items():
+                sums.setdefault(name, []).append(value)
+        self.version += 1
+        return {name: float(torch.stack(values).mean()) for name, values in sums.items()}
+
+    def snapshot(self) -> PolicySnapshot:
+        return PolicySnapshot(
+            version=self.version,
+            weights=self.td3.actor.numpy_weights(),
+            obs_mean=self.obs_norm.mean.copy(),
+            obs_std=self.obs_norm.std.copy(),
+            goal_mean=self.goal_norm.mean.copy(),
+            goal_std=self.goal_norm.std.copy(),
+            clip=self.obs_norm.clip,
+        )
+
+    def state_dict(self) -> dict:
+        """Everything that determines what the learner does next, RNG states included."""
+        return {
+            "td3": self.td3.state_dict(),
+            "obs_norm": self.obs_norm.state_dict(),
+            "goal_norm": self.goal_norm.state_dict(),
+            "buffer": self.buffer.state_dict(),
+            "rng": self.rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "version": self.version,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.td3.load_state_dict(state["td3"])
+        self.obs_norm.load_state_dict(state["obs_norm"])
+        self.goal_norm.load_state_dict(state["goal_norm"])
+        self.buffer.load_state_dict(state["buffer"])
+        self.rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
+        self.version = int(state["version"])

@@ -1,0 +1,37 @@
+"""The actor as plain arrays: what collection runs, and what workers receive.
+
+The episode loop acts one step at a time; a 400-300 MLP in numpy costs a few tens of
+microseconds per step and never competes with training for torch's threads. The same
+snapshot, with a version, is what the learner publishes to simulator workers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class PolicySnapshot:
+    """Weights of the actor MLP and the normaliser statistics it was trained with."""
+
+    version: int
+    weights: tuple[np.ndarray, ...]
+    """``(W0, b0, W1, b1, ...)``, each ``W`` shaped ``[in, out]``."""
+    obs_mean: np.ndarray
+    obs_std: np.ndarray
+    goal_mean: np.ndarray
+    goal_std: np.ndarray
+    clip: float
+
+    def act(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        obs_n = np.clip((obs - self.obs_mean) / self.obs_std, -self.clip, self.clip)
+        goal_n = np.clip((goal - self.goal_mean) / self.goal_std, -self.clip, self.clip)
+        h = np.concatenate([obs_n, goal_n], axis=-1, dtype=np.float32)
+        layers = len(self.weights) // 2
+        for i in range(layers):
+            h = h @ self.weights[2 * i] + self.weights[2 * i + 1]
+            if i < layers - 1:
+                np.maximum(h, 0.0, out=h)
+        return np.tanh(h)

@@ -1,0 +1,76 @@
+"""The episode loop: the one place that steps an environment.
+
+It runs in-process for local collection and inside every simulator worker. It knows
+environments only through the small ``ArrayEnv`` protocol of ``controllers.protocols``,
+so ``agent/`` never imports gymnasium; ``controllers.tasks`` adapts a gymnasium task to it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agent.config import ExplorationConfig
+from agent.episode import Episode
+from controllers.protocols import Actor, ArrayEnv
+
+
+def episode_seeds(run_seed: int, episode_id: int) -> tuple[int, np.random.Generator]:
+    """The reset seed and the noise generator of a training episode.
+
+    Both depend only on the run's seed and the episode's id, never on which process
+    runs the episode or what ran before, so collection is reproducible and resumable
+    and any worker can run any episode.
+    """
+    seq = np.random.SeedSequence([run_seed, episode_id])
+    reset_seed, noise_seed = seq.generate_state(2)
+    return int(reset_seed), np.random.default_rng(int(noise_seed))
+
+
+def explore(action: np.ndarray, cfg: ExplorationConfig, rng: np.random.Generator) -> np.ndarray:
+    """Gaussian noise, clipped to the action box, and with probability ``random_eps``
+    a uniformly random action instead."""
+    noisy = np.clip(action + cfg.noise_std * rng.standard_normal(action.shape), -1.0, 1.0)
+    if rng.random() < cfg.random_eps:
+        noisy = rng.uniform(-1.0, 1.0, action.shape)
+    return noisy.astype(np.float32)
+
+
+def run_episode(
+    env: ArrayEnv,
+    actor: Actor,
+    *,
+    episode_id: int,
+    reset_seed: int,
+    policy_version: int = 0,
+    exploration: ExplorationConfig | None = None,
+    rng: np.random.Generator | None = None,
+) -> Episode:
+    """Run one episode to its end; with ``exploration`` the behaviour policy adds noise."""
+    if exploration is not None and rng is None:
+        raise ValueError("exploration needs a random generator")
+    obs, ag, dg = env.reset(reset_seed)
+    all_obs, all_ag, all_dg, actions, rewards = [obs], [ag], [], [], []
+    while True:
+        action = actor.act(obs[None], dg[None])[0]
+        if exploration is not None and rng is not None:
+            action = explore(action, exploration, rng)
+        step = env.step(action)
+        all_dg.append(dg)
+        actions.append(action)
+        rewards.append(step.reward)
+        obs, ag, dg = step.obs, step.achieved_goal, step.desired_goal
+        all_obs.append(obs)
+        all_ag.append(ag)
+        if step.terminated or step.truncated:
+            break
+    return Episode(
+        episode_id=episode_id,
+        policy_version=policy_version,
+        obs=np.asarray(all_obs, np.float32),
+        achieved_goal=np.asarray(all_ag, np.float32),
+        desired_goal=np.asarray(all_dg, np.float32),
+        actions=np.asarray(actions, np.float32),
+        rewards=np.asarray(rewards, np.float32),
+        terminated=bool(step.terminated),
+        success=float(step.success),
+    )

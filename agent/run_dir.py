@@ -1,0 +1,166 @@
+"""The run directory: resolved config, metrics, and a resumable checkpoint.
+
+    RUN_DIR/
+      config.json      the resolved TrainConfig, written once when the run starts
+      metrics.jsonl    one JSON object per training round ("kind": "train") and
+                       per evaluation ("kind": "eval")
+      checkpoint.pt    networks, optimisers, normalisers, replay, RNG states, counters
+
+Every write is atomic (a temporary file, then a rename), so a run killed at any
+moment leaves the previous checkpoint whole.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from agent.config import ConfigError, TrainConfig
+
+FORMAT = "shepherd-run/1"
+
+
+class RunDirError(ValueError):
+    """The directory is not a Shepherd run, is unreadable, or disagrees with the request."""
+
+
+def _atomic_write(path: Path, write: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        write(f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _to_storable(obj: Any) -> Any:
+    """numpy arrays to tensors (so the checkpoint loads with ``weights_only=True``)."""
+    if isinstance(obj, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(obj))
+    if isinstance(obj, dict):
+        return {k: _to_storable(v) for k, v in obj.items()}
+    return obj
+
+
+def _from_storable(obj: Any, numpy_keys: bool) -> Any:
+    if isinstance(obj, torch.Tensor) and numpy_keys:
+        return obj.numpy()
+    if isinstance(obj, dict):
+        return {k: _from_storable(v, numpy_keys) for k, v in obj.items()}
+    return obj
+
+
+class RunDirectory:
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+
+    @property
+    def config_path(self) -> Path:
+        return self.path / "config.json"
+
+    @property
+    def metrics_path(self) -> Path:
+        return self.path / "metrics.jsonl"
+
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.path / "checkpoint.pt"
+
+    @classmethod
+    def create(cls, path: Path, cfg: TrainConfig) -> RunDirectory:
+        """Start a new run in ``path``, which must not hold anything yet."""
+        run = cls(path)
+        if run.path.exists() and not run.path.is_dir():
+            raise RunDirError(f"run directory '{path}' is a file")
+        if run.path.is_dir() and any(run.path.iterdir()):
+            if run.config_path.exists():
+                raise RunDirError(
+                    f"'{path}' already holds a run; continue it with "
+                    f"--resume {path}, or choose another --run-dir"
+                )
+            raise RunDirError(
+                f"'{path}' is not empty and holds no Shepherd run; choose an empty or new directory"
+            )
+        run.path.mkdir(parents=True, exist_ok=True)
+        run.write_config(cfg)
+        return run
+
+    def write_config(self, cfg: TrainConfig) -> None:
+        document = {"format": FORMAT, "config": cfg.model_dump(mode="json")}
+        _atomic_write(self.config_path, lambda f: f.write(json.dumps(document, indent=2).encode()))
+
+    @classmethod
+    def open(cls, path: Path) -> RunDirectory:
+        run = cls(path)
+        if not run.path.is_dir():
+            raise RunDirError(f"run directory '{path}' does not exist")
+        if not run.config_path.is_file():
+            raise RunDirError(f"'{path}' is not a Shepherd run directory (no config.json)")
+        return run
+
+    def load_config(self) -> TrainConfig:
+        try:
+            document = json.loads(self.config_path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise RunDirError(f"cannot read {self.config_path}: {exc}") from None
+        if not isinstance(document, dict) or document.get("format") != FORMAT:
+            raise RunDirError(f"{self.config_path} is not a Shepherd run config")
+        try:
+            return TrainConfig.build(document["config"])
+        except ConfigError as exc:
+            raise RunDirError(f"{self.config_path} holds an invalid config: {exc}") from None
+
+    def append_metrics(self, row: dict[str, Any]) -> None:
+        with open(self.metrics_path, "a") as f:
+            f.write(json.dumps(row) + "\n")
+
+    def read_metrics(self) -> list[dict[str, Any]]:
+        if not self.metrics_path.exists():
+            return []
+        rows = []
+        with open(self.metrics_path) as f:
+            for number, line in enumerate(f, 1):
+                if not line.strip():
+                    continue
+                try:
+                    rows.append(json.loads(line))
+                except json.JSONDecodeError:
+                    # A run killed mid-write leaves at most one torn last line.
+                    raise RunDirError(f"{self.metrics_path}:{number} is not valid JSON") from None
+        return rows
+
+    def truncate_metrics(self, env_steps: int) -> None:
+        """Keep the rows written up to the checkpoint at ``env_steps``; a resumed run
+        writes the later ones again."""
+        if not self.metrics_path.exists():
+            return
+        kept = []
+        for line in self.metrics_path.read_text().splitlines():
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if row.get("env_steps", 0) <= env_steps:
+                kept.append(line + "\n")
+        _atomic_write(self.metrics_path, lambda f: f.write("".join(kept).encode()))
+
+    def save_checkpoint(self, state: dict[str, Any]) -> None:
+        _atomic_write(self.checkpoint_path, lambda f: torch.save(_to_storable(state), f))
+
+    def load_checkpoint(self) -> dict[str, Any] | None:
+        if not self.checkpoint_path.exists():
+            return None
+        try:
+            state = torch.load(self.checkpoint_path, weights_only=True)
+        except Exception as exc:
+            raise RunDirError(f"cannot read checkpoint {self.checkpoint_path}: {exc}") from None
+        # Replay arrays and normaliser sums go back to numpy; network state stays torch.
+        learner = state["learner"]
+        for key in ("buffer", "obs_norm", "goal_norm"):
+            learner[key] = _from_storable(learner[key], numpy_keys=True)
+        return state

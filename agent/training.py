@@ -1,0 +1,181 @@
+"""The training loop: collect whole episodes, store them, train, evaluate, checkpoint.
+
+The loop owns no environment: a ``Collector`` runs the episode loop, in this process
+or on simulator workers, and hands back whole episodes. The schedule is the paper's
+synchronous one: a round collects ``train_every`` env steps with the current actor,
+then runs ``gradient_steps`` updates.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+
+from agent.config import TrainConfig
+from agent.episode import Episode
+from agent.learner import Learner
+from agent.policy import PolicySnapshot
+from agent.run_dir import RunDirectory, RunDirError
+from controllers.protocols import TaskShape
+
+
+class Collector(Protocol):
+    """Runs episodes of the episode loop and returns them whole."""
+
+    def collect(
+        self, policy: PolicySnapshot, first_episode_id: int, min_steps: int
+    ) -> list[Episode]:
+        """Explore with ``policy`` until at least ``min_steps`` env steps are gathered;
+        episode ids count up from ``first_episode_id``."""
+        ...
+
+    def evaluate(self, policy: PolicySnapshot) -> list[Episode]:
+        """Run the task's fixed test set with the noiseless policy."""
+        ...
+
+
+@dataclass
+class Progress:
+    """What a progress display needs after each round."""
+
+    env_steps: int
+    total_steps: int
+    steps_per_second: float
+    last_success_rate: float | None
+
+
+@dataclass
+class Counters:
+    env_steps: int = 0
+    episodes: int = 0
+    rounds: int = 0
+    next_eval: int = 0
+    next_checkpoint: int = 0
+    wall_time: float = 0.0
+
+
+def evaluation_row(episodes: list[Episode], env_steps: int, wall_time: float) -> dict[str, Any]:
+    success = [e.success for e in episodes]
+    return {
+        "kind": "eval",
+        "env_steps": env_steps,
+        "wall_time": round(wall_time, 3),
+        "success_rate": float(np.mean(success)) if not np.all(np.isnan(success)) else None,
+        "mean_return": float(np.mean([e.total_reward for e in episodes])),
+        "episodes": len(episodes),
+    }
+
+
+class Trainer:
+    """One run, from a fresh run directory or resumed from its checkpoint."""
+
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        task: TaskShape,
+        collector: Collector,
+        run: RunDirectory,
+        on_progress: Callable[[Progress], None] | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.collector = collector
+        self.run = run
+        self.on_progress = on_progress
+        if cfg.torch_threads:
+            torch.set_num_threads(cfg.torch_threads)
+        self.learner = Learner(cfg, task)
+        sched = cfg.schedule
+        self.counters = Counters(next_eval=sched.eval_every, next_checkpoint=sched.checkpoint_every)
+        self.last_success: float | None = None
+
+    def resume(self) -> bool:
+        """Load the run's checkpoint, if any, and drop metrics written after it."""
+        state = self.run.load_checkpoint()
+        if state is None:
+            self.run.truncate_metrics(0)
+            return False
+        try:
+            self.learner.load_state_dict(state["learner"])
+        except (KeyError, ValueError, RuntimeError) as exc:
+            raise RunDirError(
+                f"checkpoint in '{self.run.path}' does not fit this run: {exc}"
+            ) from None
+        self.counters = Counters(**state["counters"])
+        self.last_success = state.get("last_success")
+        self.run.truncate_metrics(self.counters.env_steps)
+        return True
+
+    def checkpoint(self) -> None:
+        self.run.save_checkpoint(
+            {
+                "learner": self.learner.state_dict(),
+                "counters": vars(self.counters).copy(),
+                "last_success": self.last_success,
+            }
+        )
+
+    def train(self) -> dict[str, Any] | None:
+        """Run until ``cfg.steps`` env steps; return the last evaluation row."""
+        cfg, c = self.cfg, self.counters
+        sched = cfg.schedule
+        ratio = sched.gradient_steps / sched.train_every
+        last_eval: dict[str, Any] | None = None
+        while c.env_steps < cfg.steps:
+            started = time.perf_counter()
+            wanted = min(sched.train_every, cfg.steps - c.env_steps)
+            episodes = self.collector.collect(self.learner.snapshot(), c.episodes, wanted)
+            self.learner.add_episodes(episodes)
+            steps = sum(len(e) for e in episodes)
+            c.env_steps += steps
+            c.episodes += len(episodes)
+            c.rounds += 1
+            gradient_steps = 0
+            if c.env_steps >= sched.learning_starts:
+                gradient_steps = math.ceil(steps * ratio)
+            losses = self.learner.train(gradient_steps)
+            elapsed = time.perf_counter() - started
+            c.wall_time += elapsed
+            row: dict[str, Any] = {
+                "kind": "train",
+                "round": c.rounds,
+                "env_steps": c.env_steps,
+                "episodes": c.episodes,
+                "wall_time": round(c.wall_time, 3),
+                "steps_per_second": round(steps / elapsed, 2),
+                "gradient_steps": gradient_steps,
+                "train_success_rate": float(np.nanmean([e.success for e in episodes]))
+                if any(not math.isnan(e.success) for e in episodes)
+                else None,
+                "buffer_size": self.learner.buffer.size,
+                **losses,
+            }
+            self.run.append_metrics(row)
+            done = c.env_steps >= cfg.steps
+            if c.env_steps >= c.next_eval or done:
+                last_eval = self.evaluate()
+                while c.next_eval <= c.env_steps:
+                    c.next_eval += sched.eval_every
+            if c.env_steps >= c.next_checkpoint or done:
+                while c.next_checkpoint <= c.env_steps:
+                    c.next_checkpoint += sched.checkpoint_every
+                self.checkpoint()
+            if self.on_progress is not None:
+                self.on_progress(
+                    Progress(c.env_steps, cfg.steps, steps / elapsed, self.last_success)
+                )
+        return last_eval
+
+    def evaluate(self) -> dict[str, Any]:
+        started = time.perf_counter()
+        episodes = self.collector.evaluate(self.learner.snapshot())
+        self.counters.wall_time += time.perf_counter() - started
+        row = evaluation_row(episodes, self.counters.env_steps, self.counters.wall_time)
+        self.last_success = row["success_rate"]
+        self.run.append_metrics(row)
+        return row

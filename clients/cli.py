@@ -1,0 +1,172 @@
+"""``shepherd``: train, resume and plot from the command line.
+
+User mistakes (an unknown task, a bad setting, a foreign run directory) end with one
+line naming the problem and exit status 2; nothing stored is touched.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+from agent.config import ConfigError, TrainConfig
+from agent.run_dir import RunDirError
+from controllers.tasks import UnknownTaskError
+
+USER_ERRORS = (ConfigError, RunDirError, UnknownTaskError)
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def _parse_sets(pairs: list[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--set expects KEY=VALUE, got '{pair}'")
+        out[key.strip()] = _parse_value(value)
+    return out
+
+
+def _train_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The settings this command line asks for, as dotted keys."""
+    flags = {
+        "task": args.task,
+        "method": args.method,
+        "steps": args.steps,
+        "seed": args.seed,
+        "schedule.eval_every": args.eval_every,
+        "torch_threads": args.threads,
+    }
+    overrides = {k: v for k, v in flags.items() if v is not None}
+    overrides.update(_parse_sets(args.set))
+    return overrides
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from agent.training import Progress
+    from clients.plotting import load_eval_curves, plot_success
+    from service.jobs import DEFAULT_JOB, start_run
+
+    overrides = _train_overrides(args)
+    if args.resume is not None:
+        if args.run_dir is not None:
+            raise ConfigError("give either --run-dir (new run) or --resume RUN_DIR, not both")
+        run_dir = Path(args.resume)
+        cfg = None
+    else:
+        base = TrainConfig.build(DEFAULT_JOB if args.task is None else {})
+        cfg = base.with_overrides(overrides)
+        stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+        run_dir = Path(args.run_dir or f"runs/{cfg.task}-{cfg.method}-s{cfg.seed}-{stamp}")
+
+    trainer, resumed = start_run(run_dir, cfg, resume=args.resume is not None, overrides=overrides)
+    cfg = trainer.cfg
+    if resumed:
+        print(f"resuming {run_dir} at {trainer.counters.env_steps} env steps of {cfg.steps}")
+    if trainer.counters.env_steps >= cfg.steps:
+        print(
+            f"{run_dir} is already complete ({cfg.steps} env steps); raise --steps to train further"
+        )
+        return 0
+    print(
+        f"training {cfg.task} with method '{cfg.method}', seed {cfg.seed}, "
+        f"{cfg.steps} env steps -> {run_dir}"
+    )
+    with tqdm(
+        total=cfg.steps,
+        initial=trainer.counters.env_steps,
+        unit="step",
+        dynamic_ncols=True,
+        disable=args.no_progress,
+        desc="env steps",
+    ) as bar:
+
+        def show(p: Progress) -> None:
+            bar.update(p.env_steps - bar.n)
+            success = "-" if p.last_success_rate is None else f"{p.last_success_rate:.2f}"
+            bar.set_postfix_str(f"eval success {success}")
+
+        trainer.on_progress = show
+        last = trainer.train()
+    plot = plot_success(load_eval_curves([run_dir]), run_dir / "success.png")
+    if last is not None and last["success_rate"] is not None:
+        print(f"test success rate at {last['env_steps']} env steps: {last['success_rate']:.2f}")
+    print(f"metrics: {run_dir / 'metrics.jsonl'}\nplot: {plot}")
+    return 0
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from clients.plotting import load_eval_curves, plot_success
+
+    curves = load_eval_curves([Path(p) for p in args.run_dirs])
+    out = plot_success(curves, Path(args.output))
+    for c in curves:
+        print(
+            f"{c.task} {c.method}: {len(c.seeds)} seed(s), final success "
+            f"{c.mean[-1]:.2f} +- {c.std[-1]:.2f} at {c.env_steps[-1]} env steps"
+        )
+    print(f"wrote {out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="shepherd", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    train = sub.add_parser(
+        "train", help="train TD3 + HER on a task (default: a short FetchReach run)"
+    )
+    train.add_argument("--task", help="gymnasium env id, e.g. FetchPush-v4")
+    train.add_argument("--method", help="guidance method: none")
+    train.add_argument("--steps", type=int, help="total env steps")
+    train.add_argument("--seed", type=int)
+    train.add_argument("--eval-every", type=int, help="evaluate every N env steps (paper: 20000)")
+    train.add_argument("--threads", type=int, help="torch threads for training (0: torch decides)")
+    train.add_argument("--run-dir", help="where the new run is written (default: runs/...)")
+    train.add_argument("--resume", metavar="RUN_DIR", help="continue a stopped or killed run")
+    train.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any config field, e.g. --set td3.gamma=0.95 (repeatable)",
+    )
+    train.add_argument("--no-progress", action="store_true", help="no progress bar")
+    train.set_defaults(func=cmd_train)
+
+    plot = sub.add_parser("plot", help="plot success rate against env steps")
+    plot.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
+    plot.add_argument("-o", "--output", default="success.png", help="PNG file to write")
+    plot.set_defaults(func=cmd_plot)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except USER_ERRORS as exc:
+        print(f"shepherd: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(
+            "shepherd: interrupted; continue with 'shepherd train --resume RUN_DIR'",
+            file=sys.stderr,
+        )
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,153 @@
+"""Task definitions: a gymnasium environment by id, seen as arrays, and its fixed test set.
+
+Any goal-conditioned gymnasium task (a Dict observation with ``observation``,
+``achieved_goal`` and ``desired_goal``, and ``compute_reward``) trains with HER; a
+plain Box-observation task trains without it (its goal arrays have width 0).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import difflib
+import io
+import warnings
+from dataclasses import dataclass
+from functools import cache
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from controllers.protocols import StepResult, TaskShape
+
+TEST_SET_SIZE = 100
+TEST_SET_BASE_SEED = 2_000_000_000
+"""Test pair ``i`` of every task is the initial state and goal of ``reset(seed=BASE + i)``:
+the same pairs for every run, seed and method of a task."""
+
+GOAL_KEYS = ("observation", "achieved_goal", "desired_goal")
+
+
+class UnknownTaskError(ValueError):
+    """The task id names no registered gymnasium environment, or one Shepherd cannot train."""
+
+
+@cache
+def _register_robotics() -> None:
+    # gymnasium_robotics prints a notice about Adroit environments to stderr on import;
+    # keep the terminal for what matters.
+    with contextlib.redirect_stderr(io.StringIO()), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        import gymnasium_robotics
+
+        gym.register_envs(gymnasium_robotics)
+
+
+def fixed_test_seeds(size: int = TEST_SET_SIZE) -> list[int]:
+    return [TEST_SET_BASE_SEED + i for i in range(size)]
+
+
+@dataclass(frozen=True)
+class TaskInfo:
+    env_id: str
+    shape: TaskShape
+    goal_conditioned: bool
+    max_episode_steps: int | None
+
+
+class GymTask:
+    """A gymnasium environment behind the ``ArrayEnv`` protocol of the episode loop.
+
+    Actions arrive in ``[-1, 1]`` and are scaled to the environment's action box.
+    """
+
+    def __init__(self, env_id: str) -> None:
+        self.env_id = env_id
+        self.env = make_env(env_id)
+        space = self.env.observation_space
+        self.goal_conditioned = isinstance(space, gym.spaces.Dict)
+        action_space = self.env.action_space
+        if not isinstance(action_space, gym.spaces.Box):
+            raise UnknownTaskError(
+                f"task '{env_id}' has a {type(action_space).__name__} "
+                "action space; Shepherd trains continuous (Box) actions only"
+            )
+        self._low = action_space.low.astype(np.float64)
+        self._high = action_space.high.astype(np.float64)
+        if not (np.all(np.isfinite(self._low)) and np.all(np.isfinite(self._high))):
+            raise UnknownTaskError(f"task '{env_id}' has an unbounded action space")
+        self.act_dim = int(np.prod(action_space.shape))
+
+    def _split(self, obs: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self.goal_conditioned:
+            return (
+                np.asarray(obs["observation"], np.float32),
+                np.asarray(obs["achieved_goal"], np.float32),
+                np.asarray(obs["desired_goal"], np.float32),
+            )
+        empty = np.zeros(0, np.float32)
+        return np.asarray(obs, np.float32).ravel(), empty, empty
+
+    def reset(self, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        obs, _ = self.env.reset(seed=seed)
+        return self._split(obs)
+
+    def step(self, action: np.ndarray) -> StepResult:
+        scaled = self._low + (np.clip(action, -1.0, 1.0) + 1.0) * 0.5 * (self._high - self._low)
+        obs, reward, terminated, truncated, info = self.env.step(scaled.astype(np.float32))
+        o, ag, dg = self._split(obs)
+        success = float(info.get("is_success", np.nan))
+        return StepResult(o, ag, dg, float(reward), bool(terminated), bool(truncated), success)
+
+    def compute_reward(self, achieved_goal: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """Vectorised reward, from the task's own ``compute_reward``."""
+        compute_reward = getattr(self.env.unwrapped, "compute_reward")  # noqa: B009
+        return np.asarray(compute_reward(achieved_goal, goal, None), np.float32)
+
+    def info(self) -> TaskInfo:
+        obs, _, dg = self.reset(TEST_SET_BASE_SEED)
+        reward_fn = self.compute_reward if self.goal_conditioned else None
+        # Goal tasks in the Fetch convention pay -1 until the goal is reached, then 0;
+        # critic targets are then clipped to [-1/(1-gamma), 0] as in the paper.
+        reward_range = (-1.0, 0.0) if self.goal_conditioned and _sparse_reward(self) else None
+        spec = self.env.spec
+        return TaskInfo(
+            env_id=self.env_id,
+            shape=TaskShape(len(obs), len(dg), self.act_dim, reward_fn, reward_range),
+            goal_conditioned=self.goal_conditioned,
+            max_episode_steps=spec.max_episode_steps if spec is not None else None,
+        )
+
+
+def _sparse_reward(task: GymTask) -> bool:
+    """True when the task's rewards, probed on random goals, lie in {-1, 0}."""
+    rng = np.random.default_rng(0)
+    _, ag, dg = task.reset(TEST_SET_BASE_SEED)
+    probe = dg + rng.normal(0.0, 0.1, (64, len(dg))).astype(np.float32)
+    probe[0] = ag
+    rewards = task.compute_reward(np.repeat(ag[None], 64, axis=0), probe)
+    return bool(np.all(np.isin(rewards, (-1.0, 0.0))))
+
+
+def make_env(env_id: str) -> gym.Env:
+    """``gym.make(env_id)`` with Shepherd's checks: a clear error for unknown ids."""
+    if env_id.startswith(("Fetch", "Hand", "Adroit", "AntMaze", "PointMaze")):
+        _register_robotics()
+    if env_id not in gym.registry:
+        _register_robotics()
+    if env_id not in gym.registry:
+        close = difflib.get_close_matches(env_id, list(gym.registry), n=3)
+        hint = f"; did you mean {', '.join(close)}?" if close else ""
+        raise UnknownTaskError(f"unknown task '{env_id}'{hint}")
+    try:
+        env = gym.make(env_id, disable_env_checker=True)
+    except Exception as exc:  # a registered id whose dependencies are missing, for example
+        raise UnknownTaskError(f"task '{env_id}' could not be created: {exc}") from None
+    space = env.observation_space
+    if isinstance(space, gym.spaces.Dict) and not set(GOAL_KEYS) <= set(space.spaces):
+        raise UnknownTaskError(
+            f"task '{env_id}' has a Dict observation without the keys {', '.join(GOAL_KEYS)}"
+        )
+    if not isinstance(space, gym.spaces.Dict | gym.spaces.Box):
+        raise UnknownTaskError(f"task '{env_id}' has a {type(space).__name__} observation space")
+    return env

@@ -1,0 +1,73 @@
+"""Jobs: the one code path from a job spec to a finished run.
+
+The CLI's ``shepherd train`` calls it directly; the REST service will call it from a
+job process. Both build the same ``TrainConfig``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from agent.config import ConfigError, TrainConfig
+from agent.run_dir import RunDirectory, RunDirError
+from agent.training import Progress, Trainer
+from controllers.tasks import GymTask
+from service.collection import LocalCollector
+
+DEFAULT_JOB: dict[str, Any] = {
+    "task": "FetchReach-v4",
+    "steps": 10_000,
+    "schedule": {"eval_every": 2_000, "checkpoint_every": 2_000},
+}
+"""The embedded default: a short unguided run on FetchReach that ends with a success
+rate in about two minutes on two cores."""
+
+
+class ResumeMismatchError(RunDirError):
+    """A resume asked for settings that differ from the stored run's."""
+
+
+def resolve_resume(stored: TrainConfig, requested: dict[str, Any]) -> TrainConfig:
+    """The stored config, with ``steps`` raised if asked; any other difference is an error."""
+    steps = requested.pop("steps", None)
+    mismatches = []
+    for dotted, value in requested.items():
+        current: Any = stored
+        for part in dotted.split("."):
+            current = getattr(current, part, None)
+        if current != value and not (isinstance(current, tuple) and list(current) == value):
+            mismatches.append(f"{dotted}={value!r} (the run has {current!r})")
+    if mismatches:
+        raise ResumeMismatchError("resume disagrees with the stored run: " + ", ".join(mismatches))
+    return stored if steps is None else stored.with_overrides({"steps": steps})
+
+
+def start_run(
+    run_dir: Path,
+    cfg: TrainConfig | None = None,
+    *,
+    resume: bool = False,
+    overrides: dict[str, Any] | None = None,
+    on_progress: Callable[[Progress], None] | None = None,
+) -> tuple[Trainer, bool]:
+    """Build the trainer of a new or resumed run. Nothing is written before every check
+    has passed, so a bad request leaves an existing run directory as it was."""
+    if resume:
+        run = RunDirectory.open(run_dir)
+        cfg = resolve_resume(run.load_config(), dict(overrides or {}))
+    else:
+        if cfg is None:
+            raise ConfigError("a new run needs a config")
+        run = RunDirectory(run_dir)
+    task = GymTask(cfg.task)
+    info = task.info()
+    collector = LocalCollector(task, cfg.seed, cfg.exploration, cfg.schedule.test_set_size)
+    if not resume:
+        run = RunDirectory.create(run_dir, cfg)
+    elif cfg != run.load_config():
+        run.write_config(cfg)
+    trainer = Trainer(cfg, info.shape, collector, run, on_progress)
+    resumed = trainer.resume() if resume else False
+    return trainer, resumed

@@ -1,0 +1,215 @@
+"""The TD3 pieces on hand-built numbers, and against an independent two-MLP reference."""
+
+import copy
+
+import pytest
+import torch
+from torch import nn
+
+from agent.config import TD3Config
+from agent.networks import Actor, TwinCritic
+from agent.td3 import TD3Learner, TensorBatch, actor_loss, critic_loss, td3_target
+
+
+class ConstantActor(Actor):
+    def __init__(self, value):
+        super().__init__(1, 1, (1,))
+        self.value = value
+
+    def pre_activation(self, x):
+        return torch.full((len(x), 1), self.value)
+
+    def forward(self, x):
+        return torch.full((len(x), 1), self.value)
+
+
+class ActionCritic(TwinCritic):
+    """Q1 = 10 a - 3, Q2 = 10 a - 1 (so min picks Q1), whatever the state."""
+
+    def __init__(self):
+        super().__init__(2, (1,))
+
+    def forward(self, x):
+        a = x[:, -1]
+        return torch.stack([10 * a - 3, 10 * a - 1])
+
+
+def batch(reward, terminated, n=2):
+    return TensorBatch(
+        x=torch.zeros(n, 1),
+        action=torch.zeros(n, 1),
+        reward=torch.tensor(reward),
+        next_x=torch.zeros(n, 1),
+        terminated=torch.tensor(terminated),
+    )
+
+
+def test_target_uses_the_smaller_critic_smoothed_action_and_termination():
+    y = td3_target(
+        ConstantActor(0.1),
+        ActionCritic(),
+        batch([-1.0, 0.0], [0.0, 1.0]),
+        gamma=0.5,
+        target_noise=0.2,
+        target_noise_clip=0.5,
+        bounds=None,
+        noise=torch.tensor([[0.3], [0.3]]),
+    )
+    # a' = 0.1 + 0.3 = 0.4; min(Q1, Q2) = 10 * 0.4 - 3 = 1; y = r + 0.5 * 1 * (1 - d)
+    torch.testing.assert_close(y, torch.tensor([-0.5, 0.0]))
+
+
+def test_target_noise_is_clipped_and_action_stays_in_range():
+    y = td3_target(
+        ConstantActor(0.9),
+        ActionCritic(),
+        batch([0.0, 0.0], [0.0, 0.0]),
+        gamma=1.0,
+        target_noise=0.2,
+        target_noise_clip=0.5,
+        bounds=None,
+        noise=torch.tensor([[-2.0], [2.0]]),
+    )
+    # -2 clipped to -0.5: a' = 0.4, Q = 1; +2 clipped to 0.5: a' = 1.4 -> 1.0, Q = 7.
+    torch.testing.assert_close(y, torch.tensor([1.0, 7.0]))
+
+
+def test_target_is_clipped_to_the_return_range():
+    y = td3_target(
+        ConstantActor(0.0),
+        ActionCritic(),
+        batch([-1.0, -1.0], [0.0, 0.0]),
+        gamma=0.98,
+        target_noise=0.0,
+        target_noise_clip=0.5,
+        bounds=(-50.0, 0.0),
+        noise=torch.tensor([[1.0], [-1.0]]),
+    )
+    # a' = 0.5 -> Q = 2, y = -1 + 1.96 = 0.96 -> 0; a' = -0.5 -> Q = -8, y = -8.84.
+    torch.testing.assert_close(y, torch.tensor([0.0, -1.0 + 0.98 * -8.0]))
+    far = td3_target(
+        ConstantActor(-1.0),
+        ActionCritic(),
+        batch([-1.0, -1.0], [0.0, 0.0]),
+        gamma=0.98,
+        target_noise=0.0,
+        target_noise_clip=0.5,
+        bounds=(-5.0, 0.0),
+        noise=torch.zeros(2, 1),
+    )
+    torch.testing.assert_close(far, torch.tensor([-5.0, -5.0]))
+
+
+def test_critic_loss_sums_each_critics_mse():
+    critic = ActionCritic()
+    b = TensorBatch(
+        x=torch.zeros(2, 1),
+        action=torch.tensor([[0.5], [0.0]]),
+        reward=torch.zeros(2),
+        next_x=torch.zeros(2, 1),
+        terminated=torch.zeros(2),
+    )
+    loss, metrics = critic_loss(critic, b, torch.tensor([0.0, 0.0]))
+    # Q1 = [2, -3], Q2 = [4, -1]: mse1 = (4 + 9)/2, mse2 = (16 + 1)/2
+    assert loss.item() == pytest.approx(6.5 + 8.5)
+    assert metrics["q_mean"].item() == pytest.approx(-0.5)
+
+
+def test_actor_loss_is_minus_q1_plus_l2_on_pre_activations():
+    torch.manual_seed(0)
+    actor = Actor(3, 2, (8,))
+    critic = TwinCritic(5, (8,))
+    x = torch.randn(4, 3)
+    loss, _ = actor_loss(actor, critic, x, action_l2=0.01)
+    pre = actor.pre_activation(x)
+    q1 = critic(torch.cat([x, torch.tanh(pre)], dim=-1))[0]
+    expected = -q1.mean() + 0.01 * pre.pow(2).mean()
+    torch.testing.assert_close(loss, expected)
+    loss.backward()
+    # Gradients reach the actor, not the critic.
+    assert all(p.grad is not None for p in actor.parameters())
+    assert all(p.grad is None for p in critic.parameters())
+
+
+def two_mlps(critic: TwinCritic) -> list[nn.Sequential]:
+    """An independent reference: the stacked critic as two ordinary MLPs."""
+    nets = []
+    for j in range(critic.n):
+        layers: list[nn.Module] = []
+        for w, b in zip(critic.weights, critic.biases, strict=True):
+            lin = nn.Linear(w.shape[1], w.shape[2])
+            with torch.no_grad():
+                lin.weight.copy_(w[j].T)
+                lin.bias.copy_(b[j, 0])
+            layers += [lin, nn.ReLU()]
+        nets.append(nn.Sequential(*layers[:-1]))
+    return nets
+
+
+def test_twin_critic_equals_two_separate_mlps():
+    torch.manual_seed(1)
+    critic = TwinCritic(6, (16, 8))
+    x = torch.randn(5, 6)
+    ref = two_mlps(critic)
+    torch.testing.assert_close(critic(x), torch.stack([m(x).squeeze(-1) for m in ref]))
+    torch.testing.assert_close(critic.q1(x), ref[0](x).squeeze(-1))
+
+
+def test_one_update_moves_critics_by_adam_first_step_and_delays_the_actor():
+    torch.manual_seed(2)
+    cfg = TD3Config(hidden=(16, 16), policy_delay=2, tau=0.1, critic_lr=1e-3, actor_lr=1e-3)
+    learner = TD3Learner(cfg, in_dim=3, act_dim=2, target_bounds=(-50.0, 0.0))
+    b = TensorBatch(
+        x=torch.randn(10, 3),
+        action=torch.rand(10, 2) * 2 - 1,
+        reward=-torch.ones(10),
+        next_x=torch.randn(10, 3),
+        terminated=torch.zeros(10),
+    )
+    critic0 = copy.deepcopy(learner.critic)
+    actor0 = copy.deepcopy(learner.actor)
+    targets0 = copy.deepcopy(learner.critic_target)
+
+    # Reference gradient of the critic loss, from two ordinary MLPs and the same target.
+    torch.manual_seed(3)
+    y = td3_target(
+        learner.actor_target,
+        learner.critic_target,
+        b,
+        gamma=cfg.gamma,
+        target_noise=cfg.target_noise,
+        target_noise_clip=cfg.target_noise_clip,
+        bounds=(-50.0, 0.0),
+    )
+    ref = two_mlps(critic0)
+    inp = torch.cat([b.x, b.action], dim=-1)
+    ref_loss = sum(((m(inp).squeeze(-1) - y) ** 2).mean() for m in ref)
+    ref_loss.backward()
+
+    torch.manual_seed(3)  # same target noise inside the update
+    metrics = learner.update(b)
+    assert metrics["critic_loss"].item() == pytest.approx(ref_loss.item(), rel=1e-5)
+    # Adam's first step moves each weight by lr * g / (|g| + eps): about lr * sign(g).
+    g = ref[0][0].weight.grad.T
+    step = learner.critic.weights[0][0] - critic0.weights[0][0]
+    expected = -cfg.critic_lr * g / (g.abs() + 1e-8)
+    torch.testing.assert_close(step.detach(), expected, atol=1e-6, rtol=1e-3)
+    # Policy delay 2: no actor or target change on the first update...
+    for p, p0 in zip(learner.actor.parameters(), actor0.parameters(), strict=True):
+        assert torch.equal(p, p0)
+    for p, p0 in zip(learner.critic_target.parameters(), targets0.parameters(), strict=True):
+        assert torch.equal(p, p0)
+    # ...and on the second, the actor moves and targets take a polyak step of tau.
+    metrics = learner.update(b)
+    assert "actor_loss" in metrics
+    assert any(
+        not torch.equal(p, p0)
+        for p, p0 in zip(learner.actor.parameters(), actor0.parameters(), strict=True)
+    )
+    for t, t0, p in zip(
+        learner.critic_target.parameters(),
+        targets0.parameters(),
+        learner.critic.parameters(),
+        strict=True,
+    ):
+        torch.testing.assert_close(t, 0.9 * t0 + 0.1 * p.detach())

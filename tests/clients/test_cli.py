@@ -1,0 +1,123 @@
+"""The command line as a user meets it: real runs, real files, one-line errors."""
+
+import subprocess
+import sys
+
+import pytest
+
+from agent.config import TrainConfig
+from agent.run_dir import RunDirectory
+from clients.cli import main
+from clients.plotting import load_eval_curves
+
+TINY = [
+    "--steps", "200", "--eval-every", "100", "--no-progress",
+    "--set", "td3.hidden=[32,32]", "--set", "schedule.train_every=100",
+    "--set", "schedule.gradient_steps=10", "--set", "schedule.learning_starts=100",
+    "--set", "schedule.test_set_size=2", "--set", "replay.capacity=5000",
+]  # fmt: skip
+
+
+def snapshot(path):
+    return {p.name: p.read_bytes() for p in path.iterdir()}
+
+
+def test_train_writes_run_and_plot(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["train", "--task", "FetchReach-v4", "--run-dir", str(run), *TINY]) == 0
+    out = capsys.readouterr().out
+    assert "test success rate at 200 env steps" in out
+    assert (run / "success.png").stat().st_size > 1000
+    assert RunDirectory.open(run).load_config().td3.hidden == (32, 32)
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (
+            ["train", "--task", "FetchPsh-v4"],
+            "unknown task 'FetchPsh-v4'; did you mean FetchPush-v4",
+        ),
+        (["train", "--task", "FetchReach-v4", "--set", "td3.gamma=1.5"], "td3.gamma"),
+        (
+            ["train", "--task", "FetchReach-v4", "--set", "td3.gama=0.9"],
+            "unknown setting 'td3.gama'",
+        ),
+        (["train", "--task", "FetchReach-v4", "--set", "nonsense"], "KEY=VALUE"),
+        (["train", "--method", "qfilter"], "method"),
+        (["train", "--resume", "/nonexistent/run"], "does not exist"),
+        (["plot", "/nonexistent/run"], "does not exist"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(argv, message, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err
+    assert len(err.splitlines()) == 1 and err.startswith("shepherd: error:")
+
+
+def test_bad_resume_leaves_the_run_directory_untouched(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["train", "--task", "FetchReach-v4", "--run-dir", str(run), *TINY]) == 0
+    before = snapshot(run)
+    assert main(["train", "--resume", str(run), "--seed", "9"]) == 2
+    assert main(["train", "--task", "FetchReach-v4", "--run-dir", str(run)]) == 2
+    assert main(["train", "--resume", str(run), "--set", "td3.gamma=0.5"]) == 2
+    assert "disagrees with the stored run" in capsys.readouterr().err
+    assert snapshot(run) == before
+
+
+def test_foreign_directory_is_refused_and_kept(tmp_path, capsys):
+    (tmp_path / "thesis.tex").write_text("precious")
+    assert main(["train", "--task", "FetchReach-v4", "--run-dir", str(tmp_path), *TINY]) == 2
+    assert main(["train", "--resume", str(tmp_path)]) == 2
+    assert main(["plot", str(tmp_path)]) == 2
+    assert snapshot(tmp_path) == {"thesis.tex": b"precious"}
+
+
+def fake_run(root, name, method, seed, points):
+    """A run directory as the trainer writes it, with chosen evaluation results."""
+    cfg = TrainConfig.build({"task": "FetchPush-v4", "seed": seed, "method": method})
+    run = RunDirectory.create(root / name, cfg)
+    for steps, success in points:
+        run.append_metrics({"kind": "train", "env_steps": steps, "critic_loss": 0.1})
+        run.append_metrics({"kind": "eval", "env_steps": steps, "success_rate": success})
+    return root / name
+
+
+def test_plot_aggregates_seeds_of_a_method_as_mean_and_std(tmp_path, capsys):
+    dirs = [
+        fake_run(tmp_path, "s0", "none", 0, [(20000, 0.2), (40000, 0.4)]),
+        fake_run(tmp_path, "s1", "none", 1, [(20000, 0.4), (40000, 0.8), (60000, 0.9)]),
+    ]
+    (curve,) = load_eval_curves(dirs)
+    assert curve.seeds == (0, 1)
+    assert list(curve.env_steps) == [20000, 40000]  # the steps both seeds reached
+    assert list(curve.mean) == pytest.approx([0.3, 0.6])
+    assert list(curve.std) == pytest.approx([0.1, 0.2])
+    out = tmp_path / "push.png"
+    assert main(["plot", *map(str, dirs), "-o", str(out)]) == 0
+    assert out.stat().st_size > 1000
+    assert "final success 0.60 +- 0.20" in capsys.readouterr().out
+
+
+def test_console_script_runs_as_a_process(tmp_path):
+    result = subprocess.run(
+        [sys.executable, "-m", "clients.cli", "train", "--task", "NoSuchTask-v0"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert result.returncode == 2
+    assert result.stderr.strip() == "shepherd: error: unknown task 'NoSuchTask-v0'"
+    assert "Traceback" not in result.stderr
+
+
+def test_short_fetch_reach_run_learns(tmp_path):
+    """End to end at the paper's settings: FetchReach reaches a high test success rate."""
+    run = tmp_path / "reach"
+    argv = ["train", "--task", "FetchReach-v4", "--steps", "2000", "--eval-every", "2000",
+            "--run-dir", str(run), "--no-progress", "--set", "schedule.test_set_size=50"]  # fmt: skip
+    assert main(argv) == 0
+    rows = RunDirectory.open(run).read_metrics()
+    final = [r for r in rows if r["kind"] == "eval"][-1]
+    assert final["env_steps"] == 2000
+    assert final["success_rate"] >= 0.9
