@@ -110,6 +110,12 @@ class ScheduleConfig(_Frozen):
     eval_every: int = Field(
         20_000, ge=1, description="Evaluate on the task's test set every N env steps (paper: 20k)."
     )
+    overlap: bool = Field(
+        False,
+        description="Collect the next round while this one trains, on another core. The next "
+        "round's episodes then come from the actor before this round's updates (one round "
+        "staler than the paper's synchronous schedule, which False keeps).",
+    )
     test_set_size: int = Field(
         100,
         ge=1,

@@ -25,6 +25,32 @@ class PolicySnapshot:
     goal_std: np.ndarray
     clip: float
 
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Flat named arrays: for checkpoints and for the wire."""
+        arrays = {f"w{i}": w for i, w in enumerate(self.weights)}
+        arrays.update(
+            obs_mean=self.obs_mean,
+            obs_std=self.obs_std,
+            goal_mean=self.goal_mean,
+            goal_std=self.goal_std,
+            version=np.array(self.version),
+            clip=np.array(self.clip),
+        )
+        return arrays
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> PolicySnapshot:
+        count = sum(1 for k in arrays if k.startswith("w"))
+        return cls(
+            version=int(arrays["version"]),
+            weights=tuple(np.asarray(arrays[f"w{i}"], np.float32) for i in range(count)),
+            obs_mean=np.asarray(arrays["obs_mean"], np.float32),
+            obs_std=np.asarray(arrays["obs_std"], np.float32),
+            goal_mean=np.asarray(arrays["goal_mean"], np.float32),
+            goal_std=np.asarray(arrays["goal_std"], np.float32),
+            clip=float(arrays["clip"]),
+        )
+
     def act(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
         obs_n = np.clip((obs - self.obs_mean) / self.obs_std, -self.clip, self.clip)
         goal_n = np.clip((goal - self.goal_mean) / self.goal_std, -self.clip, self.clip)

@@ -41,7 +41,7 @@ def _atomic_write(path: Path, write: Any) -> None:
 def _to_storable(obj: Any) -> Any:
     """numpy arrays to tensors (so the checkpoint loads with ``weights_only=True``)."""
     if isinstance(obj, np.ndarray):
-        return torch.from_numpy(np.ascontiguousarray(obj))
+        return torch.from_numpy(obj if obj.flags.c_contiguous else obj.copy())
     if isinstance(obj, dict):
         return {k: _to_storable(v) for k, v in obj.items()}
     return obj

@@ -25,19 +25,27 @@ from agent.run_dir import RunDirectory, RunDirError
 from controllers.protocols import TaskShape
 
 
+class PendingEpisodes(Protocol):
+    def result(self) -> list[Episode]:
+        """Block until the episodes are here (collectors bound every wait)."""
+        ...
+
+
 class Collector(Protocol):
     """Runs episodes of the episode loop and returns them whole."""
 
-    def collect(
+    def submit(
         self, policy: PolicySnapshot, first_episode_id: int, min_steps: int
-    ) -> list[Episode]:
+    ) -> PendingEpisodes:
         """Explore with ``policy`` until at least ``min_steps`` env steps are gathered;
-        episode ids count up from ``first_episode_id``."""
+        episode ids count up from ``first_episode_id``. May return before they are."""
         ...
 
     def evaluate(self, policy: PolicySnapshot) -> list[Episode]:
         """Run the task's fixed test set with the noiseless policy."""
         ...
+
+    def close(self) -> None: ...
 
 
 @dataclass
@@ -93,6 +101,8 @@ class Trainer:
         sched = cfg.schedule
         self.counters = Counters(next_eval=sched.eval_every, next_checkpoint=sched.checkpoint_every)
         self.last_success: float | None = None
+        self.in_flight: PolicySnapshot | None = None
+        """With overlap: the actor that the round being collected uses."""
 
     def resume(self) -> bool:
         """Load the run's checkpoint, if any, and drop metrics written after it."""
@@ -108,6 +118,12 @@ class Trainer:
             ) from None
         self.counters = Counters(**state["counters"])
         self.last_success = state.get("last_success")
+        in_flight = state.get("in_flight")
+        self.in_flight = (
+            None
+            if in_flight is None
+            else PolicySnapshot.from_arrays({k: v.numpy() for k, v in in_flight.items()})
+        )
         self.run.truncate_metrics(self.counters.env_steps)
         return True
 
@@ -117,6 +133,7 @@ class Trainer:
                 "learner": self.learner.state_dict(),
                 "counters": vars(self.counters).copy(),
                 "last_success": self.last_success,
+                "in_flight": None if self.in_flight is None else self.in_flight.to_arrays(),
             }
         )
 
@@ -124,44 +141,41 @@ class Trainer:
         """Run until ``cfg.steps`` env steps; return the last evaluation row."""
         cfg, c = self.cfg, self.counters
         sched = cfg.schedule
-        ratio = sched.gradient_steps / sched.train_every
         last_eval: dict[str, Any] | None = None
-        while c.env_steps < cfg.steps:
+        if c.env_steps >= cfg.steps:
+            return None
+        pending = self.collector.submit(
+            self.in_flight or self.learner.snapshot(),
+            c.episodes,
+            min(sched.train_every, cfg.steps - c.env_steps),
+        )
+        while True:
             started = time.perf_counter()
-            wanted = min(sched.train_every, cfg.steps - c.env_steps)
-            episodes = self.collector.collect(self.learner.snapshot(), c.episodes, wanted)
+            episodes = pending.result()
             self.learner.add_episodes(episodes)
             steps = sum(len(e) for e in episodes)
             c.env_steps += steps
             c.episodes += len(episodes)
             c.rounds += 1
-            gradient_steps = 0
-            if c.env_steps >= sched.learning_starts:
-                gradient_steps = math.ceil(steps * ratio)
-            losses = self.learner.train(gradient_steps)
+            remaining = cfg.steps - c.env_steps
+            self.in_flight = None
+            if sched.overlap and remaining > 0:
+                # Collect the next round now, with the actor as it is before this round's
+                # updates, while this process trains.
+                self.in_flight = self.learner.snapshot()
+                pending = self.collector.submit(
+                    self.in_flight, c.episodes, min(sched.train_every, remaining)
+                )
+            row = self._train_round(steps, episodes)
             elapsed = time.perf_counter() - started
             c.wall_time += elapsed
-            row: dict[str, Any] = {
-                "kind": "train",
-                "round": c.rounds,
-                "env_steps": c.env_steps,
-                "episodes": c.episodes,
-                "wall_time": round(c.wall_time, 3),
-                "steps_per_second": round(steps / elapsed, 2),
-                "gradient_steps": gradient_steps,
-                "train_success_rate": float(np.nanmean([e.success for e in episodes]))
-                if any(not math.isnan(e.success) for e in episodes)
-                else None,
-                "buffer_size": self.learner.buffer.size,
-                **losses,
-            }
+            row.update(wall_time=round(c.wall_time, 3), steps_per_second=round(steps / elapsed, 2))
             self.run.append_metrics(row)
-            done = c.env_steps >= cfg.steps
-            if c.env_steps >= c.next_eval or done:
+            if c.env_steps >= c.next_eval or remaining <= 0:
                 last_eval = self.evaluate()
                 while c.next_eval <= c.env_steps:
                     c.next_eval += sched.eval_every
-            if c.env_steps >= c.next_checkpoint or done:
+            if c.env_steps >= c.next_checkpoint or remaining <= 0:
                 while c.next_checkpoint <= c.env_steps:
                     c.next_checkpoint += sched.checkpoint_every
                 self.checkpoint()
@@ -169,7 +183,37 @@ class Trainer:
                 self.on_progress(
                     Progress(c.env_steps, cfg.steps, steps / elapsed, self.last_success)
                 )
-        return last_eval
+            if remaining <= 0:
+                return last_eval
+            if not sched.overlap:
+                pending = self.collector.submit(
+                    self.learner.snapshot(), c.episodes, min(sched.train_every, remaining)
+                )
+
+    def _train_round(self, steps: int, episodes: list[Episode]) -> dict[str, Any]:
+        """The round's gradient steps; returns its metrics row (timing added by the caller)."""
+        c, sched = self.counters, self.cfg.schedule
+        gradient_steps = 0
+        if c.env_steps >= sched.learning_starts:
+            gradient_steps = math.ceil(steps * sched.gradient_steps / sched.train_every)
+        losses = self.learner.train(gradient_steps)
+        successes = [e.success for e in episodes if not math.isnan(e.success)]
+        return {
+            "kind": "train",
+            "round": c.rounds,
+            "env_steps": c.env_steps,
+            "episodes": c.episodes,
+            "wall_time": 0.0,
+            "steps_per_second": 0.0,
+            "gradient_steps": gradient_steps,
+            "train_success_rate": float(np.mean(successes)) if successes else None,
+            "buffer_size": self.learner.buffer.size,
+            **losses,
+        }
+
+    def close(self) -> None:
+        """Release the collector (a child process, for example)."""
+        self.collector.close()
 
     def evaluate(self) -> dict[str, Any]:
         started = time.perf_counter()

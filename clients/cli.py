@@ -15,6 +15,7 @@ from typing import Any
 
 from agent.config import ConfigError, TrainConfig
 from agent.run_dir import RunDirError
+from agent.training import Progress, Trainer
 from controllers.tasks import UnknownTaskError
 
 USER_ERRORS = (ConfigError, RunDirError, UnknownTaskError)
@@ -53,10 +54,6 @@ def _train_overrides(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
-    from agent.training import Progress
-    from clients.plotting import load_eval_curves, plot_success
     from service.jobs import DEFAULT_JOB, start_run
 
     overrides = _train_overrides(args)
@@ -72,6 +69,17 @@ def cmd_train(args: argparse.Namespace) -> int:
         run_dir = Path(args.run_dir or f"runs/{cfg.task}-{cfg.method}-s{cfg.seed}-{stamp}")
 
     trainer, resumed = start_run(run_dir, cfg, resume=args.resume is not None, overrides=overrides)
+    try:
+        return _train_with_progress(trainer, resumed, run_dir, quiet=args.no_progress)
+    finally:
+        trainer.close()
+
+
+def _train_with_progress(trainer: Trainer, resumed: bool, run_dir: Path, quiet: bool) -> int:
+    from tqdm import tqdm
+
+    from clients.plotting import load_eval_curves, plot_success
+
     cfg = trainer.cfg
     if resumed:
         print(f"resuming {run_dir} at {trainer.counters.env_steps} env steps of {cfg.steps}")
@@ -89,7 +97,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         initial=trainer.counters.env_steps,
         unit="step",
         dynamic_ncols=True,
-        disable=args.no_progress,
+        disable=quiet,
         desc="env steps",
     ) as bar:
 

@@ -14,7 +14,7 @@ from agent.config import ConfigError, TrainConfig
 from agent.run_dir import RunDirectory, RunDirError
 from agent.training import Progress, Trainer
 from controllers.tasks import GymTask
-from service.collection import LocalCollector
+from service.collection import LocalCollector, ProcessCollector
 
 DEFAULT_JOB: dict[str, Any] = {
     "task": "FetchReach-v4",
@@ -63,11 +63,21 @@ def start_run(
         run = RunDirectory(run_dir)
     task = GymTask(cfg.task)
     info = task.info()
-    collector = LocalCollector(task, cfg.seed, cfg.exploration, cfg.schedule.test_set_size)
+    collector: LocalCollector | ProcessCollector
+    if cfg.schedule.overlap:
+        collector = ProcessCollector(
+            cfg.task, cfg.seed, cfg.exploration, cfg.schedule.test_set_size
+        )
+    else:
+        collector = LocalCollector(task, cfg.seed, cfg.exploration, cfg.schedule.test_set_size)
     if not resume:
         run = RunDirectory.create(run_dir, cfg)
     elif cfg != run.load_config():
         run.write_config(cfg)
-    trainer = Trainer(cfg, info.shape, collector, run, on_progress)
-    resumed = trainer.resume() if resume else False
+    try:
+        trainer = Trainer(cfg, info.shape, collector, run, on_progress)
+        resumed = trainer.resume() if resume else False
+    except BaseException:
+        collector.close()
+        raise
     return trainer, resumed

@@ -7,6 +7,7 @@ import pytest
 from agent.config import ConfigError
 from agent.run_dir import RunDirError
 from service.jobs import ResumeMismatchError, start_run
+from tests.conftest import tiny_config
 
 TIMING = {"wall_time", "steps_per_second"}
 
@@ -50,9 +51,12 @@ class Killed(Exception):
     pass
 
 
-def test_resumed_run_equals_uninterrupted_run(tmp_path, tiny):
+@pytest.mark.parametrize("overlap", [False, True], ids=["synchronous", "overlapped"])
+def test_resumed_run_equals_uninterrupted_run(tmp_path, overlap):
+    tiny = tiny_config(**{"schedule.overlap": overlap})
     full, _ = start_run(tmp_path / "full", tiny)
     full.train()
+    full.close()
 
     # Killed after round 3 (300 steps): the last checkpoint is the one at 200 steps.
     def kill_at_300(progress):
@@ -63,9 +67,11 @@ def test_resumed_run_equals_uninterrupted_run(tmp_path, tiny):
     first.on_progress = kill_at_300
     with pytest.raises(Killed):
         first.train()
+    first.close()
     resumed, was_resumed = start_run(tmp_path / "part", resume=True)
     assert was_resumed and resumed.counters.env_steps == 200
     resumed.train()
+    resumed.close()
     assert learning_rows(tmp_path / "part") == learning_rows(tmp_path / "full")
 
 
@@ -109,3 +115,30 @@ def test_resume_of_a_foreign_directory_is_refused(tmp_path):
     with pytest.raises(RunDirError, match="not a Shepherd run directory"):
         start_run(tmp_path, resume=True)
     assert (tmp_path / "data.csv").read_text() == "1,2\n"
+
+
+class VersionLog:
+    """Wraps a real collector and notes which actor version each round was asked to use."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.versions = []
+
+    def submit(self, policy, first_episode_id, min_steps):
+        self.versions.append(policy.version)
+        return self.inner.submit(policy, first_episode_id, min_steps)
+
+    def evaluate(self, policy):
+        return self.inner.evaluate(policy)
+
+    def close(self):
+        self.inner.close()
+
+
+@pytest.mark.parametrize(("overlap", "expected"), [(False, [0, 1, 2, 3]), (True, [0, 0, 1, 2])])
+def test_overlap_collects_each_round_with_the_actor_one_round_staler(tmp_path, overlap, expected):
+    trainer, _ = start_run(tmp_path / "r", tiny_config(**{"schedule.overlap": overlap}))
+    trainer.collector = log = VersionLog(trainer.collector)
+    trainer.train()
+    trainer.close()
+    assert log.versions == expected
