@@ -128,6 +128,7 @@ class Trainer:
         return True
 
     def checkpoint(self) -> None:
+        started = time.perf_counter()
         self.run.save_checkpoint(
             {
                 "learner": self.learner.state_dict(),
@@ -136,6 +137,7 @@ class Trainer:
                 "in_flight": None if self.in_flight is None else self.in_flight.to_arrays(),
             }
         )
+        self.counters.wall_time += time.perf_counter() - started
 
     def train(self) -> dict[str, Any] | None:
         """Run until ``cfg.steps`` env steps; return the last evaluation row."""
@@ -144,13 +146,15 @@ class Trainer:
         last_eval: dict[str, Any] | None = None
         if c.env_steps >= cfg.steps:
             return None
+        # A round's time runs from the moment its collection is asked for to the end of its
+        # updates: collection and training, not evaluation or checkpointing.
+        started = time.perf_counter()
         pending = self.collector.submit(
             self.in_flight or self.learner.snapshot(),
             c.episodes,
             min(sched.train_every, cfg.steps - c.env_steps),
         )
         while True:
-            started = time.perf_counter()
             episodes = pending.result()
             self.learner.add_episodes(episodes)
             steps = sum(len(e) for e in episodes)
@@ -185,6 +189,7 @@ class Trainer:
                 )
             if remaining <= 0:
                 return last_eval
+            started = time.perf_counter()
             if not sched.overlap:
                 pending = self.collector.submit(
                     self.learner.snapshot(), c.episodes, min(sched.train_every, remaining)
@@ -196,7 +201,9 @@ class Trainer:
         gradient_steps = 0
         if c.env_steps >= sched.learning_starts:
             gradient_steps = math.ceil(steps * sched.gradient_steps / sched.train_every)
+        started = time.perf_counter()
         losses = self.learner.train(gradient_steps)
+        train_seconds = time.perf_counter() - started
         successes = [e.success for e in episodes if not math.isnan(e.success)]
         return {
             "kind": "train",
@@ -206,6 +213,7 @@ class Trainer:
             "wall_time": 0.0,
             "steps_per_second": 0.0,
             "gradient_steps": gradient_steps,
+            "train_seconds": round(train_seconds, 4),
             "train_success_rate": float(np.mean(successes)) if successes else None,
             "buffer_size": self.learner.buffer.size,
             **losses,

@@ -40,33 +40,34 @@ def td3_step_flops(obs_dim: int, goal_dim: int, act_dim: int, hidden=(400, 300),
     return critic_step + actor_step / 2
 
 
-def run_shepherd(steps: int, seed: int, threads: int) -> dict:
-    import torch
+def run_shepherd(steps: int, seed: int, threads: int, overlap: bool) -> dict:
+    """Shepherd's own training loop, as ``shepherd train`` runs it; evaluation excluded."""
+    import tempfile
+    from pathlib import Path
 
     from agent.config import TrainConfig
-    from agent.learner import Learner
-    from controllers.tasks import GymTask
-    from service.collection import LocalCollector
+    from service.jobs import start_run
 
-    torch.set_num_threads(threads)
-    cfg = TrainConfig.build({"task": TASK, "seed": seed, "steps": steps})
-    task = GymTask(TASK)
-    learner = Learner(cfg, task.info().shape)
-    collector = LocalCollector(task, seed, cfg.exploration)
-    env_steps = episodes = 0
-    train_time = 0.0
-    started = time.perf_counter()
-    while env_steps < steps:
-        batch = collector.collect(learner.snapshot(), episodes, cfg.schedule.train_every)
-        learner.add_episodes(batch)
-        env_steps += sum(len(e) for e in batch)
-        episodes += len(batch)
-        t = time.perf_counter()
-        learner.train(cfg.schedule.gradient_steps)
-        train_time += time.perf_counter() - t
-    total = time.perf_counter() - started
-    grad_steps = cfg.schedule.gradient_steps * (env_steps // cfg.schedule.train_every)
-    return {"env_steps": env_steps, "seconds": total, "grad_steps_per_s": grad_steps / train_time}
+    cfg = TrainConfig.build({
+        "task": TASK, "seed": seed, "steps": steps, "torch_threads": threads,
+        "schedule": {"overlap": overlap, "test_set_size": 1, "eval_every": 10**9,
+                     "checkpoint_every": 10**9},
+    })  # fmt: skip
+    with tempfile.TemporaryDirectory() as tmp:
+        trainer, _ = start_run(Path(tmp) / "run", cfg)
+        try:
+            trainer.train()
+        finally:
+            trainer.close()
+        rows = [r for r in trainer.run.read_metrics() if r["kind"] == "train"]
+    # Round rows time collection and training, not the evaluation or the checkpoint.
+    seconds = sum(_round_steps(rows, i) / r["steps_per_second"] for i, r in enumerate(rows))
+    grad = sum(r["gradient_steps"] for r in rows) / sum(r["train_seconds"] for r in rows)
+    return {"env_steps": rows[-1]["env_steps"], "seconds": seconds, "grad_steps_per_s": grad}
+
+
+def _round_steps(rows: list[dict], i: int) -> int:
+    return rows[i]["env_steps"] - (rows[i - 1]["env_steps"] if i else 0)
 
 
 def run_sb3(steps: int, seed: int, threads: int) -> dict:
@@ -111,9 +112,11 @@ def run_sb3(steps: int, seed: int, threads: int) -> dict:
     return {"env_steps": steps, "seconds": time.perf_counter() - started}
 
 
-def child(which: str, steps: int, seed: int, threads: int) -> None:
-    result = (run_shepherd if which == "shepherd" else run_sb3)(steps, seed, threads)
-    print("RESULT " + json.dumps(result))
+VARIANTS = {
+    "sb3": lambda steps, seed, threads: run_sb3(steps, seed, threads),
+    "shepherd": lambda steps, seed, threads: run_shepherd(steps, seed, threads, overlap=False),
+    "shepherd-overlap": lambda steps, seed, threads: run_shepherd(steps, seed, threads, True),
+}
 
 
 def measure(which: str, steps: int, seed: int, threads: int) -> dict:
@@ -131,12 +134,14 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=8000)
     parser.add_argument("--seeds", type=str, default="0,1,2")
     parser.add_argument("--threads", type=str, default="1,2")
-    parser.add_argument("--child", choices=["shepherd", "sb3"])
+    parser.add_argument("--variants", type=str, default=",".join(VARIANTS))
+    parser.add_argument("--child", choices=list(VARIANTS))
     args = parser.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
     threads = [int(t) for t in args.threads.split(",")]
     if args.child:
-        child(args.child, args.steps, seeds[0], threads[0])
+        result = VARIANTS[args.child](args.steps, seeds[0], threads[0])
+        print("RESULT " + json.dumps(result))
         return
 
     flops = td3_step_flops(25, 3, 4)
@@ -144,20 +149,25 @@ def main() -> None:
     print(f"{TASK}, {args.steps} env steps, seeds {seeds}, paper schedule (1000 x batch 100 "
           f"per 1000 env steps), 400-300; one TD3 step = {flops / 1e9:.3f} GFLOP")  # fmt: skip
     for n in threads:
-        for which in ("sb3", "shepherd"):
+        for which in args.variants.split(","):
             results = [measure(which, args.steps, s, n) for s in seeds]
             rate = statistics.median(r["env_steps"] / r["seconds"] for r in results)
             rates[(which, n)] = rate
-            line = f"{which:9s} threads={n}  env_steps/s={rate:7.1f}"
-            if which == "shepherd":
+            line = f"{which:16s} threads={n}  env_steps/s={rate:7.1f}"
+            if "grad_steps_per_s" in results[0]:
                 g = statistics.median(r["grad_steps_per_s"] for r in results)
                 frac = g * flops / 1e9 / (PEAK_GFLOPS_PER_CORE * n)
                 line += f"  grad_steps/s={g:6.1f}  {g * flops / 1e9:5.1f} GFLOP/s"
-                line += f" = {frac:.0%} of fp32 peak"
+                line += f" = {frac:.0%} of {n}-core fp32 peak"
+            if ("sb3", n) in rates and which != "sb3":
+                line += f"  ratio_vs_sb3_same_threads={rate / rates[('sb3', n)]:.2f}"
             print(line, flush=True)
-        print(f"ratio at threads={n}: {rates[('shepherd', n)] / rates[('sb3', n)]:.2f}")
-    best_sb3 = max(v for (w, _), v in rates.items() if w == "sb3")
-    best_shepherd = max(v for (w, _), v in rates.items() if w == "shepherd")
+    best_sb3 = max((v for (w, _), v in rates.items() if w == "sb3"), default=float("nan"))
+    for which in args.variants.split(","):
+        if which != "sb3":
+            best = max(v for (w, _), v in rates.items() if w == which)
+            print(f"{which}: best {best:.1f} env steps/s = {best / best_sb3:.2f} x SB3's best")
+    best_shepherd = max(v for (w, _), v in rates.items() if w != "sb3")
     print(f"ratio_vs_sb3={best_shepherd / best_sb3:.2f}")
 
 

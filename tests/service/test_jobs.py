@@ -9,7 +9,7 @@ from agent.run_dir import RunDirError
 from service.jobs import ResumeMismatchError, start_run
 from tests.conftest import tiny_config
 
-TIMING = {"wall_time", "steps_per_second"}
+TIMING = {"wall_time", "steps_per_second", "train_seconds"}
 
 
 def learning_rows(run_dir):
