@@ -39,20 +39,3 @@ class Episode:
     @property
     def total_reward(self) -> float:
         return float(self.rewards.sum())
-
-    def validate(self) -> None:
-        """Raise ValueError when the arrays do not describe one consistent episode."""
-        steps = len(self.actions)
-        if steps == 0:
-            raise ValueError("episode has no steps")
-        shapes = {
-            "obs": (self.obs, steps + 1),
-            "achieved_goal": (self.achieved_goal, steps + 1),
-            "desired_goal": (self.desired_goal, steps),
-            "rewards": (self.rewards, steps),
-        }
-        for name, (array, length) in shapes.items():
-            if len(array) != length:
-                raise ValueError(f"episode {name} has {len(array)} rows, expected {length}")
-            if not np.all(np.isfinite(array)):
-                raise ValueError(f"episode {name} holds non-finite values")

@@ -24,6 +24,8 @@ class Normalizer:
         self.std = np.ones(size, np.float32)
 
     def update(self, x: np.ndarray) -> None:
+        if self.size == 0:  # tasks without goals have an empty goal vector
+            return
         x = np.asarray(x, np.float64).reshape(-1, self.size)
         if len(x) == 0:
             return

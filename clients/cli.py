@@ -47,6 +47,7 @@ def _train_overrides(args: argparse.Namespace) -> dict[str, Any]:
         "seed": args.seed,
         "schedule.eval_every": args.eval_every,
         "torch_threads": args.threads,
+        "schedule.overlap": True if args.overlap else None,
     }
     overrides = {k: v for k, v in flags.items() if v is not None}
     overrides.update(_parse_sets(args.set))
@@ -142,6 +143,12 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--seed", type=int)
     train.add_argument("--eval-every", type=int, help="evaluate every N env steps (paper: 20000)")
     train.add_argument("--threads", type=int, help="torch threads for training (0: torch decides)")
+    train.add_argument(
+        "--overlap",
+        action="store_true",
+        help="collect the next round in a child process while this one trains "
+        "(faster on 2+ cores; episodes come from an actor one round staler than the paper's)",
+    )
     train.add_argument("--run-dir", help="where the new run is written (default: runs/...)")
     train.add_argument("--resume", metavar="RUN_DIR", help="continue a stopped or killed run")
     train.add_argument(

@@ -131,9 +131,7 @@ def _sparse_reward(task: GymTask) -> bool:
 
 def make_env(env_id: str) -> gym.Env:
     """``gym.make(env_id)`` with Shepherd's checks: a clear error for unknown ids."""
-    if env_id.startswith(("Fetch", "Hand", "Adroit", "AntMaze", "PointMaze")):
-        _register_robotics()
-    if env_id not in gym.registry:
+    if env_id not in gym.registry:  # the robotics ids exist once gymnasium_robotics is loaded
         _register_robotics()
     if env_id not in gym.registry:
         close = difflib.get_close_matches(env_id, list(gym.registry), n=3)

@@ -142,3 +142,14 @@ def test_overlap_collects_each_round_with_the_actor_one_round_staler(tmp_path, o
     trainer.train()
     trainer.close()
     assert log.versions == expected
+
+
+def test_box_observation_task_trains_without_her(tmp_path):
+    cfg = tiny_config(task="Pendulum-v1", steps=400, **{"schedule.train_every": 200})
+    trainer, _ = start_run(tmp_path / "pendulum", cfg)
+    last = trainer.train()
+    assert trainer.learner.buffer.her_ratio == 0.0
+    assert last is not None and last["success_rate"] is None
+    assert last["mean_return"] < 0.0  # Pendulum pays negative costs
+    # No clipping range is known for this task's rewards, so none is applied.
+    assert trainer.learner.td3.target_bounds is None
