@@ -138,7 +138,11 @@ class TrainConfig(_Frozen):
     steps: int = Field(10_000, ge=1, description="Total environment steps of the run.")
     seed: int = Field(0, ge=0, description="Seeds networks, replay sampling and training episodes.")
     torch_threads: int = Field(
-        0, ge=0, description="Threads torch may use for training; 0 lets torch decide."
+        1,
+        ge=0,
+        description="Threads torch may use for training; 0 lets torch decide. One is fastest "
+        "for 400-300 networks at batch 100 on a 2-core machine (bench/throughput.py: 143 env "
+        "steps/s with 1 thread, 77 with 2).",
     )
     td3: TD3Config = Field(default_factory=TD3Config)
     replay: ReplayConfig = Field(default_factory=ReplayConfig)

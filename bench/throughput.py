@@ -71,42 +71,11 @@ def _round_steps(rows: list[dict], i: int) -> int:
 
 
 def run_sb3(steps: int, seed: int, threads: int) -> dict:
-    import gymnasium as gym
-    import numpy as np
     import torch
-    from stable_baselines3 import TD3, HerReplayBuffer
-    from stable_baselines3.common.noise import NormalActionNoise
-
-    from controllers.tasks import make_env
+    from sb3_peer import make_sb3_td3
 
     torch.set_num_threads(threads)
-    env = make_env(TASK)
-    assert isinstance(env.action_space, gym.spaces.Box)
-    act_dim = env.action_space.shape[0]
-    model = TD3(
-        "MultiInputPolicy",
-        env,
-        learning_rate=1e-3,
-        buffer_size=1_000_000,
-        # SB3 trains once num_timesteps > learning_starts: 999 makes it train after the
-        # first 1000 steps, as Shepherd does, so both run the same number of updates.
-        learning_starts=999,
-        batch_size=100,
-        tau=0.005,
-        gamma=0.98,
-        train_freq=(1000, "step"),
-        gradient_steps=1000,
-        action_noise=NormalActionNoise(np.zeros(act_dim), 0.2 * np.ones(act_dim)),
-        replay_buffer_class=HerReplayBuffer,
-        replay_buffer_kwargs={"n_sampled_goal": 4, "goal_selection_strategy": "future"},
-        policy_delay=2,
-        target_policy_noise=0.2,
-        target_noise_clip=0.5,
-        policy_kwargs={"net_arch": [400, 300]},
-        seed=seed,
-        device="cpu",
-        verbose=0,
-    )
+    model = make_sb3_td3(TASK, seed)
     started = time.perf_counter()
     model.learn(total_timesteps=steps)
     return {"env_steps": steps, "seconds": time.perf_counter() - started}

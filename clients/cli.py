@@ -142,7 +142,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--steps", type=int, help="total env steps")
     train.add_argument("--seed", type=int)
     train.add_argument("--eval-every", type=int, help="evaluate every N env steps (paper: 20000)")
-    train.add_argument("--threads", type=int, help="torch threads for training (0: torch decides)")
+    train.add_argument(
+        "--threads", type=int, help="torch threads for training (default 1; 0: torch decides)"
+    )
     train.add_argument(
         "--overlap",
         action="store_true",

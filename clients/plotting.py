@@ -81,7 +81,7 @@ def plot_success(curves: list[Curve], out: Path) -> Path:
         ax.set_ylabel("test success rate")
         ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
-        ax.legend(loc="lower right")
+        ax.legend(loc="best")
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=120)
