@@ -121,3 +121,39 @@ def test_short_fetch_reach_run_learns(tmp_path):
     final = [r for r in rows if r["kind"] == "eval"][-1]
     assert final["env_steps"] == 2000
     assert final["success_rate"] >= 0.9
+
+
+def test_sigkilled_run_resumes_to_the_same_metrics(tmp_path):
+    """A real kill -9 of `shepherd train`; `--resume` then matches an uninterrupted run."""
+    import os
+    import signal
+    import time
+
+    args = ["--task", "FetchReach-v4", "--steps", "600", "--eval-every", "200",
+            *TINY[4:], "--set", "schedule.checkpoint_every=200",
+            "--set", "schedule.gradient_steps=100"]  # fmt: skip
+    base = [sys.executable, "-m", "clients.cli", "train"]
+    subprocess.run([*base, *args, "--run-dir", str(tmp_path / "full")], check=True, timeout=300)
+
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([*base, *args, "--run-dir", str(killed)])
+    deadline = time.monotonic() + 300
+    # Wait until past the first checkpoint (a row beyond 200 steps), then kill -9.
+    while time.monotonic() < deadline:
+        rows = RunDirectory.open(killed).read_metrics() if (killed / "config.json").exists() else []
+        if (killed / "checkpoint.pt").exists() and any(r["env_steps"] > 200 for r in rows):
+            break
+        time.sleep(0.01)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    assert RunDirectory.open(killed).read_metrics()[-1]["env_steps"] < 600
+
+    subprocess.run([*base, "--resume", str(killed), "--no-progress"], check=True, timeout=300)
+
+    def learning(path):
+        timing = {"wall_time", "steps_per_second", "train_seconds"}
+        rows = RunDirectory.open(path).read_metrics()
+        return [{k: v for k, v in r.items() if k not in timing} for r in rows]
+
+    assert learning(killed) == learning(tmp_path / "full")
