@@ -29,19 +29,28 @@ class ResumeMismatchError(RunDirError):
     """A resume asked for settings that differ from the stored run's."""
 
 
+def _flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    flat: dict[str, Any] = {}
+    for key, value in data.items():
+        if isinstance(value, dict):
+            flat.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
+
+
 def resolve_resume(stored: TrainConfig, requested: dict[str, Any]) -> TrainConfig:
     """The stored config, with ``steps`` raised if asked; any other difference is an error."""
-    steps = requested.pop("steps", None)
-    mismatches = []
-    for dotted, value in requested.items():
-        current: Any = stored
-        for part in dotted.split("."):
-            current = getattr(current, part, None)
-        if current != value and not (isinstance(current, tuple) and list(current) == value):
-            mismatches.append(f"{dotted}={value!r} (the run has {current!r})")
+    wanted = stored.with_overrides(requested)  # unknown or invalid settings fail here
+    before, after = _flatten(stored.model_dump()), _flatten(wanted.model_dump())
+    mismatches = [
+        f"{key}={after[key]!r} (the run has {before[key]!r})"
+        for key in after
+        if key != "steps" and after[key] != before[key]
+    ]
     if mismatches:
         raise ResumeMismatchError("resume disagrees with the stored run: " + ", ".join(mismatches))
-    return stored if steps is None else stored.with_overrides({"steps": steps})
+    return wanted
 
 
 def start_run(

@@ -106,6 +106,11 @@ def test_resume_that_disagrees_is_refused_and_changes_nothing(tmp_path, tiny):
         start_run(tmp_path / "r", resume=True, overrides={"task": "FetchPush-v4"})
     with pytest.raises(ConfigError, match="steps"):
         start_run(tmp_path / "r", resume=True, overrides={"steps": -1})
+    with pytest.raises(ConfigError, match="unknown setting 'td3.nope'"):
+        start_run(tmp_path / "r", resume=True, overrides={"td3.nope": 1})
+    # Restating what the run already has is no disagreement.
+    again, _ = start_run(tmp_path / "r", resume=True, overrides={"seed": 0, "td3.hidden": [32, 32]})
+    again.close()
     after = {p.name: p.read_bytes() for p in (tmp_path / "r").iterdir()}
     assert before == after
 
