@@ -47,6 +47,9 @@ def test_train_writes_run_and_plot(tmp_path, capsys):
         (["train", "--method", "qfilter"], "method"),
         (["train", "--resume", "/nonexistent/run"], "does not exist"),
         (["plot", "/nonexistent/run"], "does not exist"),
+        (["guide", "eval", "--task", "Pendulum-v1"], "no built-in guide for 'Pendulum-v1'"),
+        (["guide", "eval", "--task", "FetchPush-v4", "--guide", "x"], "package.module:name"),
+        (["guide", "eval", "--task", "FetchPush-v4", "--noise", "-1"], "noise_std must be >= 0"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(argv, message, capsys):
@@ -157,3 +160,9 @@ def test_sigkilled_run_resumes_to_the_same_metrics(tmp_path):
         return [{k: v for k, v in r.items() if k not in timing} for r in rows]
 
     assert learning(killed) == learning(tmp_path / "full")
+
+
+def test_guide_eval_prints_the_success_rate(capsys):
+    assert main(["guide", "eval", "--task", "FetchPickAndPlace-v4", "--episodes", "5"]) == 0
+    out = capsys.readouterr().out
+    assert "FetchPickAndPlace-v4, guide FetchPickAndPlace: success rate 1.00 on 5 test pairs" in out

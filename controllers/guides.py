@@ -1,0 +1,136 @@
+"""Guides: the controllers a user brings, behind the same ``act`` verb as the policy.
+
+A guide is a pure, batched function ``(obs [B, o], goal [B, g]) -> actions [B, a]`` in
+``[-1, 1]``: the same inputs always give the same actions, so its action can be
+recomputed for any stored state under any relabelled goal. Built-in guides cover the
+Fetch tasks; any other is named by import path, ``package.module:name``, where
+``name`` is such a function (or an object with an ``act`` method of that signature).
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from controllers.fetch_guides import FETCH_GUIDES
+
+GuideFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+class GuideError(ValueError):
+    """No guide for the task, or one that cannot be loaded or misbehaves."""
+
+
+@dataclass(frozen=True)
+class Proficiency:
+    """Degrades a guide for proficiency studies while keeping it a pure function.
+
+    Noise and random actions are drawn from a hash of the inputs, not from a generator,
+    so a degraded guide still answers the same state and goal with the same action.
+    """
+
+    gain_scale: float = 1.0
+    """Multiplies the guide's action (before clipping): below 1 is sluggish."""
+    noise_std: float = 0.0
+    """Std of Gaussian-like noise added to every action."""
+    random_prob: float = 0.0
+    """Probability that a state gets a uniformly random action instead."""
+
+    def __post_init__(self) -> None:
+        for name in ("gain_scale", "noise_std", "random_prob"):
+            if getattr(self, name) < 0:
+                raise GuideError(f"proficiency {name} must be >= 0")
+        if self.random_prob > 1:
+            raise GuideError("proficiency random_prob must be <= 1")
+
+    @property
+    def is_perfect(self) -> bool:
+        return self.gain_scale == 1.0 and self.noise_std == 0.0 and self.random_prob == 0.0
+
+
+def _input_hash(obs: np.ndarray, goal: np.ndarray, streams: int) -> np.ndarray:
+    """Uniform numbers in [0, 1), ``[B, streams]``, determined by each row's inputs."""
+    x = np.concatenate([obs, goal], axis=-1).astype(np.float64)
+    proj = np.random.default_rng(12345).normal(size=(x.shape[1], streams)) * 1e3
+    return np.modf(np.abs(np.sin(x @ proj + np.arange(streams)) * 43758.5453))[0]
+
+
+@dataclass(frozen=True)
+class Guide:
+    """A named guide function, possibly degraded; an ``Actor``."""
+
+    name: str
+    fn: GuideFn
+    proficiency: Proficiency = Proficiency()
+
+    def act(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        action = np.asarray(self.fn(obs, goal), np.float32)
+        if action.ndim != 2 or len(action) != len(obs):
+            raise GuideError(
+                f"guide {self.name} returned shape {action.shape} for a batch of {len(obs)}"
+            )
+        p = self.proficiency
+        if p.is_perfect:
+            return action
+        dims = action.shape[1]
+        u = _input_hash(obs, goal, 3 * dims + 1)
+        # Box-Muller on the hashed uniforms: noise that is Gaussian in distribution.
+        noise = np.sqrt(-2 * np.log(np.maximum(u[:, :dims], 1e-12))) * np.cos(
+            2 * np.pi * u[:, dims : 2 * dims]
+        )
+        degraded = np.clip(p.gain_scale * action + p.noise_std * noise, -1.0, 1.0)
+        random = u[:, -1:] < p.random_prob
+        uniform = 2 * u[:, 2 * dims : 3 * dims] - 1
+        return np.where(random, uniform, degraded).astype(np.float32)
+
+
+def load_by_path(path: str) -> GuideFn:
+    """``package.module:name`` to the guide function it names."""
+    module_name, sep, attr = path.partition(":")
+    if not sep or not module_name or not attr:
+        raise GuideError(f"guide '{path}' is not of the form package.module:name")
+    # As uvicorn does for "module:app": a module in the working directory is found.
+    if os.getcwd() not in sys.path:
+        sys.path.insert(0, os.getcwd())
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise GuideError(f"cannot import guide module '{module_name}': {exc}") from None
+    target: Any = module
+    for part in attr.split("."):
+        if not hasattr(target, part):
+            raise GuideError(f"module '{module_name}' has no '{attr}'")
+        target = getattr(target, part)
+    if hasattr(target, "act") and callable(target.act):
+        return target.act
+    if not callable(target):
+        raise GuideError(f"guide '{path}' is neither a function nor has an act method")
+    return target
+
+
+def builtin_guide_name(env_id: str) -> str:
+    """``FetchPush-v4`` to ``FetchPush``: built-in guides are per task family."""
+    return env_id.rsplit("-v", 1)[0]
+
+
+def resolve_guide(
+    env_id: str, spec: str | None = None, proficiency: Proficiency | None = None
+) -> Guide:
+    """The guide named by ``spec`` (an import path), or the task's built-in one."""
+    proficiency = proficiency or Proficiency()
+    if spec:
+        return Guide(spec, load_by_path(spec), proficiency)
+    family = builtin_guide_name(env_id)
+    if family not in FETCH_GUIDES:
+        known = ", ".join(sorted(FETCH_GUIDES))
+        raise GuideError(
+            f"no built-in guide for '{env_id}' (built-in: {known}); "
+            "name one with --guide package.module:name"
+        )
+    return Guide(family, FETCH_GUIDES[family], proficiency)
