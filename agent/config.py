@@ -12,8 +12,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-METHODS = ("none",)
-"""Methods this build can train. The guidance methods (linear, naive, qfilter) join later."""
+METHODS = ("none", "linear", "naive")
+"""Methods this build can train; the paper's qfilter (which needs Q^G) joins later."""
 
 
 class ConfigError(ValueError):
@@ -128,12 +128,38 @@ class ScheduleConfig(_Frozen):
     )
 
 
+class GuidanceConfig(_Frozen):
+    """The guide and its behaviour-cloning term (Bøhn et al., Sec. III-B and IV-A)."""
+
+    guide: str | None = Field(
+        None,
+        description="Guide by import path, package.module:name; None takes the task's "
+        "built-in guide.",
+    )
+    bc_weight: float = Field(
+        2.0, ge=0.0, description="Weight of L_BC in the actor loss (paper: 2)."
+    )
+    linear_decay_steps: int = Field(
+        500_000,
+        ge=1,
+        description="Method linear: env steps until the BC weight reaches 0 (paper: 500k).",
+    )
+    gain_scale: float = Field(1.0, ge=0.0, description="Guide proficiency: action gain scale.")
+    noise_std: float = Field(0.0, ge=0.0, description="Guide proficiency: action noise std.")
+    random_prob: float = Field(
+        0.0, ge=0.0, le=1.0, description="Guide proficiency: probability of a random action."
+    )
+
+
 class TrainConfig(_Frozen):
     """One training run: task, method, budget, seed and every component's settings."""
 
     task: str = Field("FetchReach-v4", min_length=1, description="Gymnasium environment id.")
-    method: Literal["none"] = Field(
-        "none", description="Guidance method; 'none' is plain TD3 + HER."
+    method: Literal["none", "linear", "naive"] = Field(
+        "none",
+        description="Guidance: 'none' is plain TD3 + HER; 'linear' always imitates the guide "
+        "with a linearly decaying weight; 'naive' imitates where the learner's Q1 prefers "
+        "the guide's action (Nair et al. 2018).",
     )
     steps: int = Field(10_000, ge=1, description="Total environment steps of the run.")
     seed: int = Field(0, ge=0, description="Seeds networks, replay sampling and training episodes.")
@@ -148,6 +174,7 @@ class TrainConfig(_Frozen):
     replay: ReplayConfig = Field(default_factory=ReplayConfig)
     exploration: ExplorationConfig = Field(default_factory=ExplorationConfig)
     schedule: ScheduleConfig = Field(default_factory=ScheduleConfig)
+    guidance: GuidanceConfig = Field(default_factory=GuidanceConfig)
 
     @classmethod
     def build(cls, data: dict[str, Any]) -> TrainConfig:

@@ -7,19 +7,23 @@ import torch
 
 from agent.config import TrainConfig
 from agent.episode import Episode
+from agent.guidance import FILTER_OF_METHOD, linear_bc_weight
 from agent.normalizer import Normalizer
 from agent.policy import PolicySnapshot
 from agent.replay import Batch, HerReplayBuffer
 from agent.td3 import TD3Learner, TensorBatch
-from controllers.protocols import TaskShape
+from controllers.protocols import Actor, TaskShape
 
 
 class Learner:
     """Consumes episodes, trains in rounds, and publishes its actor as a snapshot."""
 
-    def __init__(self, cfg: TrainConfig, task: TaskShape) -> None:
+    def __init__(self, cfg: TrainConfig, task: TaskShape, guide: Actor | None = None) -> None:
+        if cfg.method != "none" and guide is None:
+            raise ValueError(f"method '{cfg.method}' needs a guide")
         self.cfg = cfg
         self.task = task
+        self.guide = guide if cfg.method != "none" else None
         torch.set_flush_denormal(True)  # denormal Adam state slows CPU matmuls severalfold
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 0x5EED]))
@@ -45,22 +49,43 @@ class Learner:
             self.goal_norm.update(episode.achieved_goal)
 
     def to_tensors(self, batch: Batch) -> TensorBatch:
-        """Normalise and concatenate a (possibly stacked) batch into network inputs."""
+        """Normalise and concatenate a (possibly stacked) batch into network inputs; with a
+        guide, add its action for every sample under the sample's (relabelled) goal."""
         obs = self.obs_norm.normalize(batch.obs)
         goal = self.goal_norm.normalize(batch.goal)
         next_obs = self.obs_norm.normalize(batch.next_obs)
+        guide_action = None
+        if self.guide is not None:
+            flat = self.guide.act(
+                batch.obs.reshape(-1, batch.obs.shape[-1]),
+                batch.goal.reshape(-1, batch.goal.shape[-1]),
+            )
+            guide_action = torch.from_numpy(
+                np.ascontiguousarray(flat, np.float32).reshape(*batch.action.shape)
+            )
         return TensorBatch(
             x=torch.from_numpy(np.concatenate([obs, goal], axis=-1)),
             action=torch.from_numpy(batch.action),
             reward=torch.from_numpy(batch.reward),
             next_x=torch.from_numpy(np.concatenate([next_obs, goal], axis=-1)),
             terminated=torch.from_numpy(batch.terminated),
+            guide_action=guide_action,
         )
 
-    def train(self, gradient_steps: int) -> dict[str, float]:
+    def bc_weight(self, env_steps: int) -> float:
+        g = self.cfg.guidance
+        if self.cfg.method == "none":
+            return 0.0
+        if self.cfg.method == "linear":
+            return linear_bc_weight(g.bc_weight, env_steps, g.linear_decay_steps)
+        return g.bc_weight
+
+    def train(self, gradient_steps: int, env_steps: int = 0) -> dict[str, float]:
         """Run ``gradient_steps`` TD3 updates; return the round's mean of each metric."""
         if gradient_steps == 0:
             return {}
+        weight = self.bc_weight(env_steps)
+        bc_filter = FILTER_OF_METHOD.get(self.cfg.method, "always")
         stacked = self.to_tensors(
             self.buffer.sample(self.cfg.td3.batch_size, self.rng, n_batches=gradient_steps)
         )
@@ -72,11 +97,15 @@ class Learner:
                 reward=stacked.reward[k],
                 next_x=stacked.next_x[k],
                 terminated=stacked.terminated[k],
+                guide_action=None if stacked.guide_action is None else stacked.guide_action[k],
             )
-            for name, value in self.td3.update(batch).items():
+            for name, value in self.td3.update(batch, weight, bc_filter).items():
                 sums.setdefault(name, []).append(value)
         self.version += 1
-        return {name: float(torch.stack(values).mean()) for name, values in sums.items()}
+        metrics = {name: float(torch.stack(values).mean()) for name, values in sums.items()}
+        if self.guide is not None:
+            metrics["bc_weight"] = weight
+        return metrics
 
     def snapshot(self) -> PolicySnapshot:
         return PolicySnapshot(

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import torch
 
 from agent.config import TD3Config
+from agent.guidance import Filter, bc_indicator, bc_loss
 from agent.networks import Actor, TwinCritic
 
 
@@ -27,6 +28,8 @@ class TensorBatch:
     next_x: torch.Tensor
     """``[B, obs+goal]``: normalised next observation and the same goal."""
     terminated: torch.Tensor
+    guide_action: torch.Tensor | None = None
+    """``[B, act]``: the guide's action at ``x``'s state under its (relabelled) goal."""
 
 
 def td3_target(
@@ -70,17 +73,42 @@ def critic_loss(
 
 
 def actor_loss(
-    actor: Actor, critic: TwinCritic, x: torch.Tensor, action_l2: float
+    actor: Actor,
+    critic: TwinCritic,
+    x: torch.Tensor,
+    action_l2: float,
+    *,
+    guide_action: torch.Tensor | None = None,
+    bc_weight: float = 0.0,
+    bc_filter: Filter = "always",
+    q_guide: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """``-mean Q1(s, pi(s)) + action_l2 * mean(pre_activation^2)``.
+    """``-mean Q1(s, pi(s)) + action_l2 * mean(pre_activation^2) + bc_weight * L_BC``.
 
     Only the first critic is maximised (TD3). Gradients flow into the actor through
-    the critic's input; the critic's weights get none.
+    the critic's input; the critic's weights get none. With ``bc_weight == 0`` (or no
+    guide action) the loss is exactly TD3's. For ``qfilter``, ``q_guide`` is
+    ``Q^G(s, a_G)``; for ``naive`` it is computed here with the learner's ``Q1``.
     """
     pre = actor.pre_activation(x)
-    q1 = critic.q1(torch.cat([x, torch.tanh(pre)], dim=-1), detach_weights=True)
+    pi = torch.tanh(pre)
+    q1 = critic.q1(torch.cat([x, pi], dim=-1), detach_weights=True)
     loss = -q1.mean() + action_l2 * pre.pow(2).mean()
-    return loss, {"actor_loss": loss.detach(), "q_pi_mean": q1.detach().mean()}
+    metrics = {"q_pi_mean": q1.detach().mean()}
+    if guide_action is not None and bc_weight > 0.0:
+        with torch.no_grad():
+            if bc_filter == "naive":
+                q_guide = critic.q1(torch.cat([x, guide_action], dim=-1))
+            if q_guide is None and bc_filter != "always":
+                raise ValueError(f"filter '{bc_filter}' needs the guide's Q-values")
+            mask = bc_indicator(bc_filter, q_guide if q_guide is not None else q1, q1.detach())
+        bc = bc_loss(pi, guide_action, mask)
+        loss = loss + bc_weight * bc
+        metrics.update(bc_loss=bc.detach(), qfilter_fraction=mask.mean())
+        if q_guide is not None:
+            metrics["q_guide_mean"] = q_guide.mean()
+    metrics["actor_loss"] = loss.detach()
+    return loss, metrics
 
 
 class TD3Learner:
@@ -111,9 +139,12 @@ class TD3Learner:
             *self.critic_target.parameters(),
         ]
 
-    def update(self, batch: TensorBatch) -> dict[str, torch.Tensor]:
+    def update(
+        self, batch: TensorBatch, bc_weight: float = 0.0, bc_filter: Filter = "always"
+    ) -> dict[str, torch.Tensor]:
         """One gradient step of the critics; every ``policy_delay`` steps, one of the actor
-        and a polyak step of both targets. Returns detached metric tensors."""
+        (with the BC term when ``bc_weight > 0``) and a polyak step of both targets.
+        Returns detached metric tensors."""
         cfg = self.cfg
         y = td3_target(
             self.actor_target,
@@ -130,7 +161,15 @@ class TD3Learner:
         self.critic_opt.step()
         self.updates += 1
         if self.updates % cfg.policy_delay == 0:
-            a_loss, a_metrics = actor_loss(self.actor, self.critic, batch.x, cfg.action_l2)
+            a_loss, a_metrics = actor_loss(
+                self.actor,
+                self.critic,
+                batch.x,
+                cfg.action_l2,
+                guide_action=batch.guide_action,
+                bc_weight=bc_weight,
+                bc_filter=bc_filter,
+            )
             self.actor_opt.zero_grad(set_to_none=True)
             a_loss.backward()
             self.actor_opt.step()

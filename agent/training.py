@@ -22,7 +22,7 @@ from agent.episode import Episode
 from agent.learner import Learner
 from agent.policy import PolicySnapshot
 from agent.run_dir import RunDirectory, RunDirError
-from controllers.protocols import TaskShape
+from controllers.protocols import Actor, TaskShape
 
 
 class PendingEpisodes(Protocol):
@@ -90,6 +90,7 @@ class Trainer:
         collector: Collector,
         run: RunDirectory,
         on_progress: Callable[[Progress], None] | None = None,
+        guide: Actor | None = None,
     ) -> None:
         self.cfg = cfg
         self.collector = collector
@@ -97,7 +98,7 @@ class Trainer:
         self.on_progress = on_progress
         if cfg.torch_threads:
             torch.set_num_threads(cfg.torch_threads)
-        self.learner = Learner(cfg, task)
+        self.learner = Learner(cfg, task, guide)
         sched = cfg.schedule
         self.counters = Counters(next_eval=sched.eval_every, next_checkpoint=sched.checkpoint_every)
         self.last_success: float | None = None
@@ -202,7 +203,7 @@ class Trainer:
         if c.env_steps >= sched.learning_starts:
             gradient_steps = math.ceil(steps * sched.gradient_steps / sched.train_every)
         started = time.perf_counter()
-        losses = self.learner.train(gradient_steps)
+        losses = self.learner.train(gradient_steps, c.env_steps)
         train_seconds = time.perf_counter() - started
         successes = [e.success for e in episodes if not math.isnan(e.success)]
         return {

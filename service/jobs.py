@@ -13,6 +13,7 @@ from typing import Any
 from agent.config import ConfigError, TrainConfig
 from agent.run_dir import RunDirectory, RunDirError
 from agent.training import Progress, Trainer
+from controllers.guides import Proficiency, resolve_guide
 from controllers.tasks import GymTask
 from service.collection import LocalCollector, ProcessCollector
 
@@ -72,6 +73,12 @@ def start_run(
         run = RunDirectory(run_dir)
     task = GymTask(cfg.task)
     info = task.info()
+    guide = None
+    if cfg.method != "none":
+        g = cfg.guidance
+        guide = resolve_guide(
+            cfg.task, g.guide, Proficiency(g.gain_scale, g.noise_std, g.random_prob)
+        )
     collector: LocalCollector | ProcessCollector
     if cfg.schedule.overlap:
         collector = ProcessCollector(
@@ -84,7 +91,7 @@ def start_run(
     elif cfg != run.load_config():
         run.write_config(cfg)
     try:
-        trainer = Trainer(cfg, info.shape, collector, run, on_progress)
+        trainer = Trainer(cfg, info.shape, collector, run, on_progress, guide)
         resumed = trainer.resume() if resume else False
     except BaseException:
         collector.close()

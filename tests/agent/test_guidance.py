@@ -1,0 +1,116 @@
+"""The BC term and its filters on hand-built numbers."""
+
+import numpy as np
+import pytest
+import torch
+
+from agent.guidance import bc_indicator, bc_loss, linear_bc_weight
+from agent.learner import Learner
+from agent.networks import Actor, TwinCritic
+from agent.td3 import actor_loss
+from controllers.guides import resolve_guide
+from controllers.tasks import GymTask
+from tests.agent.test_replay import make_episode
+from tests.conftest import tiny_config
+
+
+def test_indicator_is_strict_so_ties_do_not_imitate():
+    q_guide = torch.tensor([1.0, 2.0, 3.0, -1.0])
+    q_actor = torch.tensor([0.5, 2.0, 4.0, -1.5])
+    assert bc_indicator("naive", q_guide, q_actor).tolist() == [1.0, 0.0, 0.0, 1.0]
+    assert bc_indicator("qfilter", q_guide, q_actor).tolist() == [1.0, 0.0, 0.0, 1.0]
+    assert bc_indicator("always", q_guide, q_actor).tolist() == [1.0, 1.0, 1.0, 1.0]
+
+
+def test_bc_loss_is_the_l2_norm_not_its_square_summed_over_the_batch():
+    pi = torch.tensor([[0.0, 0.0], [1.0, 1.0], [0.0, 0.0]])
+    guide = torch.tensor([[3.0, 4.0], [1.0, 1.0], [0.0, 1.0]])
+    assert bc_loss(pi, guide, torch.ones(3)).item() == pytest.approx(5.0 + 0.0 + 1.0)
+    assert bc_loss(pi, guide, torch.tensor([0.0, 1.0, 1.0])).item() == pytest.approx(1.0)
+
+
+def test_linear_schedule_end_points():
+    assert linear_bc_weight(2.0, 0, 500_000) == 2.0
+    assert linear_bc_weight(2.0, 250_000, 500_000) == pytest.approx(1.0)
+    assert linear_bc_weight(2.0, 500_000, 500_000) == 0.0
+    assert linear_bc_weight(2.0, 900_000, 500_000) == 0.0
+
+
+def nets():
+    torch.manual_seed(0)
+    return Actor(3, 2, (8,)), TwinCritic(5, (8,)), torch.randn(6, 3), torch.rand(6, 2) * 2 - 1
+
+
+def test_bc_weight_zero_is_exactly_the_td3_actor_loss():
+    actor, critic, x, guide_action = nets()
+    plain, _ = actor_loss(actor, critic, x, 0.01)
+    zero, metrics = actor_loss(
+        actor, critic, x, 0.01, guide_action=guide_action, bc_weight=0.0, bc_filter="naive"
+    )
+    assert torch.equal(plain, zero)
+    assert "bc_loss" not in metrics
+
+
+def test_actor_loss_adds_weighted_bc_where_the_filter_holds():
+    actor, critic, x, guide_action = nets()
+    plain, _ = actor_loss(actor, critic, x, 0.01)
+    loss, metrics = actor_loss(
+        actor, critic, x, 0.01, guide_action=guide_action, bc_weight=2.0, bc_filter="naive"
+    )
+    with torch.no_grad():
+        pi = actor(x)
+        q_pi = critic(torch.cat([x, pi], -1))[0]
+        q_g = critic(torch.cat([x, guide_action], -1))[0]
+        mask = (q_g > q_pi).float()
+        expected_bc = (torch.linalg.vector_norm(guide_action - pi, dim=-1) * mask).sum()
+    torch.testing.assert_close(loss, plain + 2.0 * expected_bc)
+    torch.testing.assert_close(metrics["bc_loss"], expected_bc)
+    assert metrics["qfilter_fraction"].item() == pytest.approx(mask.mean().item())
+    assert 0.0 < mask.mean().item() < 1.0  # the hand-built case exercises both branches
+
+
+def test_qfilter_compares_against_the_given_guide_q_values():
+    actor, critic, x, guide_action = nets()
+    high = torch.full((6,), 100.0)
+    _, metrics = actor_loss(actor, critic, x, 0.0, guide_action=guide_action, bc_weight=2.0,
+                            bc_filter="qfilter", q_guide=high)  # fmt: skip
+    assert metrics["qfilter_fraction"].item() == 1.0
+    with pytest.raises(ValueError, match="needs the guide's Q-values"):
+        actor_loss(actor, critic, x, 0.0, guide_action=guide_action, bc_weight=2.0,
+                   bc_filter="qfilter")  # fmt: skip
+
+
+def test_guide_action_is_recomputed_under_the_relabelled_goal():
+    cfg = tiny_config(method="naive")
+    task = GymTask("FetchReach-v4")
+    guide = resolve_guide("FetchReach-v4")
+    learner = Learner(cfg, task.info().shape, guide)
+    # Episodes in FetchReach's shapes: obs 10 wide, goals 3, actions 4.
+    for i in range(3):
+        e = make_episode(i, steps=10, goal_dim=2)
+        obs = np.concatenate([np.pad(e.achieved_goal, ((0, 0), (0, 1))), np.zeros((11, 7))], 1)
+        learner.add_episodes([type(e)(
+            episode_id=i, policy_version=0, obs=obs.astype(np.float32),
+            achieved_goal=np.pad(e.achieved_goal, ((0, 0), (0, 1))).astype(np.float32),
+            desired_goal=np.pad(e.desired_goal, ((0, 0), (0, 1))).astype(np.float32),
+            actions=np.zeros((10, 4), np.float32), rewards=e.rewards, terminated=False,
+            success=0.0,
+        )])  # fmt: skip
+    batch = learner.buffer.sample(64, np.random.default_rng(0))
+    tensors = learner.to_tensors(batch)
+    assert tensors.guide_action is not None
+    np.testing.assert_array_equal(
+        tensors.guide_action.numpy()[0], guide.act(batch.obs[0], batch.goal[0])
+    )
+    relabelled = batch.goal[0, :, 0] < 100
+    original_goal = np.full_like(batch.goal[0], 100.0)
+    original_goal[:, 2] = 0.0
+    stale = guide.act(batch.obs[0], original_goal)
+    assert not np.allclose(tensors.guide_action.numpy()[0][relabelled], stale[relabelled])
+
+
+def test_method_none_ignores_a_guide_and_guided_methods_need_one():
+    shape = GymTask("FetchReach-v4").info().shape
+    assert Learner(tiny_config(), shape, resolve_guide("FetchReach-v4")).guide is None
+    with pytest.raises(ValueError, match="needs a guide"):
+        Learner(tiny_config(method="linear"), shape)
