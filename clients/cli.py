@@ -49,6 +49,7 @@ def _train_overrides(args: argparse.Namespace) -> dict[str, Any]:
         "schedule.eval_every": args.eval_every,
         "torch_threads": args.threads,
         "schedule.overlap": True if args.overlap else None,
+        "guidance.guide": args.guide,
     }
     overrides = {k: v for k, v in flags.items() if v is not None}
     overrides.update(_parse_sets(args.set))
@@ -159,7 +160,9 @@ def build_parser() -> argparse.ArgumentParser:
         "train", help="train TD3 + HER on a task (default: a short FetchReach run)"
     )
     train.add_argument("--task", help="gymnasium env id, e.g. FetchPush-v4")
-    train.add_argument("--method", help="guidance method: none")
+    train.add_argument("--method", help="none (default), linear or naive")
+    train.add_argument("--guide", help="guide by import path package.module:name "
+                       "(default: the task's built-in guide)")  # fmt: skip
     train.add_argument("--steps", type=int, help="total env steps")
     train.add_argument("--seed", type=int)
     train.add_argument("--eval-every", type=int, help="evaluate every N env steps (paper: 20000)")

@@ -166,3 +166,25 @@ def test_guide_eval_prints_the_success_rate(capsys):
     assert main(["guide", "eval", "--task", "FetchPickAndPlace-v4", "--episodes", "5"]) == 0
     out = capsys.readouterr().out
     assert "FetchPickAndPlace-v4, guide FetchPickAndPlace: success rate 1.00 on 5 test pairs" in out
+
+
+def test_guided_train_with_a_bad_guide_writes_nothing(tmp_path, capsys):
+    run = tmp_path / "run"
+    argv = ["train", "--task", "FetchPush-v4", "--method", "naive", "--guide", "nope:fn",
+            "--run-dir", str(run)]  # fmt: skip
+    assert main(argv) == 2
+    assert "cannot import guide module 'nope'" in capsys.readouterr().err
+    assert not run.exists()
+
+
+def test_guided_train_logs_the_bc_metrics(tmp_path):
+    run = tmp_path / "run"
+    assert main(["train", "--task", "FetchPickAndPlace-v4", "--method", "linear",
+                 "--run-dir", str(run), *TINY]) == 0  # fmt: skip
+    rows = [r for r in RunDirectory.open(run).read_metrics() if r["kind"] == "train"]
+    trained = [r for r in rows if r["gradient_steps"] > 0]
+    assert trained and all(r["qfilter_fraction"] == 1.0 for r in trained)
+    assert all(
+        r["bc_weight"] == pytest.approx(2.0 * (1 - r["env_steps"] / 500_000)) for r in trained
+    )
+    assert all(r["bc_loss"] > 0.0 for r in trained)
