@@ -58,26 +58,60 @@ def pick_and_place(obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
     return _action(move, finger_cmd)
 
 
+def _flat_unit(v: np.ndarray) -> np.ndarray:
+    """The horizontal part of ``v [B, 2]`` as a unit vector in 3-D (z = 0)."""
+    return _unit(np.concatenate([v, np.zeros((len(v), 1))], axis=-1))
+
+
+def _get_behind(
+    grip: np.ndarray,
+    obj: np.ndarray,
+    direction: np.ndarray,
+    *,
+    standoff: float,
+    hover: float,
+    align: float,
+    reach: float,
+    height_tol: float,
+    xy_tol: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Approach the point ``standoff`` behind ``obj`` (seen along ``direction``) from
+    ``hover`` above, so that the gripper never knocks the object on its way round.
+
+    Returns whether the grip is in pushing position (behind the object, level with it,
+    within ``reach``) and the move that gets it there otherwise.
+    """
+    behind = obj - standoff * direction
+    to_behind = behind - grip
+    over_behind = np.linalg.norm(to_behind[:, :2], axis=-1) < xy_tol
+    approach = np.where(
+        over_behind[:, None], to_behind, behind + np.array([0.0, 0.0, hover]) - grip
+    )
+    aligned = np.sum(_flat_unit(obj[:, :2] - grip[:, :2]) * direction, axis=-1) > align
+    near = np.linalg.norm(obj[:, :2] - grip[:, :2], axis=-1) < reach
+    level = np.abs(grip[:, 2] - obj[:, 2]) < height_tol
+    return aligned & near & level, approach
+
+
 def push(obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
     """Get behind the block (seen from the goal), lower, then push it towards the goal."""
     grip, block = obs[:, 0:3], obs[:, 3:6]
-    direction = _unit(np.concatenate([goal[:, :2] - block[:, :2], np.zeros((len(obs), 1))], -1))
-    behind = block - 0.06 * direction
-    to_behind = behind - grip
-    behind_xy = np.linalg.norm(to_behind[:, :2], axis=-1)
-    grip_to_block = _unit(np.concatenate([block[:, :2] - grip[:, :2], np.zeros((len(obs), 1))], -1))
-    aligned = np.sum(grip_to_block * direction, axis=-1) > 0.9
-    near = np.linalg.norm(block[:, :2] - grip[:, :2], axis=-1) < 0.09
-    low = np.abs(grip[:, 2] - block[:, 2]) < 0.02
-    pushing = aligned & near & low
-    # Approach from above, so that the gripper never knocks the block on its way round.
-    hover = behind + np.array([0.0, 0.0, 0.05])
-    approach = np.where((behind_xy < 0.015)[:, None], to_behind, hover - grip)
+    direction = _flat_unit(goal[:, :2] - block[:, :2])
+    pushing, approach = _get_behind(
+        grip,
+        block,
+        direction,
+        standoff=0.06,
+        hover=0.05,
+        align=0.9,
+        reach=0.09,
+        height_tol=0.02,
+        xy_tol=0.015,
+    )
     # Hold the grip just behind the block's face and step forwards, more slowly as the
     # block nears the goal, so that it stops there instead of overshooting.
     remaining = np.linalg.norm(goal[:, :2] - block[:, :2], axis=-1, keepdims=True)
-    contact = block - 0.045 * direction
-    push_move = contact - grip + direction * np.clip(remaining, 0.0, 0.03)
+    push_move = block - 0.045 * direction - grip + direction * np.clip(remaining, 0.0, 0.03)
     push_move[:, 2] = block[:, 2] - grip[:, 2]
     move = np.where(pushing[:, None], push_move, approach)
     return _action(move, -np.ones(len(obs)))
@@ -90,21 +124,20 @@ def slide(obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
     still to go; friction varies along the table, which is what makes this guide poor.
     """
     grip, puck = obs[:, 0:3], obs[:, 3:6]
-    offset = goal[:, :2] - puck[:, :2]
-    remaining = np.linalg.norm(offset, axis=-1, keepdims=True)
-    direction = _unit(np.concatenate([offset, np.zeros((len(obs), 1))], -1))
-    behind = puck - 0.05 * direction
-    to_behind = behind - grip
-    behind_xy = np.linalg.norm(to_behind[:, :2], axis=-1)
-    grip_to_puck = _unit(np.concatenate([puck[:, :2] - grip[:, :2], np.zeros((len(obs), 1))], -1))
-    aligned = np.sum(grip_to_puck * direction, axis=-1) > 0.95
-    near = np.linalg.norm(puck[:, :2] - grip[:, :2], axis=-1) < 0.07
-    low = np.abs(grip[:, 2] - puck[:, 2]) < 0.015
-    in_contact = aligned & near & low
-    hover = behind + np.array([0.0, 0.0, 0.04])
-    approach = np.where((behind_xy < 0.01)[:, None], to_behind, hover - grip)
-    contact = puck - 0.04 * direction
-    carry = contact - grip + direction * 0.02
+    remaining = np.linalg.norm(goal[:, :2] - puck[:, :2], axis=-1, keepdims=True)
+    direction = _flat_unit(goal[:, :2] - puck[:, :2])
+    in_contact, approach = _get_behind(
+        grip,
+        puck,
+        direction,
+        standoff=0.05,
+        hover=0.04,
+        align=0.95,
+        reach=0.07,
+        height_tol=0.015,
+        xy_tol=0.01,
+    )
+    carry = puck - 0.04 * direction - grip + direction * 0.02
     strike = direction * np.clip(remaining * SLIDE_STRENGTH, 0.01, 0.1)
     forward = np.where(remaining > SLIDE_CARRY_UNTIL, carry, strike)
     forward[:, 2] = puck[:, 2] - grip[:, 2]
