@@ -12,8 +12,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-METHODS = ("none", "linear", "naive")
-"""Methods this build can train; the paper's qfilter (which needs Q^G) joins later."""
+METHODS = ("none", "linear", "naive", "qfilter")
+"""Methods this build can train."""
 
 
 class ConfigError(ValueError):
@@ -144,6 +144,26 @@ class GuidanceConfig(_Frozen):
         ge=1,
         description="Method linear: env steps until the BC weight reaches 0 (paper: 500k).",
     )
+    bc_term: bool = Field(
+        True,
+        description="Add the BC term; False with method qfilter is the paper's ablation "
+        "'qfilter without BC' (critic initialisation only).",
+    )
+    init_critic_from_qg: bool | None = Field(
+        None,
+        description="Start the learner's critics as copies of Q^G (paper, Eq. 5). None: "
+        "yes for qfilter, no otherwise; True with naive is the paper's other ablation.",
+    )
+    qg_collect_steps: int = Field(
+        50_000, ge=1, description="Env steps of noisy guide rollouts that Q^G is fitted on."
+    )
+    qg_gradient_steps: int = Field(20_000, ge=0, description="Gradient steps fitting Q^G.")
+    qg_noise_std: float = Field(
+        0.2, ge=0.0, description="Gaussian noise on the guide's actions while gathering Q^G data."
+    )
+    qg_random_eps: float = Field(
+        0.2, ge=0.0, le=1.0, description="Random-action probability while gathering Q^G data."
+    )
     gain_scale: float = Field(1.0, ge=0.0, description="Guide proficiency: action gain scale.")
     noise_std: float = Field(0.0, ge=0.0, description="Guide proficiency: action noise std.")
     random_prob: float = Field(
@@ -155,11 +175,12 @@ class TrainConfig(_Frozen):
     """One training run: task, method, budget, seed and every component's settings."""
 
     task: str = Field("FetchReach-v4", min_length=1, description="Gymnasium environment id.")
-    method: Literal["none", "linear", "naive"] = Field(
+    method: Literal["none", "linear", "naive", "qfilter"] = Field(
         "none",
         description="Guidance: 'none' is plain TD3 + HER; 'linear' always imitates the guide "
         "with a linearly decaying weight; 'naive' imitates where the learner's Q1 prefers "
-        "the guide's action (Nair et al. 2018).",
+        "the guide's action (Nair et al. 2018); 'qfilter' (the paper) imitates where the "
+        "guide's own fitted Q^G prefers it.",
     )
     steps: int = Field(10_000, ge=1, description="Total environment steps of the run.")
     seed: int = Field(0, ge=0, description="Seeds networks, replay sampling and training episodes.")
@@ -175,6 +196,16 @@ class TrainConfig(_Frozen):
     exploration: ExplorationConfig = Field(default_factory=ExplorationConfig)
     schedule: ScheduleConfig = Field(default_factory=ScheduleConfig)
     guidance: GuidanceConfig = Field(default_factory=GuidanceConfig)
+
+    @property
+    def uses_guide_q(self) -> bool:
+        """Whether the run needs Q^G: for the filter, or to initialise its critics."""
+        return self.method == "qfilter" or self.init_critic_from_qg
+
+    @property
+    def init_critic_from_qg(self) -> bool:
+        flag = self.guidance.init_critic_from_qg
+        return self.method == "qfilter" if flag is None else flag
 
     @classmethod
     def build(cls, data: dict[str, Any]) -> TrainConfig:

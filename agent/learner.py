@@ -8,6 +8,7 @@ import torch
 from agent.config import TrainConfig
 from agent.episode import Episode
 from agent.guidance import FILTER_OF_METHOD, linear_bc_weight
+from agent.guide_q import GuideQ
 from agent.normalizer import Normalizer
 from agent.policy import PolicySnapshot
 from agent.replay import Batch, HerReplayBuffer
@@ -18,9 +19,18 @@ from controllers.protocols import Actor, TaskShape
 class Learner:
     """Consumes episodes, trains in rounds, and publishes its actor as a snapshot."""
 
-    def __init__(self, cfg: TrainConfig, task: TaskShape, guide: Actor | None = None) -> None:
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        task: TaskShape,
+        guide: Actor | None = None,
+        guide_q: GuideQ | None = None,
+    ) -> None:
         if cfg.method != "none" and guide is None:
             raise ValueError(f"method '{cfg.method}' needs a guide")
+        if cfg.uses_guide_q and guide_q is None:
+            raise ValueError(f"method '{cfg.method}' with these settings needs Q^G")
+        self.guide_q = guide_q if cfg.method == "qfilter" else None
         self.cfg = cfg
         self.task = task
         self.guide = guide if cfg.method != "none" else None
@@ -39,6 +49,12 @@ class Learner:
             rc.capacity, task.obs_dim, task.goal_dim, task.act_dim, task.reward_fn, rc.her_k
         )
         self.version = 0
+        if cfg.init_critic_from_qg and guide_q is not None:
+            # Q^pi_0 <- Q^G (paper, Eq. 5): critics, their targets and the input scaling.
+            self.td3.critic.load_state_dict(guide_q.critic.state_dict())
+            self.td3.critic_target.load_state_dict(guide_q.critic.state_dict())
+            self.obs_norm.load_state_dict(guide_q.obs_norm.state_dict())
+            self.goal_norm.load_state_dict(guide_q.goal_norm.state_dict())
 
     def add_episodes(self, episodes: list[Episode]) -> None:
         for episode in episodes:
@@ -54,15 +70,16 @@ class Learner:
         obs = self.obs_norm.normalize(batch.obs)
         goal = self.goal_norm.normalize(batch.goal)
         next_obs = self.obs_norm.normalize(batch.next_obs)
-        guide_action = None
+        guide_action = q_guide = None
         if self.guide is not None:
             flat = self.guide.act(
                 batch.obs.reshape(-1, batch.obs.shape[-1]),
                 batch.goal.reshape(-1, batch.goal.shape[-1]),
             )
-            guide_action = torch.from_numpy(
-                np.ascontiguousarray(flat, np.float32).reshape(*batch.action.shape)
-            )
+            actions = np.ascontiguousarray(flat, np.float32).reshape(*batch.action.shape)
+            guide_action = torch.from_numpy(actions)
+            if self.guide_q is not None:
+                q_guide = self.guide_q.q(batch.obs, batch.goal, actions)
         return TensorBatch(
             x=torch.from_numpy(np.concatenate([obs, goal], axis=-1)),
             action=torch.from_numpy(batch.action),
@@ -70,11 +87,12 @@ class Learner:
             next_x=torch.from_numpy(np.concatenate([next_obs, goal], axis=-1)),
             terminated=torch.from_numpy(batch.terminated),
             guide_action=guide_action,
+            q_guide=q_guide,
         )
 
     def bc_weight(self, env_steps: int) -> float:
         g = self.cfg.guidance
-        if self.cfg.method == "none":
+        if self.cfg.method == "none" or not g.bc_term:
             return 0.0
         if self.cfg.method == "linear":
             return linear_bc_weight(g.bc_weight, env_steps, g.linear_decay_steps)
@@ -98,6 +116,7 @@ class Learner:
                 next_x=stacked.next_x[k],
                 terminated=stacked.terminated[k],
                 guide_action=None if stacked.guide_action is None else stacked.guide_action[k],
+                q_guide=None if stacked.q_guide is None else stacked.q_guide[k],
             )
             for name, value in self.td3.update(batch, weight, bc_filter).items():
                 sums.setdefault(name, []).append(value)

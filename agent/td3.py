@@ -30,6 +30,8 @@ class TensorBatch:
     terminated: torch.Tensor
     guide_action: torch.Tensor | None = None
     """``[B, act]``: the guide's action at ``x``'s state under its (relabelled) goal."""
+    q_guide: torch.Tensor | None = None
+    """``[B]``: ``Q^G(s, a_G)``, for the qfilter."""
 
 
 def td3_target(
@@ -169,6 +171,7 @@ class TD3Learner:
                 guide_action=batch.guide_action,
                 bc_weight=bc_weight,
                 bc_filter=bc_filter,
+                q_guide=batch.q_guide,
             )
             self.actor_opt.zero_grad(set_to_none=True)
             a_loss.backward()

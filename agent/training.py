@@ -19,6 +19,7 @@ import torch
 
 from agent.config import TrainConfig
 from agent.episode import Episode
+from agent.guide_q import GuideQ
 from agent.learner import Learner
 from agent.policy import PolicySnapshot
 from agent.run_dir import RunDirectory, RunDirError
@@ -91,6 +92,7 @@ class Trainer:
         run: RunDirectory,
         on_progress: Callable[[Progress], None] | None = None,
         guide: Actor | None = None,
+        guide_q: GuideQ | None = None,
     ) -> None:
         self.cfg = cfg
         self.collector = collector
@@ -98,7 +100,7 @@ class Trainer:
         self.on_progress = on_progress
         if cfg.torch_threads:
             torch.set_num_threads(cfg.torch_threads)
-        self.learner = Learner(cfg, task, guide)
+        self.learner = Learner(cfg, task, guide, guide_q)
         sched = cfg.schedule
         self.counters = Counters(next_eval=sched.eval_every, next_checkpoint=sched.checkpoint_every)
         self.last_success: float | None = None

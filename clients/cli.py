@@ -84,6 +84,13 @@ def _train_with_progress(trainer: Trainer, resumed: bool, run_dir: Path, quiet: 
     from clients.plotting import load_eval_curves, plot_success
 
     cfg = trainer.cfg
+    report_path = run_dir / "guide_q.json"
+    if report_path.exists():
+        r = json.loads(report_path.read_text())
+        print(f"Q^G ({r['cache']}): fitted on {r['env_steps']} guide env steps in "
+              f"{r['gather_seconds'] + r['fit_seconds']:.0f} s (not counted in the run's env "
+              f"steps); V^G(s0) error {r['v0_mean_error']:+.2f}, correlation "
+              f"{r['v0_correlation']:.2f} with the guide's returns")  # fmt: skip
     if resumed:
         print(f"resuming {run_dir} at {trainer.counters.env_steps} env steps of {cfg.steps}")
     if trainer.counters.env_steps >= cfg.steps:
@@ -160,7 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
         "train", help="train TD3 + HER on a task (default: a short FetchReach run)"
     )
     train.add_argument("--task", help="gymnasium env id, e.g. FetchPush-v4")
-    train.add_argument("--method", help="none (default), linear or naive")
+    train.add_argument("--method", help="none (default), linear, naive or qfilter")
     train.add_argument("--guide", help="guide by import path package.module:name "
                        "(default: the task's built-in guide)")  # fmt: skip
     train.add_argument("--steps", type=int, help="total env steps")

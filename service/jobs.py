@@ -6,16 +6,22 @@ job process. Both build the same ``TrainConfig``.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from agent.config import ConfigError, TrainConfig
+from agent.guide_q import GuideQ
 from agent.run_dir import RunDirectory, RunDirError
 from agent.training import Progress, Trainer
-from controllers.guides import Proficiency, resolve_guide
+from controllers.guides import Guide, Proficiency, resolve_guide
+from controllers.protocols import TaskShape
 from controllers.tasks import GymTask
 from service.collection import LocalCollector, ProcessCollector
+from service.guide_q_store import load_or_fit
 
 DEFAULT_JOB: dict[str, Any] = {
     "task": "FetchReach-v4",
@@ -54,6 +60,20 @@ def resolve_resume(stored: TrainConfig, requested: dict[str, Any]) -> TrainConfi
     return wanted
 
 
+def _guide_q_for(
+    run: RunDirectory, cfg: TrainConfig, task: GymTask, shape: TaskShape, guide: Guide | None
+) -> GuideQ:
+    """The run's own copy of Q^G, or one from the cache (fitted there if need be)."""
+    path = run.path / "guide_q.pt"
+    if path.exists():
+        return GuideQ.from_state_dict(torch.load(path, weights_only=False), cfg, shape)
+    assert guide is not None
+    guide_q, report = load_or_fit(cfg, task, shape, guide)
+    torch.save(guide_q.state_dict(), path)
+    (run.path / "guide_q.json").write_text(json.dumps(report, indent=2))
+    return guide_q
+
+
 def start_run(
     run_dir: Path,
     cfg: TrainConfig | None = None,
@@ -90,8 +110,9 @@ def start_run(
         run = RunDirectory.create(run_dir, cfg)
     elif cfg != run.load_config():
         run.write_config(cfg)
+    guide_q = _guide_q_for(run, cfg, task, info.shape, guide) if cfg.uses_guide_q else None
     try:
-        trainer = Trainer(cfg, info.shape, collector, run, on_progress, guide)
+        trainer = Trainer(cfg, info.shape, collector, run, on_progress, guide, guide_q)
         resumed = trainer.resume() if resume else False
     except BaseException:
         collector.close()

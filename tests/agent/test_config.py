@@ -26,7 +26,7 @@ def test_defaults_are_the_papers():
         ({"replay": {"her_k": -1}}, "replay.her_k"),
         ({"exploration": {"random_eps": 2}}, "exploration.random_eps"),
         ({"td3": {"gama": 0.9}}, "td3.gama: unknown setting"),
-        ({"method": "qfilter"}, "method"),
+        ({"method": "dagger"}, "method"),
     ],
 )
 def test_bad_values_name_the_field(data, field):

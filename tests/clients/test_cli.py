@@ -44,7 +44,7 @@ def test_train_writes_run_and_plot(tmp_path, capsys):
             "unknown setting 'td3.gama'",
         ),
         (["train", "--task", "FetchReach-v4", "--set", "nonsense"], "KEY=VALUE"),
-        (["train", "--method", "qfilter"], "method"),
+        (["train", "--method", "dagger"], "method"),
         (["train", "--resume", "/nonexistent/run"], "does not exist"),
         (["plot", "/nonexistent/run"], "does not exist"),
         (["guide", "eval", "--task", "Pendulum-v1"], "no built-in guide for 'Pendulum-v1'"),

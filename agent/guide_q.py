@@ -1,0 +1,157 @@
+"""Q^G, the guide's own Q-function (Bøhn et al., Sec. III-B), by policy evaluation.
+
+Fitted before training on rollouts of the guide with exploration noise, so that it
+means something off the guide's action too: TD targets use the guide's action at the
+next state, ``y = r + gamma * min_j Q'_j(s', a_G(s', g))``, with HER relabelling, and
+the guide's action is recomputed for the relabelled goal. The result is kept static:
+``qfilter`` compares against it, and the learner's critics may start as copies of it.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from agent.config import TrainConfig
+from agent.episode import Episode
+from agent.networks import TwinCritic
+from agent.normalizer import Normalizer
+from agent.replay import HerReplayBuffer
+from controllers.protocols import Actor, TaskShape
+
+
+@dataclass
+class GuideQ:
+    """The fitted twin critic of the guide and the normalisers it was fitted with."""
+
+    critic: TwinCritic
+    obs_norm: Normalizer
+    goal_norm: Normalizer
+
+    def inputs(self, obs: np.ndarray, goal: np.ndarray) -> torch.Tensor:
+        x = np.concatenate([self.obs_norm.normalize(obs), self.goal_norm.normalize(goal)], -1)
+        return torch.from_numpy(x)
+
+    def q(self, obs: np.ndarray, goal: np.ndarray, action: np.ndarray) -> torch.Tensor:
+        """``Q^G(s, a)`` (first head), batched over any leading dims."""
+        with torch.no_grad():
+            x = torch.cat([self.inputs(obs, goal), torch.from_numpy(action)], dim=-1)
+            return self.critic.q1(x.reshape(-1, x.shape[-1])).reshape(action.shape[:-1])
+
+    def state_dict(self) -> dict:
+        return {
+            "critic": self.critic.state_dict(),
+            "obs_norm": self.obs_norm.state_dict(),
+            "goal_norm": self.goal_norm.state_dict(),
+        }
+
+    @classmethod
+    def from_state_dict(cls, state: dict, cfg: TrainConfig, task: TaskShape) -> GuideQ:
+        made = cls.empty(cfg, task)
+        made.critic.load_state_dict(state["critic"])
+        made.obs_norm.load_state_dict(state["obs_norm"])
+        made.goal_norm.load_state_dict(state["goal_norm"])
+        return made
+
+    @classmethod
+    def empty(cls, cfg: TrainConfig, task: TaskShape) -> GuideQ:
+        rc = cfg.replay
+        return cls(
+            critic=TwinCritic(task.obs_dim + task.goal_dim + task.act_dim, cfg.td3.hidden),
+            obs_norm=Normalizer(task.obs_dim, rc.normalizer_eps, rc.normalizer_clip),
+            goal_norm=Normalizer(task.goal_dim, rc.normalizer_eps, rc.normalizer_clip),
+        )
+
+
+def fit_guide_q(
+    cfg: TrainConfig,
+    task: TaskShape,
+    guide: Actor,
+    episodes: list[Episode],
+    gradient_steps: int,
+    seed: int,
+) -> tuple[GuideQ, list[float]]:
+    """Policy evaluation of ``guide`` on ``episodes``; returns Q^G and its loss curve."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x0960]))
+    qg = GuideQ.empty(cfg, task)
+    steps = sum(len(e) for e in episodes)
+    buffer = HerReplayBuffer(
+        max(steps, 1000), task.obs_dim, task.goal_dim, task.act_dim, task.reward_fn,
+        cfg.replay.her_k,
+    )  # fmt: skip
+    for e in episodes:
+        buffer.add(e)
+        qg.obs_norm.update(e.obs)
+        qg.goal_norm.update(e.desired_goal)
+        qg.goal_norm.update(e.achieved_goal)
+    gamma = cfg.td3.gamma
+    bounds = None
+    if task.reward_range is not None:
+        bounds = (task.reward_range[0] / (1 - gamma), task.reward_range[1] / (1 - gamma))
+    target = copy.deepcopy(qg.critic).requires_grad_(False)
+    opt = torch.optim.Adam(qg.critic.parameters(), lr=cfg.td3.critic_lr, fused=True)
+    online: list[torch.Tensor] = list(qg.critic.parameters())
+    targets: list[torch.Tensor] = list(target.parameters())
+    losses: list[float] = []
+    chunk = 1000  # sample and normalise a thousand minibatches at a time
+    for start in range(0, gradient_steps, chunk):
+        n = min(chunk, gradient_steps - start)
+        b = buffer.sample(cfg.td3.batch_size, rng, n_batches=n)
+        next_action = guide.act(
+            b.next_obs.reshape(-1, task.obs_dim), b.goal.reshape(-1, task.goal_dim)
+        ).reshape(b.action.shape)
+        x = torch.cat([qg.inputs(b.obs, b.goal), torch.from_numpy(b.action)], -1)
+        nx = torch.cat(
+            [qg.inputs(b.next_obs, b.goal), torch.from_numpy(np.asarray(next_action, np.float32))],
+            -1,
+        )
+        reward = torch.from_numpy(b.reward)
+        notdone = 1.0 - torch.from_numpy(b.terminated)
+        for k in range(n):
+            with torch.no_grad():
+                y = reward[k] + gamma * notdone[k] * target(nx[k]).min(dim=0).values
+                if bounds is not None:
+                    y = y.clamp(*bounds)
+            loss = (qg.critic(x[k]) - y).pow(2).mean(dim=1).sum()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            with torch.no_grad():
+                torch._foreach_lerp_(targets, online, cfg.td3.tau)
+            if k % 100 == 0:
+                losses.append(float(loss.detach()))
+    return qg, losses
+
+
+@dataclass(frozen=True)
+class GuideQQuality:
+    """Predicted V^G(s0) = Q^G(s0, a_G(s0)) against the guide's Monte-Carlo return."""
+
+    mean_error: float
+    """Mean of predicted minus actual discounted return over the test pairs."""
+    mean_abs_error: float
+    correlation: float
+    predicted_mean: float
+    actual_mean: float
+
+
+def guide_q_quality(
+    qg: GuideQ, guide: Actor, test_episodes: list[Episode], gamma: float
+) -> GuideQQuality:
+    obs0 = np.stack([e.obs[0] for e in test_episodes])
+    goal0 = np.stack([e.desired_goal[0] for e in test_episodes])
+    predicted = qg.q(obs0, goal0, np.asarray(guide.act(obs0, goal0), np.float32)).numpy()
+    actual = np.array([(gamma ** np.arange(len(e))) @ e.rewards for e in test_episodes])
+    error = predicted - actual
+    both_vary = np.std(predicted) > 0 and np.std(actual) > 0
+    return GuideQQuality(
+        mean_error=float(error.mean()),
+        mean_abs_error=float(np.abs(error).mean()),
+        correlation=float(np.corrcoef(predicted, actual)[0, 1]) if both_vary else float("nan"),
+        predicted_mean=float(predicted.mean()),
+        actual_mean=float(actual.mean()),
+    )

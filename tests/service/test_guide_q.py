@@ -1,0 +1,100 @@
+"""Q^G: fitted by policy evaluation of the guide, cached, reported, used by qfilter."""
+
+import numpy as np
+import pytest
+import torch
+
+from agent.learner import Learner
+from controllers.guides import resolve_guide
+from controllers.tasks import GymTask
+from service.guide_q_store import cache_key, load_or_fit
+from service.jobs import start_run
+from tests.conftest import tiny_config
+
+QG_TINY = {"guidance.qg_collect_steps": 1000, "guidance.qg_gradient_steps": 1500}
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("SHEPHERD_CACHE", str(tmp_path / "cache"))
+    return tmp_path / "cache"
+
+
+def test_guide_q_is_cached_by_what_it_depends_on(cache):
+    cfg = tiny_config(method="qfilter", **QG_TINY)
+    task = GymTask(cfg.task)
+    shape, guide = task.info().shape, resolve_guide(cfg.task)
+    first, report = load_or_fit(cfg, task, shape, guide)
+    assert report["cache"] == "miss" and report["env_steps"] >= 1000
+    assert report["gather_seconds"] >= 0 and report["fit_seconds"] > 0
+    again, report2 = load_or_fit(cfg, task, shape, guide)
+    assert report2["cache"] == "hit"
+    for a, b in zip(first.critic.parameters(), again.critic.parameters(), strict=True):
+        assert torch.equal(a, b)
+    other_seed = cfg.with_overrides({"seed": 1})
+    assert cache_key(other_seed, guide) != cache_key(cfg, guide)
+    assert len(list((cache / "guide_q").glob("*.pt"))) == 1
+
+
+def test_guide_q_predicts_the_guides_returns_on_reach(cache):
+    """FetchReach's guide succeeds in a few steps: V^G(s0) must come out near its
+    Monte-Carlo discounted return, and rank the test pairs alike."""
+    cfg = tiny_config(method="qfilter", **{**QG_TINY, "schedule.test_set_size": 20})
+    task = GymTask(cfg.task)
+    _, report = load_or_fit(cfg, task, task.info().shape, resolve_guide(cfg.task))
+    assert report["guide_test_success"] == 1.0
+    assert abs(report["v0_mean_error"]) < 2.0
+    assert -10.0 < report["v0_predicted_mean"] < 0.0
+
+
+def test_qfilter_learner_starts_from_q_g_and_filters_with_it(cache):
+    cfg = tiny_config(method="qfilter", **QG_TINY)
+    task = GymTask(cfg.task)
+    shape, guide = task.info().shape, resolve_guide(cfg.task)
+    qg, _ = load_or_fit(cfg, task, shape, guide)
+    learner = Learner(cfg, shape, guide, qg)
+    for a, b in zip(learner.td3.critic.parameters(), qg.critic.parameters(), strict=True):
+        assert torch.equal(a, b)
+    np.testing.assert_array_equal(learner.obs_norm.mean, qg.obs_norm.mean)
+    ablation = Learner(
+        cfg.with_overrides({"guidance.init_critic_from_qg": False}), shape, guide, qg
+    )
+    assert not torch.equal(ablation.td3.critic.weights[0], qg.critic.weights[0])
+    with pytest.raises(ValueError, match="needs Q"):
+        Learner(cfg, shape, guide)
+
+
+def test_qfilter_run_logs_the_filter_and_the_ablation_switches_it_off(tmp_path, cache):
+    cfg = tiny_config(method="qfilter", **QG_TINY)
+    trainer, _ = start_run(tmp_path / "q", cfg)
+    trainer.train()
+    rows = [r for r in trainer.run.read_metrics() if r["kind"] == "train" and r["gradient_steps"]]
+    assert all(0.0 <= r["qfilter_fraction"] <= 1.0 and "q_guide_mean" in r for r in rows)
+    assert (tmp_path / "q" / "guide_q.pt").exists() and (tmp_path / "q" / "guide_q.json").exists()
+    no_bc = cfg.with_overrides({"guidance.bc_term": False})
+    trainer, _ = start_run(tmp_path / "no-bc", no_bc)
+    trainer.train()
+    rows = [r for r in trainer.run.read_metrics() if r["kind"] == "train" and r["gradient_steps"]]
+    assert all("bc_loss" not in r and r["bc_weight"] == 0.0 for r in rows)
+
+
+def test_a_resumed_qfilter_run_uses_its_own_copy_of_q_g(tmp_path, cache):
+    from tests.service.test_jobs import Killed, learning_rows
+
+    cfg = tiny_config(method="qfilter", **QG_TINY)
+    full, _ = start_run(tmp_path / "full", cfg)
+    full.train()
+
+    def kill_at_300(progress):
+        if progress.env_steps == 300:
+            raise Killed
+
+    part, _ = start_run(tmp_path / "part", cfg)
+    part.on_progress = kill_at_300
+    with pytest.raises(Killed):
+        part.train()
+    for stored in (cache / "guide_q").glob("*.pt"):
+        stored.unlink()  # the resume must not need the cache
+    resumed, _ = start_run(tmp_path / "part", resume=True)
+    resumed.train()
+    assert learning_rows(tmp_path / "part") == learning_rows(tmp_path / "full")
