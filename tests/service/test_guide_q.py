@@ -79,20 +79,13 @@ def test_qfilter_run_logs_the_filter_and_the_ablation_switches_it_off(tmp_path, 
 
 
 def test_a_resumed_qfilter_run_uses_its_own_copy_of_q_g(tmp_path, cache):
-    from tests.service.test_jobs import Killed, learning_rows
+    from tests.service.test_jobs import learning_rows, train_until_killed
 
     cfg = tiny_config(method="qfilter", **QG_TINY)
     full, _ = start_run(tmp_path / "full", cfg)
     full.train()
 
-    def kill_at_300(progress):
-        if progress.env_steps == 300:
-            raise Killed
-
-    part, _ = start_run(tmp_path / "part", cfg)
-    part.on_progress = kill_at_300
-    with pytest.raises(Killed):
-        part.train()
+    train_until_killed(start_run(tmp_path / "part", cfg)[0], 300)
     for stored in (cache / "guide_q").glob("*.pt"):
         stored.unlink()  # the resume must not need the cache
     resumed, _ = start_run(tmp_path / "part", resume=True)

@@ -51,6 +51,19 @@ class Killed(Exception):
     pass
 
 
+def train_until_killed(trainer, env_steps):
+    """Train, and die right after the round that reaches ``env_steps``, as a kill would."""
+
+    def kill(progress):
+        if progress.env_steps == env_steps:
+            raise Killed
+
+    trainer.on_progress = kill
+    with pytest.raises(Killed):
+        trainer.train()
+    trainer.close()
+
+
 @pytest.mark.parametrize("overlap", [False, True], ids=["synchronous", "overlapped"])
 def test_resumed_run_equals_uninterrupted_run(tmp_path, overlap):
     tiny = tiny_config(**{"schedule.overlap": overlap})
@@ -59,15 +72,7 @@ def test_resumed_run_equals_uninterrupted_run(tmp_path, overlap):
     full.close()
 
     # Killed after round 3 (300 steps): the last checkpoint is the one at 200 steps.
-    def kill_at_300(progress):
-        if progress.env_steps == 300:
-            raise Killed
-
-    first, _ = start_run(tmp_path / "part", tiny)
-    first.on_progress = kill_at_300
-    with pytest.raises(Killed):
-        first.train()
-    first.close()
+    train_until_killed(start_run(tmp_path / "part", tiny)[0], 300)
     resumed, was_resumed = start_run(tmp_path / "part", resume=True)
     assert was_resumed and resumed.counters.env_steps == 200
     resumed.train()
