@@ -75,6 +75,7 @@ def fit_guide_q(
     seed: int,
 ) -> tuple[GuideQ, list[float]]:
     """Policy evaluation of ``guide`` on ``episodes``; returns Q^G and its loss curve."""
+    torch.set_flush_denormal(True)  # as for the learner: denormal Adam state is slow on CPUs
     torch.manual_seed(seed)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x0960]))
     qg = GuideQ.empty(cfg, task)
