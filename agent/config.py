@@ -12,9 +12,6 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-METHODS = ("none", "linear", "naive", "qfilter")
-"""Methods this build can train."""
-
 
 class ConfigError(ValueError):
     """A configuration value is invalid; the message names the field."""
