@@ -20,6 +20,7 @@ from agent.episode import Episode
 from agent.networks import TwinCritic
 from agent.normalizer import Normalizer
 from agent.replay import HerReplayBuffer
+from agent.td3 import TensorBatch, critic_loss, return_bounds
 from controllers.protocols import Actor, TaskShape
 
 
@@ -90,9 +91,7 @@ def fit_guide_q(
         qg.goal_norm.update(e.desired_goal)
         qg.goal_norm.update(e.achieved_goal)
     gamma = cfg.td3.gamma
-    bounds = None
-    if task.reward_range is not None:
-        bounds = (task.reward_range[0] / (1 - gamma), task.reward_range[1] / (1 - gamma))
+    bounds = return_bounds(task.reward_range, gamma) if cfg.td3.clip_target else None
     target = copy.deepcopy(qg.critic).requires_grad_(False)
     opt = torch.optim.Adam(qg.critic.parameters(), lr=cfg.td3.critic_lr, fused=True)
     online: list[torch.Tensor] = list(qg.critic.parameters())
@@ -105,19 +104,23 @@ def fit_guide_q(
         next_action = guide.act(
             b.next_obs.reshape(-1, task.obs_dim), b.goal.reshape(-1, task.goal_dim)
         ).reshape(b.action.shape)
-        x = torch.cat([qg.inputs(b.obs, b.goal), torch.from_numpy(b.action)], -1)
+        x, action = qg.inputs(b.obs, b.goal), torch.from_numpy(b.action)
         nx = torch.cat(
             [qg.inputs(b.next_obs, b.goal), torch.from_numpy(np.asarray(next_action, np.float32))],
             -1,
         )
         reward = torch.from_numpy(b.reward)
-        notdone = 1.0 - torch.from_numpy(b.terminated)
+        terminated = torch.from_numpy(b.terminated)
+        notdone = 1.0 - terminated
         for k in range(n):
+            # Policy evaluation: the target bootstraps at the guide's next action, with no
+            # target policy smoothing; the loss is TD3's critic loss.
             with torch.no_grad():
                 y = reward[k] + gamma * notdone[k] * target(nx[k]).min(dim=0).values
                 if bounds is not None:
                     y = y.clamp(*bounds)
-            loss = (qg.critic(x[k]) - y).pow(2).mean(dim=1).sum()
+            batch = TensorBatch(x[k], action[k], reward[k], nx[k, :, : x.shape[-1]], terminated[k])
+            loss, _ = critic_loss(qg.critic, batch, y)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

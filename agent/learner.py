@@ -12,7 +12,7 @@ from agent.guide_q import GuideQ
 from agent.normalizer import Normalizer
 from agent.policy import PolicySnapshot
 from agent.replay import Batch, HerReplayBuffer
-from agent.td3 import TD3Learner, TensorBatch
+from agent.td3 import TD3Learner, TensorBatch, return_bounds
 from controllers.protocols import Actor, TaskShape
 
 
@@ -37,10 +37,7 @@ class Learner:
         torch.set_flush_denormal(True)  # denormal Adam state slows CPU matmuls severalfold
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 0x5EED]))
-        bounds = None
-        if task.reward_range is not None:
-            lo, hi = task.reward_range
-            bounds = (lo / (1.0 - cfg.td3.gamma), hi / (1.0 - cfg.td3.gamma))
+        bounds = return_bounds(task.reward_range, cfg.td3.gamma)
         self.td3 = TD3Learner(cfg.td3, task.obs_dim + task.goal_dim, task.act_dim, bounds)
         rc = cfg.replay
         self.obs_norm = Normalizer(task.obs_dim, rc.normalizer_eps, rc.normalizer_clip)

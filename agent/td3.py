@@ -34,6 +34,15 @@ class TensorBatch:
     """``[B]``: ``Q^G(s, a_G)``, for the qfilter."""
 
 
+def return_bounds(
+    reward_range: tuple[float, float] | None, gamma: float
+) -> tuple[float, float] | None:
+    """The returns a task can produce, ``[r_min/(1-gamma), r_max/(1-gamma)]``; None if unknown."""
+    if reward_range is None:
+        return None
+    return reward_range[0] / (1.0 - gamma), reward_range[1] / (1.0 - gamma)
+
+
 def td3_target(
     actor_target: Actor,
     critic_target: TwinCritic,
