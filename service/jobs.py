@@ -99,6 +99,12 @@ def start_run(
         guide = resolve_guide(
             cfg.task, g.guide, Proficiency(g.gain_scale, g.noise_std, g.random_prob)
         )
+    if not resume:
+        run = RunDirectory.create(run_dir, cfg)
+    elif cfg != run.load_config():
+        run.write_config(cfg)
+    guide_q = _guide_q_for(run, cfg, task, info.shape, guide) if cfg.uses_guide_q else None
+    # Started last, so that no check above can leave a collector process behind.
     collector: LocalCollector | ProcessCollector
     if cfg.schedule.overlap:
         collector = ProcessCollector(
@@ -106,11 +112,6 @@ def start_run(
         )
     else:
         collector = LocalCollector(task, cfg.seed, cfg.exploration, cfg.schedule.test_set_size)
-    if not resume:
-        run = RunDirectory.create(run_dir, cfg)
-    elif cfg != run.load_config():
-        run.write_config(cfg)
-    guide_q = _guide_q_for(run, cfg, task, info.shape, guide) if cfg.uses_guide_q else None
     try:
         trainer = Trainer(cfg, info.shape, collector, run, on_progress, guide, guide_q)
         resumed = trainer.resume() if resume else False
