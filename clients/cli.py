@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from datetime import datetime
 from pathlib import Path
@@ -56,6 +57,21 @@ def _train_overrides(args: argparse.Namespace) -> dict[str, Any]:
     return overrides
 
 
+def _read_config(source: str) -> dict[str, Any]:
+    """A job spec as JSON, from a file or from stdin ('-')."""
+    try:
+        text = sys.stdin.read() if source == "-" else Path(source).read_text()
+    except OSError as exc:
+        raise ConfigError(f"cannot read --config '{source}': {exc.strerror}") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"--config '{source}' is not valid JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"--config '{source}' must hold a JSON object of settings")
+    return data
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from service.jobs import DEFAULT_JOB, start_run
 
@@ -63,10 +79,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.resume is not None:
         if args.run_dir is not None:
             raise ConfigError("give either --run-dir (new run) or --resume RUN_DIR, not both")
+        if args.config is not None:
+            raise ConfigError("--config starts a new run; a resumed run keeps its stored config")
         run_dir = Path(args.resume)
         cfg = None
     else:
-        base = TrainConfig.build(DEFAULT_JOB if args.task is None else {})
+        if args.config is not None:
+            base = TrainConfig.build(_read_config(args.config))
+        else:
+            base = TrainConfig.build(DEFAULT_JOB if args.task is None else {})
         cfg = base.with_overrides(overrides)
         stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
         run_dir = Path(args.run_dir or f"runs/{cfg.task}-{cfg.method}-s{cfg.seed}-{stamp}")
@@ -159,6 +180,80 @@ def cmd_guide_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from clients.figures import render
+    from service.experiment import (
+        GridSpec,
+        build_cells,
+        parse_list,
+        parse_sweep,
+        run_grid,
+        validate_cells,
+    )
+
+    try:
+        seeds = tuple(int(s) for s in parse_list(args.seeds, "seeds"))
+    except ValueError:
+        raise ConfigError(f"--seeds must be integers, got '{args.seeds}'") from None
+    if args.steps < 1:
+        raise ConfigError("--steps must be at least 1")
+    sweep_key, sweep_values = parse_sweep(args.sweep) if args.sweep else (None, ())
+    spec = GridSpec(
+        tasks=tuple(parse_list(args.tasks, "tasks")),
+        variants=tuple(parse_list(args.methods, "methods")),
+        seeds=seeds,
+        steps=args.steps,
+        eval_every=args.eval_every,
+        settings=_parse_sets(args.set),
+        sweep_key=sweep_key,
+        sweep_values=sweep_values,
+    )
+    out = Path(args.out)
+    cells = build_cells(spec, out)
+    states = validate_cells(cells)
+    failed: list[Any] = []
+    if not args.figures_only:
+        from tqdm import tqdm
+
+        from service.experiment import write_spec
+
+        write_spec(spec, out)
+        parallel = args.parallel or len(os.sched_getaffinity(0))
+        if parallel < 1:
+            raise ConfigError("--parallel must be at least 1")
+        complete = sum(s == "complete" for s in states.values())
+        print(
+            f"experiment {out}: {len(cells)} runs ({complete} complete), {parallel} at once; "
+            f"logs beside each run directory"
+        )
+        with tqdm(
+            total=sum(c.cfg.steps for c in cells),
+            unit="step",
+            dynamic_ncols=True,
+            disable=args.no_progress,
+            desc="grid env steps",
+        ) as bar:
+
+            def show(p: Any) -> None:
+                bar.update(p.done - bar.n)
+                bar.set_postfix_str(
+                    f"{len(p.running)} running, {len(p.finished)} done"
+                    + (f", {len(p.failed)} failed" if p.failed else "")
+                )
+
+            failed = run_grid(cells, parallel, on_update=show, on_event=tqdm.write)
+    for line in render(spec, cells, out):
+        print(line)
+    if failed:
+        print(
+            f"{len(failed)} run(s) failed: "
+            + "; ".join(f"{c.label} (see {c.log_path})" for c, _ in failed),
+            file=sys.stderr,
+        )
+        return 1
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="shepherd", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -168,8 +263,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     train.add_argument("--task", help="gymnasium env id, e.g. FetchPush-v4")
     train.add_argument("--method", help="none (default), linear, naive or qfilter")
-    train.add_argument("--guide", help="guide by import path package.module:name "
-                       "(default: the task's built-in guide)")  # fmt: skip
+    train.add_argument(
+        "--guide",
+        help="guide by import path package.module:name (default: the task's built-in guide)",
+    )
     train.add_argument("--steps", type=int, help="total env steps")
     train.add_argument("--seed", type=int)
     train.add_argument("--eval-every", type=int, help="evaluate every N env steps (paper: 20000)")
@@ -181,6 +278,11 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="collect the next round in a child process while this one trains "
         "(faster on 2+ cores; episodes come from an actor one round staler than the paper's)",
+    )
+    train.add_argument(
+        "--config",
+        metavar="FILE",
+        help="a JSON job spec (any config fields; '-' reads stdin); the other flags override it",
     )
     train.add_argument("--run-dir", help="where the new run is written (default: runs/...)")
     train.add_argument("--resume", metavar="RUN_DIR", help="continue a stopped or killed run")
@@ -202,9 +304,46 @@ def build_parser() -> argparse.ArgumentParser:
     guide_eval.add_argument("--episodes", type=int, default=100, help="test pairs (default 100)")
     guide_eval.add_argument("--gain-scale", type=float, default=1.0, help="proficiency: gain")
     guide_eval.add_argument("--noise", type=float, default=0.0, help="proficiency: noise std")
-    guide_eval.add_argument("--random-prob", type=float, default=0.0,
-                            help="proficiency: probability of a random action")  # fmt: skip
+    guide_eval.add_argument(
+        "--random-prob", type=float, default=0.0, help="proficiency: probability of a random action"
+    )
     guide_eval.set_defaults(func=cmd_guide_eval)
+
+    exp = sub.add_parser(
+        "experiment",
+        help="a grid of tasks x methods x seeds, run in parallel, with the paper's figures",
+    )
+    exp.add_argument("--tasks", required=True, help="comma-separated env ids")
+    exp.add_argument(
+        "--methods",
+        required=True,
+        help="comma-separated: none, linear, naive, "
+        "qfilter, and the ablations qfilter-nobc, naive-qginit",
+    )
+    exp.add_argument("--seeds", default="0,1,2", help="comma-separated (default 0,1,2)")
+    exp.add_argument("--steps", type=int, required=True, help="env steps per run")
+    exp.add_argument("--out", required=True, help="the grid's directory (rerun to resume)")
+    exp.add_argument("--eval-every", type=int, help="evaluate every N env steps (paper: 20000)")
+    exp.add_argument("--parallel", type=int, help="runs at once (default: one per core)")
+    exp.add_argument(
+        "--sweep",
+        metavar="KEY=V1,V2,...",
+        help="one more grid axis, e.g. guidance.noise_std=0,0.2,0.5 for a guide-proficiency sweep",
+    )
+    exp.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a config field for every run (repeatable)",
+    )
+    exp.add_argument(
+        "--figures-only",
+        action="store_true",
+        help="render the figures from what the runs hold now; train nothing",
+    )
+    exp.add_argument("--no-progress", action="store_true", help="no progress bar")
+    exp.set_defaults(func=cmd_experiment)
 
     plot = sub.add_parser("plot", help="plot success rate against env steps")
     plot.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")

@@ -36,11 +36,11 @@ class ResumeMismatchError(RunDirError):
     """A resume asked for settings that differ from the stored run's."""
 
 
-def _flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+def flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     flat: dict[str, Any] = {}
     for key, value in data.items():
         if isinstance(value, dict):
-            flat.update(_flatten(value, f"{prefix}{key}."))
+            flat.update(flatten(value, f"{prefix}{key}."))
         else:
             flat[f"{prefix}{key}"] = value
     return flat
@@ -49,7 +49,7 @@ def _flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 def resolve_resume(stored: TrainConfig, requested: dict[str, Any]) -> TrainConfig:
     """The stored config, with ``steps`` raised if asked; any other difference is an error."""
     wanted = stored.with_overrides(requested)  # unknown or invalid settings fail here
-    before, after = _flatten(stored.model_dump()), _flatten(wanted.model_dump())
+    before, after = flatten(stored.model_dump()), flatten(wanted.model_dump())
     mismatches = [
         f"{key}={after[key]!r} (the run has {before[key]!r})"
         for key in after

@@ -1,0 +1,432 @@
+"""The paper's figures from an experiment grid, as PNG with the numbers behind them as CSV.
+
+- Figure 1 (per task): test success rate, BC loss and the filter fraction (the share of
+  each minibatch where the BC indicator is true) against env steps; methods overlaid,
+  mean +- 1 std over seeds.
+- Figure 2: each ablation against its counterpart (qfilter without BC against qfilter,
+  naive with Q^G initialisation against naive).
+- The proficiency sweep: each variant's final success rate and mean filter fraction
+  against the swept guide setting, beside the guide's own success rate.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agent.run_dir import RunDirectory
+from service.experiment import ABLATION_OF, Cell, GridSpec, guide_success_by_point
+
+METRICS = {
+    "success_rate": "test success rate",
+    "bc_loss": "BC loss (sum over the batch)",
+    "qfilter_fraction": "filter fraction",
+}
+MAIN_VARIANTS = ("none", "linear", "naive", "qfilter")
+COLORS = {
+    "none": "tab:gray",
+    "linear": "tab:green",
+    "naive": "tab:orange",
+    "qfilter": "tab:blue",
+    "qfilter-nobc": "tab:purple",
+    "naive-qginit": "tab:red",
+}
+
+
+@dataclass(frozen=True)
+class Series:
+    task: str
+    variant: str
+    sweep: str
+    metric: str
+    seeds: tuple[int, ...]
+    env_steps: np.ndarray
+    mean: np.ndarray
+    std: np.ndarray
+
+
+def _bin_width(cell: Cell) -> int:
+    """About 40 points per curve, never finer than one training round."""
+    return max(cell.cfg.schedule.train_every, cell.cfg.steps // 40)
+
+
+def _per_seed(cell: Cell, rows: list[dict[str, Any]], metric: str) -> dict[int, float]:
+    """The cell's metric by env step: evaluations as they are, training rows binned."""
+    if metric == "success_rate":
+        return {
+            int(r["env_steps"]): float(r["success_rate"])
+            for r in rows
+            if r.get("kind") == "eval" and r.get("success_rate") is not None
+        }
+    width = _bin_width(cell)
+    bins: dict[int, list[float]] = defaultdict(list)
+    for r in rows:
+        if r.get("kind") == "train" and r.get(metric) is not None:
+            bins[-(-int(r["env_steps"]) // width) * width].append(float(r[metric]))
+    return {step: float(np.mean(v)) for step, v in bins.items()}
+
+
+def collect_series(cells: list[Cell], metrics: tuple[str, ...] = tuple(METRICS)) -> list[Series]:
+    """Mean and std over seeds per (task, variant, sweep point, metric).
+
+    Seeds are aligned on the steps they all reached, so a run still going shortens its
+    group's curve rather than distorting the mean.
+    """
+    rows_of = {
+        c.run_dir: RunDirectory(c.run_dir).read_metrics()
+        for c in cells
+        if (c.run_dir / "metrics.jsonl").exists()
+    }
+    groups: dict[tuple[str, str, str], list[Cell]] = defaultdict(list)
+    for c in cells:
+        if c.run_dir in rows_of:
+            sweep = "" if c.sweep is None else f"{c.sweep[0]}={c.sweep[1]}"
+            groups[(c.task, c.variant, sweep)].append(c)
+    out = []
+    for (task, variant, sweep), members in groups.items():
+        for metric in metrics:
+            per_seed = [(c.seed, _per_seed(c, rows_of[c.run_dir], metric)) for c in members]
+            per_seed = [(s, p) for s, p in per_seed if p]
+            if not per_seed:
+                continue
+            shared = sorted(set.intersection(*(set(p) for _, p in per_seed)))
+            if not shared:
+                continue
+            values = np.array([[p[s] for s in shared] for _, p in per_seed])
+            out.append(
+                Series(
+                    task,
+                    variant,
+                    sweep,
+                    metric,
+                    tuple(s for s, _ in per_seed),
+                    np.array(shared),
+                    values.mean(axis=0),
+                    values.std(axis=0),
+                )
+            )
+    return out
+
+
+def write_csv(series: list[Series], path: Path, figure: str) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(
+            ["figure", "task", "variant", "sweep", "metric", "env_steps", "mean", "std", "seeds"]
+        )
+        for s in series:
+            for step, m, sd in zip(s.env_steps, s.mean, s.std, strict=True):
+                w.writerow(
+                    [
+                        figure,
+                        s.task,
+                        s.variant,
+                        s.sweep,
+                        s.metric,
+                        int(step),
+                        f"{m:.6g}",
+                        f"{sd:.6g}",
+                        " ".join(map(str, s.seeds)),
+                    ]
+                )
+    return path
+
+
+def _plt() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _draw(ax: Any, s: Series, label: str | None = None, dashed: bool = False) -> None:
+    color = COLORS.get(s.variant)
+    n = len(s.seeds)
+    (line,) = ax.plot(
+        s.env_steps,
+        s.mean,
+        ls="--" if dashed else "-",
+        color=color,
+        marker="o",
+        ms=2.5,
+        label=label or f"{s.variant} ({n} seed{'s' if n > 1 else ''})",
+    )
+    ax.fill_between(s.env_steps, s.mean - s.std, s.mean + s.std, color=line.get_color(), alpha=0.18)
+
+
+def figure1(series: list[Series], out: Path) -> Path | None:
+    """Rows: tasks; columns: success rate, BC loss, filter fraction."""
+    chosen = [s for s in series if s.variant in MAIN_VARIANTS and not s.sweep]
+    tasks = sorted({s.task for s in chosen})
+    if not tasks:
+        return None
+    plt = _plt()
+    fig, axes = plt.subplots(len(tasks), 3, figsize=(14, 3.4 * len(tasks)), squeeze=False)
+    for row, task in zip(axes, tasks, strict=True):
+        for ax, metric in zip(row, METRICS, strict=True):
+            for variant in MAIN_VARIANTS:
+                for s in chosen:
+                    if s.task == task and s.metric == metric and s.variant == variant:
+                        _draw(ax, s)
+            ax.set_title(f"{task}: {METRICS[metric]}", fontsize=10)
+            ax.set_xlabel("env steps")
+            ax.grid(alpha=0.3)
+            if metric != "bc_loss":
+                ax.set_ylim(-0.02, 1.02)
+            if ax.lines:
+                ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def figure2(series: list[Series], out: Path) -> Path | None:
+    """Rows: tasks; one success-rate panel per ablation present, beside its counterpart."""
+    present = sorted({s.variant for s in series if s.variant in ABLATION_OF and not s.sweep})
+    tasks = sorted({s.task for s in series if s.variant in present})
+    if not present:
+        return None
+    plt = _plt()
+    fig, axes = plt.subplots(
+        len(tasks), len(present), figsize=(5.5 * len(present), 3.4 * len(tasks)), squeeze=False
+    )
+    for row, task in zip(axes, tasks, strict=True):
+        for ax, ablation in zip(row, present, strict=True):
+            for variant, dashed in ((ABLATION_OF[ablation], False), (ablation, True)):
+                for s in series:
+                    if (s.task, s.variant, s.metric, s.sweep) == (
+                        task,
+                        variant,
+                        "success_rate",
+                        "",
+                    ):
+                        _draw(ax, s, dashed=dashed)
+            ax.set_title(f"{task}: {ablation} vs {ABLATION_OF[ablation]}", fontsize=10)
+            ax.set_xlabel("env steps")
+            ax.set_ylabel("test success rate")
+            ax.set_ylim(-0.02, 1.02)
+            ax.grid(alpha=0.3)
+            if ax.lines:
+                ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+@dataclass(frozen=True)
+class SweepPoint:
+    task: str
+    variant: str
+    value: Any
+    seeds: tuple[int, ...]
+    final_success: float
+    final_success_std: float
+    filter_fraction: float | None
+    """The mean filter fraction over the run's training rounds."""
+    late_filter_fraction: float | None
+    """The mean over the last quarter of the run: how much it still imitates."""
+
+
+def sweep_points(cells: list[Cell]) -> list[SweepPoint]:
+    groups: dict[tuple[str, str, Any], list[Cell]] = defaultdict(list)
+    for c in cells:
+        if c.sweep is not None and (c.run_dir / "metrics.jsonl").exists():
+            groups[(c.task, c.variant, c.sweep[1])].append(c)
+    points = []
+    for (task, variant, _), members in groups.items():
+        finals, fractions, late = [], [], []
+        for c in members:
+            rows = RunDirectory(c.run_dir).read_metrics()
+            evals = [
+                r for r in rows if r.get("kind") == "eval" and r.get("success_rate") is not None
+            ]
+            if not evals:
+                continue
+            finals.append(float(evals[-1]["success_rate"]))
+            ff = [
+                (int(r["env_steps"]), float(r["qfilter_fraction"]))
+                for r in rows
+                if r.get("kind") == "train" and r.get("qfilter_fraction") is not None
+            ]
+            if ff:
+                fractions.append(float(np.mean([v for _, v in ff])))
+                cut = 0.75 * c.cfg.steps
+                late.append(float(np.mean([v for s, v in ff if s >= cut] or [ff[-1][1]])))
+        if not finals:
+            continue
+        assert members[0].sweep is not None
+        points.append(
+            SweepPoint(
+                task,
+                variant,
+                members[0].sweep[1],
+                tuple(c.seed for c in members),
+                float(np.mean(finals)),
+                float(np.std(finals)),
+                float(np.mean(fractions)) if fractions else None,
+                float(np.mean(late)) if late else None,
+            )
+        )
+    return sorted(points, key=lambda p: (p.task, p.variant, float(p.value)))
+
+
+def write_sweep(
+    points: list[SweepPoint],
+    guide_success: dict[tuple[str, Any], float],
+    key: str,
+    out_png: Path,
+    out_csv: Path,
+) -> tuple[Path, Path]:
+    """Final success and filter fraction against the swept setting, one panel per task."""
+    out_csv.parent.mkdir(parents=True, exist_ok=True)
+    with open(out_csv, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(
+            [
+                "task",
+                "variant",
+                key,
+                "seeds",
+                "final_success_mean",
+                "final_success_std",
+                "filter_fraction_mean",
+                "late_filter_fraction_mean",
+                "guide_success",
+            ]
+        )
+        for p in points:
+            w.writerow(
+                [
+                    p.task,
+                    p.variant,
+                    p.value,
+                    " ".join(map(str, p.seeds)),
+                    f"{p.final_success:.4g}",
+                    f"{p.final_success_std:.4g}",
+                    "" if p.filter_fraction is None else f"{p.filter_fraction:.4g}",
+                    "" if p.late_filter_fraction is None else f"{p.late_filter_fraction:.4g}",
+                    guide_success.get((p.task, p.value), ""),
+                ]
+            )
+    plt = _plt()
+    tasks = sorted({p.task for p in points})
+    fig, axes = plt.subplots(len(tasks), 2, figsize=(11, 3.6 * len(tasks)), squeeze=False)
+    for (ax_s, ax_f), task in zip(axes, tasks, strict=True):
+        variants = sorted({p.variant for p in points if p.task == task})
+        for variant in variants:
+            mine = [p for p in points if p.task == task and p.variant == variant]
+            xs = [float(p.value) for p in mine]
+            color = COLORS.get(variant)
+            ax_s.errorbar(
+                xs,
+                [p.final_success for p in mine],
+                [p.final_success_std for p in mine],
+                marker="o",
+                capsize=3,
+                color=color,
+                label=variant,
+            )
+            if any(p.filter_fraction is not None for p in mine):
+                ax_f.plot(
+                    xs,
+                    [p.filter_fraction for p in mine],
+                    marker="o",
+                    color=color,
+                    label=f"{variant}: whole run",
+                )
+                ax_f.plot(
+                    xs,
+                    [p.late_filter_fraction for p in mine],
+                    marker="s",
+                    ls="--",
+                    color=color,
+                    label=f"{variant}: last quarter",
+                )
+        guide = sorted((float(v), g) for (t, v), g in guide_success.items() if t == task)
+        if guide:
+            ax_s.plot(
+                [v for v, _ in guide],
+                [g for _, g in guide],
+                "k:",
+                marker="x",
+                label="the guide itself",
+            )
+        for ax, title in ((ax_s, "final test success"), (ax_f, "filter fraction")):
+            ax.set_title(f"{task}: {title}", fontsize=10)
+            ax.set_xlabel(key)
+            ax.set_ylim(-0.02, 1.02)
+            ax.grid(alpha=0.3)
+            if ax.lines:
+                ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return out_png, out_csv
+
+
+def render(spec: GridSpec, cells: list[Cell], out: Path) -> list[str]:
+    """Write every figure the grid's runs support; return lines summarising them."""
+    lines = []
+    series = collect_series(cells)
+    figures = out / "figures"
+    main = [s for s in series if s.variant in MAIN_VARIANTS and not s.sweep]
+    if (png := figure1(series, figures / "figure1.png")) is not None:
+        csv_path = write_csv(main, figures / "figure1.csv", "1")
+        lines.append(f"figure 1: {png} ({csv_path})")
+    ablations = [
+        s
+        for s in series
+        if not s.sweep
+        and s.metric == "success_rate"
+        and (s.variant in ABLATION_OF or s.variant in ABLATION_OF.values())
+    ]
+    if (png := figure2(series, figures / "figure2.png")) is not None:
+        csv_path = write_csv(ablations, figures / "figure2.csv", "2")
+        lines.append(f"figure 2: {png} ({csv_path})")
+    if spec.sweep_key is not None:
+        points = sweep_points(cells)
+        if points:
+            guide = guide_success_by_point(cells, out, cells[0].cfg.schedule.test_set_size)
+            png, csv_path = write_sweep(
+                points, guide, spec.sweep_key, figures / "sweep.png", figures / "sweep.csv"
+            )
+            lines.append(f"sweep: {png} ({csv_path})")
+            for p in points:
+                ff = (
+                    ""
+                    if p.filter_fraction is None
+                    else (
+                        f", filter fraction {p.filter_fraction:.2f} (last quarter "
+                        f"{p.late_filter_fraction:.2f})"
+                    )
+                )
+                g = guide.get((p.task, p.value))
+                lines.append(
+                    f"  {p.task} {p.variant} {spec.sweep_key}={p.value}"
+                    + ("" if g is None else f" (guide {g:.2f})")
+                    + f": final success {p.final_success:.2f} +- "
+                    f"{p.final_success_std:.2f}{ff}"
+                )
+    for s in sorted(series, key=lambda s: (s.task, s.sweep, s.variant)):
+        if s.metric == "success_rate" and len(s.env_steps):
+            swept = f" {s.sweep}" if s.sweep else ""
+            lines.append(
+                f"{s.task} {s.variant}{swept}: {len(s.seeds)} seed(s), success "
+                f"{s.mean[-1]:.2f} +- {s.std[-1]:.2f} at {int(s.env_steps[-1])} env "
+                "steps"
+            )
+    if not series:
+        lines.append("no run has written metrics yet; nothing to plot")
+    return lines

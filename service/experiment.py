@@ -1,0 +1,318 @@
+"""A grid of runs (tasks x variants x seeds, optionally x one swept setting), run in parallel.
+
+Each cell is an ordinary run directory under ``OUT/runs/TASK/VARIANT[/KEY=VALUE]/seedN``,
+trained by ``shepherd train`` in its own process, so a cell can be inspected, plotted or
+resumed on its own. Running the same grid again skips the cells that are complete and
+resumes the others from their checkpoints: an interrupted grid goes on where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from agent.config import ConfigError, TrainConfig
+from agent.run_dir import RunDirectory
+from controllers.guides import Proficiency, resolve_guide
+from controllers.tasks import GymTask
+from service.guide_eval import evaluate_guide
+from service.jobs import flatten, resolve_resume
+
+VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
+    "none": ("none", {}),
+    "linear": ("linear", {}),
+    "naive": ("naive", {}),
+    "qfilter": ("qfilter", {}),
+    # The paper's ablations (Fig. 2), each against its counterpart above.
+    "qfilter-nobc": ("qfilter", {"guidance.bc_term": False}),
+    "naive-qginit": ("naive", {"guidance.init_critic_from_qg": True}),
+}
+"""Variant name -> (method, the settings that make it)."""
+
+ABLATION_OF = {"qfilter-nobc": "qfilter", "naive-qginit": "naive"}
+
+
+@dataclass(frozen=True)
+class Cell:
+    task: str
+    variant: str
+    seed: int
+    sweep: tuple[str, Any] | None
+    cfg: TrainConfig
+    run_dir: Path
+
+    @property
+    def label(self) -> str:
+        swept = "" if self.sweep is None else f" {self.sweep[0]}={self.sweep[1]}"
+        return f"{self.task} {self.variant}{swept} seed {self.seed}"
+
+    @property
+    def log_path(self) -> Path:
+        return self.run_dir.parent / f"{self.run_dir.name}.log"
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    tasks: tuple[str, ...]
+    variants: tuple[str, ...]
+    seeds: tuple[int, ...]
+    steps: int
+    eval_every: int | None = None
+    settings: dict[str, Any] = field(default_factory=dict)
+    sweep_key: str | None = None
+    sweep_values: tuple[Any, ...] = ()
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "format": "shepherd-experiment/1",
+            "tasks": list(self.tasks),
+            "variants": list(self.variants),
+            "seeds": list(self.seeds),
+            "steps": self.steps,
+            "eval_every": self.eval_every,
+            "settings": self.settings,
+            "sweep": None
+            if self.sweep_key is None
+            else {"key": self.sweep_key, "values": list(self.sweep_values)},
+        }
+
+
+def parse_list(text: str, what: str) -> list[str]:
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    if not items:
+        raise ConfigError(f"--{what} needs at least one value")
+    if len(set(items)) != len(items):
+        raise ConfigError(f"--{what} lists a value twice: '{text}'")
+    return items
+
+
+def parse_sweep(text: str) -> tuple[str, tuple[Any, ...]]:
+    key, sep, values = text.partition("=")
+    if not sep or not key.strip():
+        raise ConfigError(f"--sweep expects KEY=V1,V2,..., got '{text}'")
+    parsed = []
+    for item in parse_list(values, "sweep"):
+        try:
+            parsed.append(json.loads(item))
+        except json.JSONDecodeError:
+            parsed.append(item)
+    return key.strip(), tuple(parsed)
+
+
+def build_cells(spec: GridSpec, out: Path) -> list[Cell]:
+    """Every cell's validated config and run directory; raises ConfigError naming a bad one."""
+    unknown = [v for v in spec.variants if v not in VARIANTS]
+    if unknown:
+        raise ConfigError(
+            f"unknown variant(s) {', '.join(unknown)}; choose from {', '.join(VARIANTS)}"
+        )
+    if any(s < 0 for s in spec.seeds):
+        raise ConfigError("--seeds must be non-negative integers")
+    base = TrainConfig.build({})  # the paper's settings, as `shepherd train --task` starts from
+    sweep_points: list[tuple[str, Any] | None] = (
+        [None] if spec.sweep_key is None else [(spec.sweep_key, v) for v in spec.sweep_values]
+    )
+    cells = []
+    for task in spec.tasks:
+        for variant in spec.variants:
+            method, variant_settings = VARIANTS[variant]
+            for point in sweep_points:
+                for seed in spec.seeds:
+                    overrides: dict[str, Any] = {
+                        "task": task,
+                        "method": method,
+                        "seed": seed,
+                        "steps": spec.steps,
+                        **variant_settings,
+                        **spec.settings,
+                    }
+                    if spec.eval_every is not None:
+                        overrides["schedule.eval_every"] = spec.eval_every
+                    where = out / "runs" / task / variant
+                    if point is not None:
+                        overrides[point[0]] = point[1]
+                        where = where / f"{point[0]}={point[1]}"
+                    cfg = base.with_overrides(overrides)
+                    cells.append(Cell(task, variant, seed, point, cfg, where / f"seed{seed}"))
+    return cells
+
+
+def cell_state(cell: Cell) -> str:
+    """'new', 'partial' or 'complete'; raises if the stored run is not this cell's."""
+    if not (cell.run_dir / "config.json").exists():
+        return "new"
+    stored = RunDirectory.open(cell.run_dir).load_config()
+    # The same cell (only the budget may have grown), or an error naming the difference.
+    resolve_resume(stored, flatten(cell.cfg.model_dump()))
+    return "complete" if done_steps(cell) >= cell.cfg.steps else "partial"
+
+
+def done_steps(cell: Cell) -> int:
+    """Env steps the cell has evaluated up to (0 if none): what a resume keeps at least."""
+    path = cell.run_dir / "metrics.jsonl"
+    if not path.exists():
+        return 0
+    rows = RunDirectory(cell.run_dir).read_metrics()
+    return max((int(r["env_steps"]) for r in rows if r.get("kind") == "train"), default=0)
+
+
+def _train_command(cell: Cell, state: str) -> list[str]:
+    """``shepherd train`` for the cell; a new run reads its whole config from stdin."""
+    cmd = [sys.executable, "-m", "clients.cli", "train", "--no-progress"]
+    if state == "new":
+        if cell.run_dir.exists():
+            shutil.rmtree(cell.run_dir)  # left by a run killed before it wrote its config
+        return [*cmd, "--config", "-", "--run-dir", str(cell.run_dir)]
+    return [*cmd, "--resume", str(cell.run_dir), "--steps", str(cell.cfg.steps)]
+
+
+@dataclass
+class GridProgress:
+    total_steps: int
+    done: int
+    running: list[str]
+    finished: list[str]
+    failed: list[tuple[Cell, int]]
+
+
+class _Child:
+    """One cell's ``shepherd train`` process, its output going to the cell's log."""
+
+    def __init__(self, cell: Cell) -> None:
+        self.cell = cell
+        state = cell_state(cell)
+        self.resumed = state == "partial"
+        cell.run_dir.parent.mkdir(parents=True, exist_ok=True)
+        self.log = open(cell.log_path, "ab")  # noqa: SIM115 (closed when the child ends)
+        self.proc = subprocess.Popen(
+            _train_command(cell, state),
+            stdin=subprocess.PIPE,
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+        assert self.proc.stdin is not None
+        if state == "new":
+            self.proc.stdin.write(json.dumps(cell.cfg.model_dump(mode="json")).encode())
+        self.proc.stdin.close()
+
+    def poll(self) -> int | None:
+        rc = self.proc.poll()
+        if rc is not None:
+            self.log.close()
+        return rc
+
+    def stop(self) -> None:
+        """Interrupt, as Ctrl-C would; the run keeps its last checkpoint."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self.log.close()
+
+
+def run_grid(
+    cells: list[Cell],
+    parallel: int,
+    on_update: Callable[[GridProgress], None] | None = None,
+    on_event: Callable[[str], None] | None = None,
+    poll_seconds: float = 2.0,
+) -> list[tuple[Cell, int]]:
+    """Train every cell that is not complete, ``parallel`` at a time.
+
+    Returns the cells that failed with their exit status; a failed cell does not stop the
+    others. Interrupting (Ctrl-C) stops the children; their checkpoints stay for a resume.
+    """
+    say = on_event or (lambda _msg: None)
+    todo = [c for c in cells if cell_state(c) != "complete"]
+    finished = [c.label for c in cells if c not in todo]
+    if finished:
+        say(f"{len(finished)} of {len(cells)} runs already complete")
+    running: list[_Child] = []
+    failed: list[tuple[Cell, int]] = []
+    try:
+        while todo or running:
+            while todo and len(running) < parallel:
+                child = _Child(todo.pop(0))
+                running.append(child)
+                say(f"{'resuming' if child.resumed else 'starting'} {child.cell.label}")
+            for child in list(running):
+                rc = child.poll()
+                if rc is None:
+                    continue
+                running.remove(child)
+                if rc == 0:
+                    finished.append(child.cell.label)
+                    say(f"finished {child.cell.label}")
+                else:
+                    failed.append((child.cell, rc))
+                    say(f"FAILED {child.cell.label} (exit {rc}); see {child.cell.log_path}")
+            if on_update is not None:
+                done = sum(min(done_steps(c), c.cfg.steps) for c in cells)
+                labels = [c.cell.label for c in running]
+                total = sum(c.cfg.steps for c in cells)
+                on_update(GridProgress(total, done, labels, finished, failed))
+            if running:
+                time.sleep(poll_seconds)
+    finally:
+        for child in running:
+            child.stop()
+    return failed
+
+
+def write_spec(spec: GridSpec, out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "experiment.json").write_text(json.dumps(spec.to_json(), indent=2) + "\n")
+
+
+def completed_cells(cells: Iterable[Cell]) -> list[Cell]:
+    return [c for c in cells if (c.run_dir / "metrics.jsonl").exists()]
+
+
+def validate_cells(cells: list[Cell]) -> dict[Path, str]:
+    """Check every cell before any starts: its task exists, its guide resolves, and a run
+    already stored under its directory is this cell's. Returns each cell's state."""
+    for task in sorted({c.task for c in cells}):
+        GymTask(task).env.close()  # an unknown id fails here, naming close matches
+    for c in cells:
+        if c.cfg.method != "none":
+            g = c.cfg.guidance
+            resolve_guide(c.task, g.guide, Proficiency(g.gain_scale, g.noise_std, g.random_prob))
+    return {c.run_dir: cell_state(c) for c in cells}
+
+
+def guide_success_by_point(
+    cells: list[Cell], out: Path, episodes: int
+) -> dict[tuple[str, Any], float]:
+    """The guide's own test success at each sweep point (a guided cell's guide), cached in
+    ``OUT/guide_success.json``."""
+    path = out / "guide_success.json"
+    stored: dict[str, float] = json.loads(path.read_text()) if path.exists() else {}
+    result: dict[tuple[str, Any], float] = {}
+    for c in cells:
+        if c.sweep is None or c.cfg.method == "none" or (c.task, c.sweep[1]) in result:
+            continue
+        g = c.cfg.guidance
+        proficiency = Proficiency(g.gain_scale, g.noise_std, g.random_prob)
+        key = json.dumps([c.task, g.guide, asdict(proficiency), episodes])
+        if key not in stored:
+            task = GymTask(c.task)
+            guide = resolve_guide(c.task, g.guide, proficiency)
+            stored[key] = evaluate_guide(task, guide, episodes).success_rate
+            task.env.close()
+        result[(c.task, c.sweep[1])] = stored[key]
+    out.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(stored, indent=2) + "\n")
+    return result
