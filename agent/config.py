@@ -80,15 +80,21 @@ class ReplayConfig(_Frozen):
 class ExplorationConfig(_Frozen):
     """Behaviour policy: pi(s) + N(0, sigma), and with some probability a uniform action.
 
-    The paper says only 'Gaussian noise with parameters selected to suit the problem';
-    the defaults are those of the HER baselines for the Fetch tasks.
+    The paper's behaviour policy adds Gaussian noise only ('with parameters selected to
+    suit the problem'); the std is that of the HER baselines for the Fetch tasks. Their
+    uniform random actions (probability 0.3) are off by default: on PickAndPlace with
+    its guide they open the gripper often enough that carried objects are rarely lifted,
+    and qfilter learned several times slower with them (README, Results).
     """
 
     noise_std: float = Field(
         0.2, ge=0.0, description="Std of the Gaussian action noise, in units of the action range."
     )
     random_eps: float = Field(
-        0.3, ge=0.0, le=1.0, description="Probability of a uniformly random action per step."
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="Probability of a uniformly random action per step (HER baselines: 0.3).",
     )
 
 

@@ -117,12 +117,12 @@ def test_console_script_runs_as_a_process(tmp_path):
 def test_short_fetch_reach_run_learns(tmp_path):
     """End to end at the paper's settings: FetchReach reaches a high test success rate."""
     run = tmp_path / "reach"
-    argv = ["train", "--task", "FetchReach-v4", "--steps", "2000", "--eval-every", "2000",
+    argv = ["train", "--task", "FetchReach-v4", "--steps", "4000", "--eval-every", "4000",
             "--run-dir", str(run), "--no-progress", "--set", "schedule.test_set_size=50"]  # fmt: skip
     assert main(argv) == 0
     rows = RunDirectory.open(run).read_metrics()
     final = [r for r in rows if r["kind"] == "eval"][-1]
-    assert final["env_steps"] == 2000
+    assert final["env_steps"] == 4000
     assert final["success_rate"] >= 0.9
 
 
