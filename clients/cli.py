@@ -92,11 +92,61 @@ def cmd_train(args: argparse.Namespace) -> int:
         stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
         run_dir = Path(args.run_dir or f"runs/{cfg.task}-{cfg.method}-s{cfg.seed}-{stamp}")
 
-    trainer, resumed = start_run(run_dir, cfg, resume=args.resume is not None, overrides=overrides)
+    workers = _worker_options(args)
+    trainer, resumed = start_run(
+        run_dir, cfg, resume=args.resume is not None, overrides=overrides, workers=workers
+    )
     try:
         return _train_with_progress(trainer, resumed, run_dir, quiet=args.no_progress)
     finally:
+        report = getattr(trainer.collector, "report", None)
         trainer.close()
+        if report is not None:
+            print(_workers_line(report()))
+
+
+def _worker_options(args: argparse.Namespace) -> Any:
+    """``WorkerOptions`` when the command line asks for simulator workers, else None."""
+    if not (args.workers or args.listen or args.connect):
+        return None
+    from service.protocol import check_endpoint
+    from service.zenoh_collection import WorkerOptions
+
+    if args.workers < 0:
+        raise ConfigError("--workers must be 0 or more")
+    if args.worker_lease <= 0:
+        raise ConfigError("--worker-lease must be positive")
+    try:
+        listen = tuple(check_endpoint(e) for e in args.listen)
+        connect = tuple(check_endpoint(e) for e in args.connect)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    return WorkerOptions(
+        local=args.workers,
+        listen=listen,
+        connect=connect,
+        token_file=Path(args.token_file) if args.token_file else None,
+        lease_s=args.worker_lease,
+    )
+
+
+def _workers_line(report: dict[str, Any]) -> str:
+    lost = "; ".join(f"{w} ({why})" for w, why in report["lost_workers"].items()) or "none"
+    rejected = sum(report["rejected"].values())
+    reasons = ", ".join(f"{k} {v}" for k, v in sorted(report["rejected"].items()))
+    return (
+        f"workers: episodes {report['episodes_by_worker'] or 'none'}; lost: {lost}; "
+        f"rejected frames: {rejected}" + (f" ({reasons})" if reasons else "")
+    )
+
+
+def cmd_worker(args: argparse.Namespace) -> int:
+    from clients.worker import main_from_args
+
+    try:
+        return main_from_args(args)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 def _train_with_progress(trainer: Trainer, resumed: bool, run_dir: Path, quiet: bool) -> int:
@@ -294,7 +344,47 @@ def build_parser() -> argparse.ArgumentParser:
         help="any config field, e.g. --set td3.gamma=0.95 (repeatable)",
     )
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
+    train.add_argument(
+        "--workers",
+        type=int,
+        default=0,
+        help="collect on N simulator worker processes over Zenoh on loopback (default 0: "
+        "in this process); the episodes are the same",
+    )
+    train.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="accept workers on this Zenoh endpoint, e.g. tcp/0.0.0.0:7447 (repeatable)",
+    )
+    train.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="reach workers through this Zenoh router, e.g. tcp/ROUTER:7447 (repeatable)",
+    )
+    train.add_argument(
+        "--token-file",
+        help="the job token for workers: read if it exists, else written there "
+        "(default: RUN_DIR/workers/job.token)",
+    )
+    train.add_argument(
+        "--worker-lease",
+        type=float,
+        default=5.0,
+        help="seconds after which a silent worker is lost and its episodes reassigned",
+    )
     train.set_defaults(func=cmd_train)
+
+    worker = sub.add_parser(
+        "worker", help="a simulator worker: run episodes for a learner over Zenoh"
+    )
+    from clients.worker import add_arguments
+
+    add_arguments(worker)
+    worker.set_defaults(func=cmd_worker)
 
     guide = sub.add_parser("guide", help="guiding controllers")
     guide_sub = guide.add_subparsers(dest="guide_command", required=True)

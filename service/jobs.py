@@ -22,6 +22,8 @@ from controllers.protocols import TaskShape
 from controllers.tasks import GymTask
 from service.collection import LocalCollector, ProcessCollector
 from service.guide_q_store import load_or_fit
+from service.protocol import EpisodeDims
+from service.zenoh_collection import WorkerOptions, ZenohCollector
 
 DEFAULT_JOB: dict[str, Any] = {
     "task": "FetchReach-v4",
@@ -81,9 +83,13 @@ def start_run(
     resume: bool = False,
     overrides: dict[str, Any] | None = None,
     on_progress: Callable[[Progress], None] | None = None,
+    workers: WorkerOptions | None = None,
 ) -> tuple[Trainer, bool]:
     """Build the trainer of a new or resumed run. Nothing is written before every check
-    has passed, so a bad request leaves an existing run directory as it was."""
+    has passed, so a bad request leaves an existing run directory as it was.
+
+    With ``workers``, episodes are collected by simulator workers over Zenoh (local
+    processes, remote machines, or both); the results are those of local collection."""
     if resume:
         run = RunDirectory.open(run_dir)
         cfg = resolve_resume(run.load_config(), dict(overrides or {}))
@@ -105,8 +111,21 @@ def start_run(
         run.write_config(cfg)
     guide_q = _guide_q_for(run, cfg, task, info.shape, guide) if cfg.uses_guide_q else None
     # Started last, so that no check above can leave a collector process behind.
-    collector: LocalCollector | ProcessCollector
-    if cfg.schedule.overlap:
+    collector: LocalCollector | ProcessCollector | ZenohCollector
+    if workers is not None:
+        # Workers collect while this process trains, so with --overlap they serve as
+        # the overlapped collector too.
+        collector = ZenohCollector(
+            cfg.task,
+            cfg.seed,
+            cfg.exploration,
+            EpisodeDims(info.shape.obs_dim, info.shape.goal_dim, info.shape.act_dim),
+            workers,
+            test_set_size=cfg.schedule.test_set_size,
+            episode_steps_hint=info.max_episode_steps,
+            work_dir=run.path / "workers",
+        )
+    elif cfg.schedule.overlap:
         collector = ProcessCollector(
             cfg.task, cfg.seed, cfg.exploration, cfg.schedule.test_set_size
         )

@@ -1,0 +1,261 @@
+"""The simulator worker: runs the episode loop for a learner it reaches over Zenoh.
+
+``shepherd worker --connect tcp/HOST:PORT --token-file job.token`` on any machine, or
+spawned by the learner on this one (``shepherd train --workers N``): the same code. The
+worker declares a liveliness token, sends an authenticated heartbeat every quarter lease,
+and runs what it is assigned, one whole episode at a time, each sent back as soon as it
+ends; an episode cut short by the worker's end is never sent.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import queue
+import signal
+import socket
+import sys
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from agent.config import ExplorationConfig
+from agent.policy import PolicySnapshot
+from agent.rollout import episode_seeds, run_episode
+from service.protocol import (
+    POLICY_CACHE_SIZE,
+    Assign,
+    EpisodeResult,
+    Heartbeat,
+    JobKeys,
+    JobToken,
+    ProtocolError,
+    RejectLog,
+    Stop,
+    check_endpoint,
+    check_name,
+    decode,
+    encode,
+    zenoh_config,
+)
+
+if TYPE_CHECKING:
+    from controllers.tasks import GymTask
+
+log = logging.getLogger("shepherd.worker")
+
+
+@dataclass
+class WorkerStats:
+    episodes: int = 0
+    assignments: int = 0
+    rejected: dict[str, int] = field(default_factory=dict)
+
+
+class Worker:
+    """One worker's state: its policies by digest, its tasks by env id, its counters."""
+
+    def __init__(self, session: Any, token: JobToken, worker_id: str) -> None:
+        self.session = session
+        self.token = token
+        self.worker_id = check_name(worker_id, "worker id")
+        self.keys = JobKeys(token.job)
+        self.rejects = RejectLog(log)
+        self.stats = WorkerStats()
+        self.policies: OrderedDict[str, PolicySnapshot] = OrderedDict()
+        self.tasks: dict[str, GymTask] = {}
+        self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
+        self._out_key = self.keys.from_worker(self.worker_id)
+        self._publisher = session.declare_publisher(self._out_key)
+
+    def on_sample(self, sample: Any) -> None:
+        """Zenoh's callback thread only queues; the main thread decodes and works."""
+        self.inbox.put((str(sample.key_expr), sample.payload.to_bytes()))
+
+    def send(self, message: EpisodeResult | Heartbeat) -> None:
+        self._publisher.put(encode(self._out_key, self.token.secret, self.token.job, message))
+
+    def heartbeat(self) -> None:
+        self.send(Heartbeat(self.worker_id, self.stats.episodes))
+
+    def receive(self, key: str, data: bytes) -> Assign | Stop | None:
+        try:
+            message = decode(key, self.token.secret, self.token.job, data)
+        except ProtocolError as exc:
+            self.rejects.reject(exc.reason, key, exc.detail)
+            return None
+        if isinstance(message, Assign | Stop):
+            return message
+        self.rejects.reject("unexpected", key, f"a {type(message).__name__} sent to a worker")
+        return None
+
+    def run(self, assign: Assign, stop: threading.Event) -> None:
+        """Run an assignment's episodes in order, sending each whole one as it ends."""
+        if assign.policy is not None:
+            self.policies[assign.policy_digest] = assign.policy
+            while len(self.policies) > POLICY_CACHE_SIZE:
+                self.policies.popitem(last=False)
+        policy = self.policies.get(assign.policy_digest)
+        if policy is None:
+            log.error("assignment %d names policy %s, which this worker does not hold",
+                      assign.request_id, assign.policy_digest)  # fmt: skip
+            return
+        self.policies.move_to_end(assign.policy_digest)
+        task = self.tasks.get(assign.task)
+        if task is None:
+            # Imported here: the CLI builds its parser from this module, and gymnasium
+            # is slow to import for commands that do not need it.
+            from controllers.tasks import GymTask
+
+            task = self.tasks[assign.task] = GymTask(assign.task)
+        exploration = ExplorationConfig(**assign.exploration)
+        self.stats.assignments += 1
+        for i, episode_id in enumerate(assign.episode_ids):
+            if stop.is_set():
+                return
+            if assign.kind == "train":
+                reset_seed, rng = episode_seeds(assign.run_seed, episode_id)
+                episode = run_episode(
+                    task,
+                    policy,
+                    episode_id=episode_id,
+                    reset_seed=reset_seed,
+                    policy_version=assign.policy_version,
+                    exploration=exploration,
+                    rng=rng,
+                )
+            else:
+                episode = run_episode(
+                    task,
+                    policy,
+                    episode_id=episode_id,
+                    reset_seed=assign.reset_seeds[i],
+                    policy_version=assign.policy_version,
+                )
+            self.send(EpisodeResult(self.worker_id, assign.request_id, episode))
+            self.stats.episodes += 1
+
+
+def _beat(worker: Worker, period_s: float, stop: threading.Event) -> None:
+    """Heartbeats from their own thread, so that a long episode does not look like a
+    dead worker; a stopped process (SIGSTOP) stops these too, and its lease runs out."""
+    while not stop.wait(period_s):
+        try:
+            worker.heartbeat()
+        except Exception as exc:  # a closing session; the main loop ends the worker
+            log.debug("heartbeat failed: %s", exc)
+
+
+def serve(
+    connect: list[str],
+    token: JobToken,
+    worker_id: str,
+    stop: threading.Event,
+    *,
+    lease_s: float = 5.0,
+    parent_pid: int | None = None,
+) -> WorkerStats:
+    """Serve the job until a ``Stop`` arrives, ``stop`` is set, or (for a worker spawned
+    by a learner) the parent process is gone."""
+    import zenoh
+
+    with zenoh.open(zenoh_config("client", connect=connect, lease_s=lease_s)) as session:
+        worker = Worker(session, token, worker_id)
+        keys = worker.keys
+        subscriptions = [
+            session.declare_subscriber(keys.work(worker_id), worker.on_sample),
+            session.declare_subscriber(keys.control, worker.on_sample),
+        ]
+        alive = session.liveliness().declare_token(keys.alive(worker_id))
+        worker.heartbeat()
+        beats = threading.Thread(
+            target=_beat, args=(worker, lease_s / 4, stop), daemon=True, name="heartbeat"
+        )
+        beats.start()
+        log.info("worker %s serving job %s via %s", worker_id, token.job, ", ".join(connect))
+        try:
+            while not stop.is_set():
+                if parent_pid is not None and os.getppid() != parent_pid:
+                    log.info("the learner that spawned this worker is gone")
+                    break
+                try:
+                    key, data = worker.inbox.get(timeout=0.5)
+                except queue.Empty:
+                    continue
+                message = worker.receive(key, data)
+                if isinstance(message, Stop):
+                    log.info("the learner ended the job")
+                    break
+                if isinstance(message, Assign):
+                    worker.run(message, stop)
+        finally:
+            stop.set()
+            beats.join(timeout=lease_s)
+            alive.undeclare()
+            for sub in subscriptions:
+                sub.undeclare()
+    worker.stats.rejected = worker.rejects.snapshot()
+    return worker.stats
+
+
+def default_worker_id() -> str:
+    host = "".join(c if c.isalnum() or c in "_-" else "-" for c in socket.gethostname())
+    return f"{host[:40]}-{os.getpid()}"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--connect",
+        action="append",
+        required=True,
+        metavar="ENDPOINT",
+        help="the learner's or a Zenoh router's endpoint, e.g. tcp/10.0.0.5:7447 (repeatable)",
+    )
+    parser.add_argument(
+        "--token-file", required=True, help="the job's token file (written by the learner)"
+    )
+    parser.add_argument("--worker-id", help="a unique name (default: HOSTNAME-PID)")
+    parser.add_argument(
+        "--lease", type=float, default=5.0, help="seconds of silence after which the "
+        "learner counts this worker lost (default 5; use the learner's value)",
+    )  # fmt: skip
+    parser.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
+
+
+def main_from_args(args: argparse.Namespace) -> int:
+    """``shepherd worker``: bad input raises ``ValueError`` with one line naming it."""
+    endpoints = [check_endpoint(e) for e in args.connect]
+    token = JobToken.read(Path(args.token_file))
+    worker_id = check_name(args.worker_id or default_worker_id(), "--worker-id")
+    if args.lease <= 0:
+        raise ValueError("--lease must be positive")
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    started = time.monotonic()
+    stats = serve(endpoints, token, worker_id, stop, lease_s=args.lease, parent_pid=args.parent_pid)
+    log.info("worker %s done: %d episodes in %d assignments over %.0f s; rejected %s",
+             worker_id, stats.episodes, stats.assignments, time.monotonic() - started,
+             stats.rejected or "none")  # fmt: skip
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of a worker spawned by a learner: no CLI imports, so no torch."""
+    parser = argparse.ArgumentParser(prog="shepherd worker")
+    add_arguments(parser)
+    try:
+        return main_from_args(parser.parse_args(argv))
+    except ValueError as exc:
+        print(f"shepherd worker: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,523 @@
+"""The Zenoh protocol between the learner and its simulator workers.
+
+Every message is one frame::
+
+    b"SHPD" | u16 protocol version | 32-byte HMAC-SHA256 | u32 header length | header | body
+
+The header is a small JSON object (message type, job, sender, ids, and for each array its
+name, dtype and shape); the body is the arrays' raw bytes, one after another. The MAC
+covers the key expression the frame was published on and everything after the MAC, keyed
+with the job's secret, so a frame without the secret, or replayed onto another key, is
+refused. Episodes travel as all the fields of ``agent.episode.Episode``, read generically
+from the dataclass: a field added to ``Episode`` passes through without a protocol change,
+as long as learner and workers run the same code (a mismatch is refused, and named).
+
+Key expressions, under one job's namespace ``shepherd/<job>``:
+
+- ``worker/<id>``: each worker's liveliness token;
+- ``worker/<id>/work``: the learner's ``Assign`` messages to that worker;
+- ``from/<id>``: a worker's ``EpisodeResult`` and ``Heartbeat`` messages;
+- ``control``: the learner's ``Stop`` to every worker when the job ends.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import hmac
+import json
+import logging
+import math
+import re
+import secrets
+import struct
+import threading
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agent.episode import Episode
+from agent.policy import PolicySnapshot
+
+PROTOCOL_VERSION = 1
+MAGIC = b"SHPD"
+_PREFIX = struct.Struct("<4sH32sI")
+MAX_HEADER_BYTES = 1 << 20
+NAME_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+"""Job and worker ids: no '/', '*' or '$', so they cannot widen a key expression."""
+ALLOWED_DTYPES = frozenset(
+    {"bool", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "uint64",
+     "float16", "float32", "float64"}
+)  # fmt: skip
+"""Plain numeric dtypes only: an object dtype in a frame could not be read without pickle."""
+POLICY_CACHE_SIZE = 4
+"""Policies a worker keeps by digest; the learner resends one a worker may have dropped."""
+
+log = logging.getLogger(__name__)
+
+
+class ProtocolError(ValueError):
+    """A frame that is refused; ``reason`` is the counter it is reported under."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+# -- keys -------------------------------------------------------------------------------
+
+
+def check_name(name: str, what: str) -> str:
+    if not NAME_PATTERN.match(name):
+        raise ValueError(f"{what} '{name}' must be 1-64 letters, digits, '_' or '-'")
+    return name
+
+
+@dataclass(frozen=True)
+class JobKeys:
+    """The key expressions of one job."""
+
+    job: str
+
+    def __post_init__(self) -> None:
+        check_name(self.job, "job id")
+
+    @property
+    def root(self) -> str:
+        return f"shepherd/{self.job}"
+
+    def alive(self, worker: str) -> str:
+        return f"{self.root}/worker/{worker}"
+
+    @property
+    def alive_all(self) -> str:
+        return f"{self.root}/worker/*"
+
+    def work(self, worker: str) -> str:
+        return f"{self.root}/worker/{worker}/work"
+
+    def from_worker(self, worker: str) -> str:
+        return f"{self.root}/from/{worker}"
+
+    @property
+    def from_all(self) -> str:
+        return f"{self.root}/from/*"
+
+    @property
+    def control(self) -> str:
+        return f"{self.root}/control"
+
+    def worker_of(self, key: str, prefix: str) -> str | None:
+        """The worker id in ``<root>/<prefix>/<id>``, or None for any other key."""
+        head = f"{self.root}/{prefix}/"
+        if not key.startswith(head):
+            return None
+        rest = key[len(head) :]
+        return rest if NAME_PATTERN.match(rest) else None
+
+
+# -- the job token ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class JobToken:
+    """What a worker needs to join a job: its namespace and its secret."""
+
+    job: str
+    secret: bytes
+
+    @classmethod
+    def new(cls, job: str | None = None) -> JobToken:
+        return cls(check_name(job or secrets.token_hex(6), "job id"), secrets.token_bytes(32))
+
+    def dumps(self) -> str:
+        return json.dumps({"shepherd_job": self.job, "secret": self.secret.hex()}) + "\n"
+
+    @classmethod
+    def loads(cls, text: str, source: str = "token") -> JobToken:
+        try:
+            data = json.loads(text)
+            job, secret = data["shepherd_job"], bytes.fromhex(data["secret"])
+        except (ValueError, KeyError, TypeError):
+            raise ValueError(f"{source} is not a Shepherd job token") from None
+        if len(secret) < 16:
+            raise ValueError(f"{source}: the secret is shorter than 16 bytes")
+        return cls(check_name(str(job), f"{source}: job id"), secret)
+
+    def write(self, path: Path) -> Path:
+        """Written readable by its owner only: the secret admits workers to the job."""
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.touch(mode=0o600, exist_ok=True)
+        path.chmod(0o600)
+        path.write_text(self.dumps())
+        return path
+
+    @classmethod
+    def read(cls, path: Path) -> JobToken:
+        try:
+            text = path.read_text()
+        except OSError as exc:
+            raise ValueError(f"cannot read token file '{path}': {exc.strerror}") from None
+        return cls.loads(text, f"token file '{path}'")
+
+
+# -- Zenoh configuration ----------------------------------------------------------------
+
+
+def zenoh_config(
+    mode: str,
+    *,
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+    lease_s: float = 5.0,
+) -> Any:
+    """The one connection config of learner and workers: no multicast scouting, explicit
+    endpoints, and a transport lease short enough that a stopped peer is noticed."""
+    import zenoh
+
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps(mode))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("listen/endpoints", json.dumps(listen or []))
+    config.insert_json5("connect/endpoints", json.dumps(connect or []))
+    config.insert_json5("transport/link/tx/lease", str(max(500, int(lease_s * 1000))))
+    return config
+
+
+def check_endpoint(endpoint: str) -> str:
+    """A Zenoh locator such as ``tcp/127.0.0.1:7447``; anything else is a user error."""
+    if not re.match(r"^(tcp|udp|tls|quic|ws)/[^\s/]+:\d{1,5}$", endpoint):
+        raise ValueError(f"endpoint '{endpoint}' is not of the form tcp/HOST:PORT")
+    return endpoint
+
+
+# -- messages ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Assign:
+    """Learner -> worker: run these episodes of request ``request_id`` with this policy.
+
+    Training episodes (``kind == "train"``) are seeded by ``(run_seed, episode_id)``;
+    evaluation episodes run noiselessly from ``reset_seeds``, one per episode id. The
+    policy's weights travel with the first assignment that uses them (``policy`` is None
+    when the worker already holds ``policy_digest``)."""
+
+    sender: str
+    request_id: int
+    kind: str
+    task: str
+    run_seed: int
+    exploration: dict[str, float]
+    policy_version: int
+    policy_digest: str
+    episode_ids: list[int]
+    reset_seeds: list[int]
+    policy: PolicySnapshot | None = None
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """Worker -> learner: one whole episode of request ``request_id``."""
+
+    sender: str
+    request_id: int
+    episode: Episode
+
+
+@dataclass(frozen=True)
+class Heartbeat:
+    """Worker -> learner, every quarter lease: alive, authenticated, and how busy."""
+
+    sender: str
+    episodes_done: int
+
+
+@dataclass(frozen=True)
+class Stop:
+    """Learner -> workers: the job is over."""
+
+    sender: str
+
+
+Message = Assign | EpisodeResult | Heartbeat | Stop
+
+
+def policy_digest(policy: PolicySnapshot) -> str:
+    """A content hash: the version stays 0 until the first update while the normaliser
+    statistics already change, so a worker caches snapshots by digest, not by version."""
+    h = hashlib.sha256()
+    for name, array in sorted(policy.to_arrays().items()):
+        a = np.asarray(array)  # tobytes() is C order; ascontiguousarray would make 0-d arrays 1-d
+        h.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()[:32]
+
+
+def _episode_kinds() -> dict[str, str]:
+    """Episode field -> "array" or the annotation, read from the dataclass itself."""
+    return {
+        f.name: "array" if "ndarray" in str(f.type) else str(f.type)
+        for f in dataclasses.fields(Episode)
+    }
+
+
+def _frame(key: str, secret: bytes, header: dict[str, Any], arrays: dict[str, np.ndarray]) -> bytes:
+    specs, chunks = [], []
+    for name, array in arrays.items():
+        a = np.asarray(array)  # tobytes() is C order; ascontiguousarray would make 0-d arrays 1-d
+        if a.dtype.name not in ALLOWED_DTYPES:
+            raise TypeError(f"array '{name}' has dtype {a.dtype}, not a plain numeric one")
+        specs.append([name, a.dtype.name, list(a.shape)])
+        chunks.append(a.tobytes())
+    header = {**header, "arrays": specs}
+    head = json.dumps(header, separators=(",", ":")).encode()
+    rest = struct.pack("<I", len(head)) + head + b"".join(chunks)
+    version = struct.pack("<H", PROTOCOL_VERSION)
+    mac = hmac.new(secret, key.encode() + b"\0" + version + rest, hashlib.sha256).digest()
+    return MAGIC + version + mac + rest
+
+
+def encode(key: str, secret: bytes, job: str, message: Message) -> bytes:
+    """The frame of ``message``, to be published on ``key``."""
+    header: dict[str, Any] = {"job": job, "sender": message.sender}
+    arrays: dict[str, np.ndarray] = {}
+    if isinstance(message, Assign):
+        header.update(
+            type="assign",
+            request_id=message.request_id,
+            kind=message.kind,
+            task=message.task,
+            run_seed=message.run_seed,
+            exploration=message.exploration,
+            policy_version=message.policy_version,
+            policy_digest=message.policy_digest,
+            episode_ids=message.episode_ids,
+            reset_seeds=message.reset_seeds,
+        )
+        if message.policy is not None:
+            arrays = {f"policy.{k}": v for k, v in message.policy.to_arrays().items()}
+    elif isinstance(message, EpisodeResult):
+        scalars: dict[str, Any] = {}
+        for name, kind in _episode_kinds().items():
+            value = getattr(message.episode, name)
+            if kind == "array":
+                arrays[name] = value
+            else:
+                scalars[name] = value.item() if isinstance(value, np.generic) else value
+        header.update(type="episode", request_id=message.request_id, fields=scalars)
+    elif isinstance(message, Heartbeat):
+        header.update(type="heartbeat", episodes_done=message.episodes_done)
+    elif isinstance(message, Stop):
+        header.update(type="stop")
+    else:
+        raise TypeError(f"not a protocol message: {type(message).__name__}")
+    return _frame(key, secret, header, arrays)
+
+
+def _read_arrays(specs: list[Any], data: bytes, offset: int) -> dict[str, np.ndarray]:
+    """The arrays a header lists, read from the body that starts at ``offset``."""
+    arrays: dict[str, np.ndarray] = {}
+    for spec in specs:
+        try:
+            name, dtype, shape = spec
+            shape = tuple(int(d) for d in shape)
+        except (TypeError, ValueError):
+            raise ProtocolError("malformed", f"bad array spec {spec!r}") from None
+        if (
+            not isinstance(name, str)
+            or not isinstance(dtype, str)
+            or dtype not in ALLOWED_DTYPES
+            or any(d < 0 for d in shape)
+            or name in arrays
+        ):
+            raise ProtocolError("malformed", f"bad array spec {spec!r}")
+        nbytes = math.prod(shape) * np.dtype(dtype).itemsize  # Python ints: no overflow
+        if offset + nbytes > len(data):
+            raise ProtocolError("malformed", f"array '{name}' runs past the end of the frame")
+        arrays[str(name)] = (
+            np.frombuffer(
+                data, dtype=dtype, count=nbytes // np.dtype(dtype).itemsize, offset=offset
+            )
+            .reshape(shape)
+            .copy()
+        )
+        offset += nbytes
+    if offset != len(data):
+        raise ProtocolError("malformed", f"{len(data) - offset} bytes after the last array")
+    return arrays
+
+
+def _unframe(key: str, secret: bytes, data: bytes) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    if len(data) < _PREFIX.size:
+        raise ProtocolError("malformed", f"{len(data)} bytes is shorter than a frame's prefix")
+    magic, version, mac, head_len = _PREFIX.unpack_from(data)
+    if magic != MAGIC:
+        raise ProtocolError("malformed", "not a Shepherd frame")
+    if version != PROTOCOL_VERSION:
+        raise ProtocolError("version", f"protocol version {version}, expected {PROTOCOL_VERSION}")
+    signed = key.encode() + b"\0" + data[4:6] + data[38:]
+    if not hmac.compare_digest(mac, hmac.new(secret, signed, hashlib.sha256).digest()):
+        raise ProtocolError("auth", "the MAC does not match the job's secret")
+    if head_len > MAX_HEADER_BYTES or _PREFIX.size + head_len > len(data):
+        raise ProtocolError("malformed", f"header length {head_len} does not fit the frame")
+    try:
+        header = json.loads(data[_PREFIX.size : _PREFIX.size + head_len])
+    except (ValueError, UnicodeDecodeError):
+        raise ProtocolError("malformed", "the header is not JSON") from None
+    if not isinstance(header, dict) or not isinstance(header.get("arrays"), list):
+        raise ProtocolError("malformed", "the header is not an object with an array list")
+    return header, _read_arrays(header["arrays"], data, _PREFIX.size + head_len)
+
+
+def _field(header: dict[str, Any], name: str, kind: type | tuple[type, ...]) -> Any:
+    value = header.get(name)
+    if not isinstance(value, kind) or (isinstance(value, bool) and kind is int):
+        raise ProtocolError("malformed", f"field '{name}' is missing or not {kind}")
+    return value
+
+
+def _int_list(header: dict[str, Any], name: str) -> list[int]:
+    values = _field(header, name, list)
+    if not all(isinstance(v, int) and not isinstance(v, bool) for v in values):
+        raise ProtocolError("malformed", f"field '{name}' is not a list of integers")
+    return values
+
+
+def _decode_episode(header: dict[str, Any], arrays: dict[str, np.ndarray]) -> Episode:
+    kinds = _episode_kinds()
+    scalars = _field(header, "fields", dict)
+    got = set(arrays) | set(scalars)
+    if got != set(kinds):
+        missing, extra = sorted(set(kinds) - got), sorted(got - set(kinds))
+        raise ProtocolError(
+            "invalid", f"episode fields differ from this Episode: missing {missing}, extra {extra}"
+        )
+    values: dict[str, Any] = {}
+    for name, kind in kinds.items():
+        if kind == "array":
+            if name not in arrays:
+                raise ProtocolError("invalid", f"episode field '{name}' must be an array")
+            values[name] = arrays[name]
+            continue
+        value = scalars.get(name)
+        ok = {
+            "int": isinstance(value, int) and not isinstance(value, bool),
+            "bool": isinstance(value, bool),
+            "float": isinstance(value, int | float) and not isinstance(value, bool),
+        }.get(kind, not isinstance(value, dict | list))
+        if name not in scalars or not ok:
+            raise ProtocolError("invalid", f"episode field '{name}' is not a {kind}")
+        values[name] = float(value) if kind == "float" else value
+    return Episode(**values)
+
+
+def decode(key: str, secret: bytes, job: str, data: bytes) -> Message:
+    """The message in a frame received on ``key``; ``ProtocolError`` names why not."""
+    try:
+        return _decode(key, secret, job, data)
+    except ProtocolError:
+        raise
+    except Exception as exc:  # a frame is untrusted input: no surprise in it may escape
+        raise ProtocolError("malformed", f"{type(exc).__name__}: {exc}") from None
+
+
+def _decode(key: str, secret: bytes, job: str, data: bytes) -> Message:
+    header, arrays = _unframe(key, secret, data)
+    if header.get("job") != job:
+        raise ProtocolError("foreign", f"a frame of job {header.get('job')!r}, not {job!r}")
+    sender = _field(header, "sender", str)
+    kind = header.get("type")
+    if kind == "episode":
+        request_id = _field(header, "request_id", int)
+        return EpisodeResult(sender, request_id, _decode_episode(header, arrays))
+    if kind == "heartbeat":
+        return Heartbeat(sender, _field(header, "episodes_done", int))
+    if kind == "stop":
+        return Stop(sender)
+    if kind == "assign":
+        policy = None
+        if arrays:
+            try:
+                policy = PolicySnapshot.from_arrays(
+                    {k.removeprefix("policy."): v for k, v in arrays.items()}
+                )
+            except (KeyError, ValueError, TypeError) as exc:
+                raise ProtocolError(
+                    "invalid", f"the policy's arrays are incomplete: {exc}"
+                ) from None
+        exploration = _field(header, "exploration", dict)
+        return Assign(
+            sender=sender,
+            request_id=_field(header, "request_id", int),
+            kind=_field(header, "kind", str),
+            task=_field(header, "task", str),
+            run_seed=_field(header, "run_seed", int),
+            exploration={str(k): float(v) for k, v in exploration.items()},
+            policy_version=_field(header, "policy_version", int),
+            policy_digest=_field(header, "policy_digest", str),
+            episode_ids=_int_list(header, "episode_ids"),
+            reset_seeds=_int_list(header, "reset_seeds"),
+            policy=policy,
+        )
+    raise ProtocolError("malformed", f"unknown message type {kind!r}")
+
+
+@dataclass(frozen=True)
+class EpisodeDims:
+    """The sizes a task's episodes must have."""
+
+    obs_dim: int
+    goal_dim: int
+    act_dim: int
+
+
+def check_episode(episode: Episode, dims: EpisodeDims) -> None:
+    """Refuse an episode the replay buffer could not take: wrong shapes, non-finite values."""
+    t = len(episode.actions)
+    expected = {
+        "obs": (t + 1, dims.obs_dim),
+        "achieved_goal": (t + 1, dims.goal_dim),
+        "desired_goal": (t, dims.goal_dim),
+        "actions": (t, dims.act_dim),
+        "rewards": (t,),
+    }
+    if t < 1:
+        raise ProtocolError("invalid", "an episode with no steps")
+    for name, shape in expected.items():
+        array = getattr(episode, name)
+        if array.shape != shape:
+            raise ProtocolError("invalid", f"episode {name} has shape {array.shape}, not {shape}")
+        if array.dtype.kind != "f" or not np.isfinite(array).all():
+            raise ProtocolError("invalid", f"episode {name} is not finite floats")
+
+
+class RejectLog:
+    """Counts refused frames by reason and logs the first few of each, then every 100th,
+    so that a flood of bad frames neither goes unseen nor fills the log."""
+
+    def __init__(self, logger: logging.Logger, first: int = 5) -> None:
+        self.counts: Counter[str] = Counter()
+        self._logger = logger
+        self._first = first
+        self._lock = threading.Lock()
+
+    def reject(self, reason: str, key: str, detail: str) -> None:
+        with self._lock:
+            self.counts[reason] += 1
+            n = self.counts[reason]
+        if n <= self._first or n % 100 == 0:
+            self._logger.warning("rejected frame #%d (%s) on %s: %s", n, reason, key, detail)
+
+    def snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self.counts)
+
+    @property
+    def total(self) -> int:
+        with self._lock:
+            return sum(self.counts.values())
