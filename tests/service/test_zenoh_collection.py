@@ -1,0 +1,137 @@
+"""ZenohCollector with real worker processes on loopback and real MuJoCo: the episodes of
+local collection, whole training runs equal to local ones, and the CLI's worker command."""
+
+import json
+
+import numpy as np
+import pytest
+
+from agent.config import ExplorationConfig
+from agent.learner import Learner
+from controllers.tasks import GymTask
+from service.collection import LocalCollector
+from service.jobs import start_run
+from service.protocol import EpisodeDims
+from service.zenoh_collection import WorkerOptions, ZenohCollector
+from tests.conftest import tiny_config
+
+TASK = "FetchReach-v4"
+TIMING = {"wall_time", "steps_per_second", "train_seconds"}
+
+
+@pytest.fixture(scope="module")
+def shape():
+    return GymTask(TASK).info().shape
+
+
+@pytest.fixture(scope="module")
+def policy(shape):
+    return Learner(tiny_config(), shape).snapshot()
+
+
+def collector(shape, tmp_path, **options):
+    return ZenohCollector(
+        TASK, 3, ExplorationConfig(), EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
+        WorkerOptions(**{"local": 2, "timeout_s": 60, **options}), test_set_size=4,
+        episode_steps_hint=50, work_dir=tmp_path,
+    )  # fmt: skip
+
+
+def assert_same(got, expected):
+    assert [e.episode_id for e in got] == [e.episode_id for e in expected]
+    for a, b in zip(got, expected, strict=True):
+        np.testing.assert_array_equal(a.obs, b.obs)
+        np.testing.assert_array_equal(a.actions, b.actions)
+        np.testing.assert_array_equal(a.rewards, b.rewards)
+        assert a.policy_version == b.policy_version and a.success == b.success
+
+
+def test_workers_return_exactly_what_local_collection_does(shape, policy, tmp_path):
+    local = LocalCollector(GymTask(TASK), 3, ExplorationConfig(), test_set_size=4)
+    z = collector(shape, tmp_path)
+    try:
+        assert len(z.report()["live_workers"]) == 2
+        pending = z.submit(policy, 10, 300)
+        evaluation = z.evaluate(policy)  # asked while the round is still running
+        episodes = pending.result()
+        report = z.report()
+    finally:
+        z.close()
+    assert_same(episodes, local.collect(policy, 10, 300))
+    assert [e.episode_id for e in episodes] == list(range(10, 16))
+    assert_same(evaluation, local.evaluate(policy))
+    assert sorted(report["episodes_by_worker"].values()) == [5, 5]  # 6 + 4 spread evenly
+    assert report["rejected"] == {} and report["lost_workers"] == {}
+    # Local workers exit when the job ends.
+    assert z.worker_pids() == {}
+
+
+def learning_rows(run_dir):
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
+
+
+def test_a_run_on_workers_equals_the_local_run_of_the_same_seed(tmp_path):
+    cfg = tiny_config(steps=300)
+    local, _ = start_run(tmp_path / "local", cfg)
+    local.train()
+    local.close()
+    remote, _ = start_run(tmp_path / "remote", cfg, workers=WorkerOptions(local=2, timeout_s=60))
+    try:
+        remote.train()
+        report = remote.collector.report()  # type: ignore[attr-defined]
+    finally:
+        remote.close()
+    assert learning_rows(tmp_path / "remote") == learning_rows(tmp_path / "local")
+    assert sum(report["episodes_by_worker"].values()) == 6 + 2 * 3  # 6 training + 2 evals of 3
+    assert (tmp_path / "remote" / "workers" / "job.token").exists()
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--connect", "localhost", "--token-file", "x"], "is not of the form tcp/HOST:PORT"),
+        (["--connect", "tcp/127.0.0.1:7447", "--token-file", "{tmp}/no"], "cannot read token file"),
+        (
+            ["--connect", "tcp/127.0.0.1:7447", "--token-file", "{tmp}/bad.token"],
+            "is not a Shepherd job token",
+        ),
+        (
+            [
+                "--connect",
+                "tcp/127.0.0.1:7447",
+                "--token-file",
+                "{tmp}/job.token",
+                "--worker-id",
+                "a/b",
+            ],
+            "--worker-id 'a/b' must be",
+        ),
+    ],
+)
+def test_shepherd_worker_names_bad_input_in_one_line(tmp_path, capsys, argv, message):
+    from clients.cli import main
+    from service.protocol import JobToken
+
+    (tmp_path / "bad.token").write_text("{}")
+    JobToken.new().write(tmp_path / "job.token")
+    assert main(["worker", *(a.format(tmp=tmp_path) for a in argv)]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], lines
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--workers", "-1"], "--workers must be 0 or more"),
+        (["--workers", "1", "--listen", "127.0.0.1:7447"], "is not of the form tcp/HOST:PORT"),
+        (["--workers", "1", "--worker-lease", "0"], "--worker-lease must be positive"),
+    ],
+)
+def test_shepherd_train_names_bad_worker_flags_in_one_line(tmp_path, capsys, argv, message):
+    from clients.cli import main
+
+    assert main(["train", "--run-dir", str(tmp_path / "run"), *argv]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], lines
+    assert not (tmp_path / "run").exists()
