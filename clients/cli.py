@@ -140,6 +140,15 @@ def _workers_line(report: dict[str, Any]) -> str:
     )
 
 
+def cmd_router(args: argparse.Namespace) -> int:
+    from clients.router import main_from_args
+
+    try:
+        return main_from_args(args)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
 def cmd_worker(args: argparse.Namespace) -> int:
     from clients.worker import main_from_args
 
@@ -385,6 +394,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_arguments(worker)
     worker.set_defaults(func=cmd_worker)
+
+    router = sub.add_parser(
+        "router", help="a Zenoh router for a learner and workers on several machines"
+    )
+    from clients import router as router_module
+
+    router_module.add_arguments(router)
+    router.set_defaults(func=cmd_router)
 
     guide = sub.add_parser("guide", help="guiding controllers")
     guide_sub = guide.add_subparsers(dest="guide_command", required=True)

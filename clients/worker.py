@@ -150,6 +150,28 @@ def _beat(worker: Worker, period_s: float, stop: threading.Event) -> None:
             log.debug("heartbeat failed: %s", exc)
 
 
+def _orphaned(parent_pid: int | None) -> bool:
+    return parent_pid is not None and os.getppid() != parent_pid
+
+
+def _open(connect: list[str], lease_s: float, stop: threading.Event, parent_pid: int | None) -> Any:
+    """A Zenoh session, retried every second until the learner or router answers: a worker
+    may be started before its learner. Our own retries, not Zenoh's blocking ones, so that
+    SIGTERM still ends a worker that is waiting."""
+    import zenoh
+
+    warned = False
+    while not stop.is_set() and not _orphaned(parent_pid):
+        try:
+            return zenoh.open(zenoh_config("client", connect=connect, lease_s=lease_s))
+        except zenoh.ZError as exc:
+            if not warned:
+                log.info("waiting for %s (%s)", ", ".join(connect), exc)
+                warned = True
+            stop.wait(1.0)
+    return None
+
+
 def serve(
     connect: list[str],
     token: JobToken,
@@ -161,9 +183,10 @@ def serve(
 ) -> WorkerStats:
     """Serve the job until a ``Stop`` arrives, ``stop`` is set, or (for a worker spawned
     by a learner) the parent process is gone."""
-    import zenoh
-
-    with zenoh.open(zenoh_config("client", connect=connect, lease_s=lease_s)) as session:
+    session = _open(connect, lease_s, stop, parent_pid)
+    if session is None:
+        return WorkerStats()
+    with session:
         worker = Worker(session, token, worker_id)
         keys = worker.keys
         subscriptions = [
@@ -179,7 +202,7 @@ def serve(
         log.info("worker %s serving job %s via %s", worker_id, token.job, ", ".join(connect))
         try:
             while not stop.is_set():
-                if parent_pid is not None and os.getppid() != parent_pid:
+                if _orphaned(parent_pid):
                     log.info("the learner that spawned this worker is gone")
                     break
                 try:

@@ -176,7 +176,8 @@ def zenoh_config(
     lease_s: float = 5.0,
 ) -> Any:
     """The one connection config of learner and workers: no multicast scouting, explicit
-    endpoints, and a transport lease short enough that a stopped peer is noticed."""
+    endpoints, and a transport lease of twice the learner's worker lease: a stopped worker
+    is noticed by its silence first (and banned), before Zenoh drops its token."""
     import zenoh
 
     config = zenoh.Config()
@@ -184,7 +185,7 @@ def zenoh_config(
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("listen/endpoints", json.dumps(listen or []))
     config.insert_json5("connect/endpoints", json.dumps(connect or []))
-    config.insert_json5("transport/link/tx/lease", str(max(500, int(lease_s * 1000))))
+    config.insert_json5("transport/link/tx/lease", str(max(1000, int(2000 * lease_s))))
     return config
 
 

@@ -182,6 +182,11 @@ class ZenohCollector:
         self._episodes_by_worker: Counter[str] = Counter()
         self._workers: dict[str, _Worker] = {}
         self._lost: dict[str, str] = {}
+        """Every worker lost so far, with why."""
+        self._banned: set[str] = set()
+        """Workers lost by silence or exit: never trusted again, whatever they send."""
+        self._stale: dict[str, set[tuple[int, int]]] = {}
+        """The unfinished work of workers that left, refused if they come back with it."""
         self._requests: dict[int, _Request] = {}
         self._next_request = 0
         self._events: queue.Queue[tuple[Any, ...]] = queue.Queue()
@@ -286,6 +291,7 @@ class ZenohCollector:
             return {
                 "live_workers": sorted(w.worker_id for w in self._workers.values() if w.live),
                 "lost_workers": dict(self._lost),
+                "untrusted_workers": sorted(self._banned),
                 "episodes_by_worker": dict(self._episodes_by_worker),
                 "rejected": self.rejects.snapshot(),
                 "discarded": dict(self.discarded),
@@ -338,7 +344,7 @@ class ZenohCollector:
                 continue
             del self._procs[worker_id]
             if worker_id in self._workers:
-                self._lose(worker_id, f"process exited with code {proc.returncode}")
+                self._lose(worker_id, f"process exited with code {proc.returncode}", ban=True)
             if self._respawns_left > 0:
                 self._respawns_left -= 1
                 log.warning("worker %s exited (code %s); starting %s in its place",
@@ -392,6 +398,7 @@ class ZenohCollector:
         if kind == "request":
             request: _Request = event[1]
             self._requests[request.request_id] = request
+            self._maybe_finish(request)  # a round of 0 steps needs no episode
         elif kind == "alive":
             self._on_token(event[1], event[2])
         elif kind == "sample":
@@ -401,14 +408,20 @@ class ZenohCollector:
         if self._closing.is_set():
             return  # workers leave because the job ended: not lost
         worker_id = self.keys.worker_of(key, "worker")
-        if worker_id is None or worker_id in self._lost:
-            if worker_id in self._lost and present:
-                log.info("worker %s is back, but it was lost once: it gets no work", worker_id)
+        if worker_id is None:
+            return
+        if worker_id in self._banned:
+            if present:
+                log.info("worker %s is back, but it went silent once: it gets no work", worker_id)
             return
         if present:
+            if worker_id in self._lost and worker_id not in self._workers:
+                # A router restart or a network cut takes tokens away without any fault of
+                # the worker's: it gets new work, and its old work stays with the others.
+                log.info("worker %s is back after losing its token", worker_id)
             self._workers.setdefault(worker_id, _Worker(worker_id)).token_seen = True
         elif worker_id in self._workers:
-            self._lose(worker_id, "its liveliness token went away")
+            self._lose(worker_id, "its liveliness token went away", ban=False)
 
     def _on_frame(self, key: str, data: bytes) -> None:
         worker_id = self.keys.worker_of(key, "from")
@@ -423,8 +436,8 @@ class ZenohCollector:
         if message.sender != worker_id:
             self.rejects.reject("invalid", key, f"sender {message.sender!r} on another's key")
             return
-        if worker_id in self._lost:
-            self.rejects.reject("lost", key, f"worker {worker_id} was lost; its work is stale")
+        if worker_id in self._banned:
+            self.rejects.reject("lost", key, f"worker {worker_id} went silent; it is not trusted")
             return
         if isinstance(message, Heartbeat):
             beating = self._workers.setdefault(worker_id, _Worker(worker_id))
@@ -436,6 +449,9 @@ class ZenohCollector:
                 self.rejects.reject("unassigned", key, f"an episode from unknown {worker_id}")
                 return
             worker.last_heard = time.monotonic()
+            if (message.request_id, message.episode.episode_id) in self._stale.get(worker_id, ()):
+                self.rejects.reject("stale", key, "work given to others when this worker left")
+                return
             self._accept(key, worker, message)
         else:
             self.rejects.reject("invalid", key, f"a {type(message).__name__} from a worker")
@@ -510,11 +526,16 @@ class ZenohCollector:
     def _check_leases(self, now: float) -> None:
         for worker in list(self._workers.values()):
             if worker.outstanding and now - worker.last_heard > self.options.lease_s:
-                self._lose(worker.worker_id, f"silent for {now - worker.last_heard:.1f} s")
+                self._lose(
+                    worker.worker_id, f"silent for {now - worker.last_heard:.1f} s", ban=True
+                )
 
-    def _lose(self, worker_id: str, why: str) -> None:
+    def _lose(self, worker_id: str, why: str, *, ban: bool) -> None:
+        """Give the worker's unfinished episodes to the others. A worker that went silent
+        while holding work (stopped, hung) is banned: when it wakes, its work is stale."""
         worker = self._workers.pop(worker_id)
         self._lost[worker_id] = why
+        self._stale.setdefault(worker_id, set()).update(worker.outstanding)
         for request_id, eid in worker.outstanding:
             request = self._requests.get(request_id)
             if request is not None and request.in_flight.get(eid) == worker_id:
@@ -522,9 +543,12 @@ class ZenohCollector:
                 bisect.insort(request.todo, eid)
         log.warning("worker %s lost (%s); %d unfinished episodes go to the others",
                     worker_id, why, len(worker.outstanding))  # fmt: skip
+        if not ban:
+            return
+        self._banned.add(worker_id)
         proc = self._procs.get(worker_id)
         if proc is not None and proc.poll() is None:
-            proc.kill()  # a local worker that was lost is not trusted when it wakes
+            proc.kill()  # and the respawn check starts a fresh one in its place
 
     def _dispatch(self) -> None:
         for request in list(self._requests.values()):
@@ -568,6 +592,8 @@ class ZenohCollector:
         self._session.put(key, encode(key, self.token.secret, self.token.job, message))
         if send_policy:
             worker.digests.append(request.digest)
+        stale = self._stale.get(worker.worker_id, set())
         for eid in ids:
             request.in_flight[eid] = worker.worker_id
             worker.outstanding.add((request.request_id, eid))
+            stale.discard((request.request_id, eid))  # given back to it: no longer stale

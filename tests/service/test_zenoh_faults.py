@@ -117,6 +117,7 @@ def test_a_stopped_worker_is_lost_within_its_lease_and_not_trusted_when_it_wakes
         assert [e.episode_id for e in z.collect(policy, 30, 200)] == [30, 31, 32, 33]
         assert delivered(z, "sleeper") == done_before
         assert "sleeper" not in z.report()["live_workers"]
+        assert z.report()["untrusted_workers"] == ["sleeper"]
     finally:
         other.send_signal(signal.SIGCONT)
         other.terminate()

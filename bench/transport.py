@@ -1,0 +1,100 @@
+"""Collection through Zenoh workers against the same episode loop in-process.
+
+The same policy (a 400-300 actor with random weights) collects the same training
+episodes (seeded by run seed and episode id) three ways: ``LocalCollector`` in this
+process, one worker process over Zenoh on loopback, and two. Each collector first runs
+one round to warm up (environment construction, the policy's first transfer), then
+``--rounds`` timed rounds of ``--steps`` env steps. Printed: env steps per second of
+each, and the ratios
+
+- ``transport_ratio``: 1 worker over in-process (the overhead of the transport);
+- ``scaling_ratio``: 2 workers over 1 (bounded by the free cores of this machine).
+
+    python bench/transport.py                       # FetchPush-v4, 2 rounds of 1000 steps
+    python bench/transport.py --steps 2000 --rounds 3 --task FetchReach-v4
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import os
+import statistics
+import sys
+import time
+
+import numpy as np
+
+from agent.config import ExplorationConfig
+from agent.policy import PolicySnapshot
+from controllers.tasks import GymTask
+from service.collection import LocalCollector
+from service.protocol import EpisodeDims
+from service.zenoh_collection import WorkerOptions, ZenohCollector
+
+
+def random_policy(obs_dim: int, goal_dim: int, act_dim: int, hidden=(400, 300)) -> PolicySnapshot:
+    rng = np.random.default_rng(0)
+    sizes = (obs_dim + goal_dim, *hidden, act_dim)
+    weights: list[np.ndarray] = []
+    for a, b in itertools.pairwise(sizes):
+        weights += [(rng.standard_normal((a, b)) / np.sqrt(a)).astype(np.float32),
+                    np.zeros(b, np.float32)]  # fmt: skip
+    return PolicySnapshot(
+        version=0,
+        weights=tuple(weights),
+        obs_mean=np.zeros(obs_dim, np.float32),
+        obs_std=np.ones(obs_dim, np.float32),
+        goal_mean=np.zeros(goal_dim, np.float32),
+        goal_std=np.ones(goal_dim, np.float32),
+        clip=5.0,
+    )
+
+
+def rate(collector, policy: PolicySnapshot, steps: int, rounds: int) -> float:
+    """Median env steps per second over ``rounds`` rounds, after one warm-up round."""
+    first = 0
+    collector.collect(policy, first, steps)
+    rates = []
+    for _ in range(rounds):
+        first += 10_000  # fresh episode ids each round
+        started = time.perf_counter()
+        episodes = collector.collect(policy, first, steps)
+        rates.append(sum(len(e) for e in episodes) / (time.perf_counter() - started))
+    return statistics.median(rates)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", default="FetchPush-v4")
+    parser.add_argument("--steps", type=int, default=1000, help="env steps per round")
+    parser.add_argument("--rounds", type=int, default=2, help="timed rounds per collector")
+    args = parser.parse_args()
+
+    task = GymTask(args.task)
+    shape = task.info().shape
+    policy = random_policy(shape.obs_dim, shape.goal_dim, shape.act_dim)
+    dims = EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim)
+    exploration = ExplorationConfig()
+
+    rates = {
+        "in-process": rate(LocalCollector(task, 0, exploration), policy, args.steps, args.rounds)
+    }
+    for n in (1, 2):
+        z = ZenohCollector(args.task, 0, exploration, dims, WorkerOptions(local=n), test_set_size=1)
+        try:
+            rates[f"{n} worker{'s' if n > 1 else ''}"] = rate(z, policy, args.steps, args.rounds)
+        finally:
+            z.close()
+    cores, load = len(os.sched_getaffinity(0)), os.getloadavg()[0]
+    print(f"{args.task}, {args.rounds} rounds of {args.steps} env steps, {cores} cores, "
+          f"load average {load:.1f} (other processes share these cores)")  # fmt: skip
+    for name, value in rates.items():
+        print(f"  {name:>10}: {value:7.1f} env steps/s")
+    print(f"transport_ratio={rates['1 worker'] / rates['in-process']:.3f}")
+    print(f"scaling_ratio={rates['2 workers'] / rates['1 worker']:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
