@@ -60,7 +60,9 @@ def test_workers_return_exactly_what_local_collection_does(shape, policy, tmp_pa
     assert_same(episodes, local.collect(policy, 10, 300))
     assert [e.episode_id for e in episodes] == list(range(10, 16))
     assert_same(evaluation, local.evaluate(policy))
-    assert sorted(report["episodes_by_worker"].values()) == [5, 5]  # 6 + 4 spread evenly
+    # Both workers took a share (a faster one takes more), and each episode came once.
+    shares = report["episodes_by_worker"].values()
+    assert len(shares) == 2 and min(shares) >= 2 and sum(shares) == 6 + 4
     assert report["rejected"] == {} and report["lost_workers"] == {}
     # Local workers exit when the job ends.
     assert z.worker_pids() == {}
@@ -85,6 +87,19 @@ def test_a_run_on_workers_equals_the_local_run_of_the_same_seed(tmp_path):
     assert learning_rows(tmp_path / "remote") == learning_rows(tmp_path / "local")
     assert sum(report["episodes_by_worker"].values()) == 6 + 2 * 3  # 6 training + 2 evals of 3
     assert (tmp_path / "remote" / "workers" / "job.token").exists()
+
+
+def test_an_overlapped_run_on_workers_equals_the_overlapped_local_run(tmp_path):
+    cfg = tiny_config(steps=300, **{"schedule.overlap": True})
+    local, _ = start_run(tmp_path / "local", cfg)  # ProcessCollector
+    local.train()
+    local.close()
+    remote, _ = start_run(tmp_path / "remote", cfg, workers=WorkerOptions(local=1, timeout_s=60))
+    try:
+        remote.train()
+    finally:
+        remote.close()
+    assert learning_rows(tmp_path / "remote") == learning_rows(tmp_path / "local")
 
 
 @pytest.mark.parametrize(
