@@ -30,6 +30,7 @@ from service.protocol import (
     POLICY_CACHE_SIZE,
     Assign,
     EpisodeResult,
+    Failure,
     Heartbeat,
     JobKeys,
     JobToken,
@@ -76,7 +77,7 @@ class Worker:
         """Zenoh's callback thread only queues; the main thread decodes and works."""
         self.inbox.put((str(sample.key_expr), sample.payload.to_bytes()))
 
-    def send(self, message: EpisodeResult | Heartbeat) -> None:
+    def send(self, message: EpisodeResult | Heartbeat | Failure) -> None:
         self._publisher.put(encode(self._out_key, self.token.secret, self.token.job, message))
 
     def heartbeat(self) -> None:
@@ -214,7 +215,12 @@ def serve(
                     log.info("the learner ended the job")
                     break
                 if isinstance(message, Assign):
-                    worker.run(message, stop)
+                    try:
+                        worker.run(message, stop)
+                    except Exception as exc:  # told to the learner, which fails the request
+                        log.exception("assignment %d failed", message.request_id)
+                        detail = f"{type(exc).__name__}: {exc}"
+                        worker.send(Failure(worker.worker_id, message.request_id, detail))
         finally:
             stop.set()
             beats.join(timeout=lease_s)

@@ -16,7 +16,7 @@ Key expressions, under one job's namespace ``shepherd/<job>``:
 
 - ``worker/<id>``: each worker's liveliness token;
 - ``worker/<id>/work``: the learner's ``Assign`` messages to that worker;
-- ``from/<id>``: a worker's ``EpisodeResult`` and ``Heartbeat`` messages;
+- ``from/<id>``: a worker's ``EpisodeResult``, ``Heartbeat`` and ``Failure`` messages;
 - ``control``: the learner's ``Stop`` to every worker when the job ends.
 """
 
@@ -245,7 +245,17 @@ class Stop:
     sender: str
 
 
-Message = Assign | EpisodeResult | Heartbeat | Stop
+@dataclass(frozen=True)
+class Failure:
+    """Worker -> learner: this worker cannot run request ``request_id`` (a task it cannot
+    build, say); the learner fails the request with ``detail`` rather than wait."""
+
+    sender: str
+    request_id: int
+    detail: str
+
+
+Message = Assign | EpisodeResult | Heartbeat | Stop | Failure
 
 
 def policy_digest(policy: PolicySnapshot) -> str:
@@ -313,6 +323,8 @@ def encode(key: str, secret: bytes, job: str, message: Message) -> bytes:
         header.update(type="episode", request_id=message.request_id, fields=scalars)
     elif isinstance(message, Heartbeat):
         header.update(type="heartbeat", episodes_done=message.episodes_done)
+    elif isinstance(message, Failure):
+        header.update(type="failure", request_id=message.request_id, detail=message.detail)
     elif isinstance(message, Stop):
         header.update(type="stop")
     else:
@@ -438,6 +450,8 @@ def _decode(key: str, secret: bytes, job: str, data: bytes) -> Message:
         return EpisodeResult(sender, request_id, _decode_episode(header, arrays))
     if kind == "heartbeat":
         return Heartbeat(sender, _field(header, "episodes_done", int))
+    if kind == "failure":
+        return Failure(sender, _field(header, "request_id", int), _field(header, "detail", str))
     if kind == "stop":
         return Stop(sender)
     if kind == "assign":
@@ -452,17 +466,23 @@ def _decode(key: str, secret: bytes, job: str, data: bytes) -> Message:
                     "invalid", f"the policy's arrays are incomplete: {exc}"
                 ) from None
         exploration = _field(header, "exploration", dict)
+        work = _field(header, "kind", str)
+        ids, seeds = _int_list(header, "episode_ids"), _int_list(header, "reset_seeds")
+        if work not in ("train", "eval") or (work == "eval" and len(seeds) != len(ids)):
+            raise ProtocolError(
+                "invalid", f"a {work!r} assignment of {len(ids)} ids, {len(seeds)} seeds"
+            )
         return Assign(
             sender=sender,
             request_id=_field(header, "request_id", int),
-            kind=_field(header, "kind", str),
+            kind=work,
             task=_field(header, "task", str),
             run_seed=_field(header, "run_seed", int),
             exploration={str(k): float(v) for k, v in exploration.items()},
             policy_version=_field(header, "policy_version", int),
             policy_digest=_field(header, "policy_digest", str),
-            episode_ids=_int_list(header, "episode_ids"),
-            reset_seeds=_int_list(header, "reset_seeds"),
+            episode_ids=ids,
+            reset_seeds=seeds,
             policy=policy,
         )
     raise ProtocolError("malformed", f"unknown message type {kind!r}")

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from agent.config import ExplorationConfig
+from agent.config import ConfigError, ExplorationConfig
 from agent.episode import Episode
 from agent.policy import PolicySnapshot
 from controllers.tasks import fixed_test_seeds
@@ -39,6 +39,7 @@ from service.protocol import (
     Assign,
     EpisodeDims,
     EpisodeResult,
+    Failure,
     Heartbeat,
     JobKeys,
     JobToken,
@@ -95,6 +96,7 @@ class _Request:
     steps_received: int = 0
     done: threading.Event = field(default_factory=threading.Event)
     result: list[Episode] | None = None
+    error: str | None = None
 
 
 @dataclass
@@ -169,7 +171,11 @@ class ZenohCollector:
         self.work_dir = work_dir if work_dir is not None else Path(self._tmp.name)  # type: ignore[union-attr]
         self.work_dir.mkdir(parents=True, exist_ok=True)
         token_file = options.token_file or self.work_dir / "job.token"
-        self.token = JobToken.read(token_file) if token_file.exists() else JobToken.new()
+        try:
+            # An existing token is reused: workers started for it (a resumed run) still fit.
+            self.token = JobToken.read(token_file) if token_file.exists() else JobToken.new()
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
         if not token_file.exists():
             self.token.write(token_file)
         self.token_file = token_file
@@ -196,11 +202,18 @@ class ZenohCollector:
         self._respawns_left = 3 * options.local
         self._spawned = 0
         self._fatal: str | None = None
-        self._session = zenoh.open(
-            zenoh_config(
-                "peer", listen=self.listen, connect=list(options.connect), lease_s=options.lease_s
+        try:
+            self._session = zenoh.open(
+                zenoh_config(
+                    "peer",
+                    listen=self.listen,
+                    connect=list(options.connect),
+                    lease_s=options.lease_s,
+                )
             )
-        )
+        except zenoh.ZError as exc:  # a port in use, an address not of this machine
+            where = ", ".join(self.listen + list(options.connect))
+            raise ConfigError(f"cannot open the workers' Zenoh session on {where}: {exc}") from None
         try:
             self._subs = [
                 self._session.declare_subscriber(self.keys.from_all, self._on_sample),
@@ -257,6 +270,8 @@ class ZenohCollector:
                     f"{request.request_id} within {self.options.timeout_s:.0f} s; live workers: "
                     f"{', '.join(report['live_workers']) or 'none'}"
                 )
+        if request.error is not None:
+            raise CollectorError(request.error)
         assert request.result is not None
         return request.result
 
@@ -453,6 +468,8 @@ class ZenohCollector:
                 self.rejects.reject("stale", key, "work given to others when this worker left")
                 return
             self._accept(key, worker, message)
+        elif isinstance(message, Failure) and worker_id in self._workers:
+            self._fail(message)
         else:
             self.rejects.reject("invalid", key, f"a {type(message).__name__} from a worker")
 
@@ -511,6 +528,16 @@ class ZenohCollector:
                 self._workers[holder].outstanding.discard((request.request_id, eid))
         del self._requests[request.request_id]
         request.result = episodes
+        request.done.set()
+
+    def _fail(self, failure: Failure) -> None:
+        request = self._requests.pop(failure.request_id, None)
+        if request is None:
+            return
+        for eid, holder in request.in_flight.items():
+            if holder in self._workers:
+                self._workers[holder].outstanding.discard((request.request_id, eid))
+        request.error = f"worker {failure.sender} could not run its episodes: {failure.detail}"
         request.done.set()
 
     def _issue(self, request: _Request) -> None:

@@ -250,3 +250,14 @@ def test_hostile_array_specs_are_malformed_not_a_crash():
 
     for edit in (unhashable_dtype, overflowing, not_a_list):
         assert reason(resign(GOOD, edit)) == "malformed"
+
+
+def test_a_failure_round_trips_and_an_eval_assignment_needs_a_seed_per_id():
+    from service.protocol import Failure
+
+    got = decode(KEY, SECRET, JOB, encode(KEY, SECRET, JOB, Failure("w0", 3, "no such task")))
+    assert got == Failure("w0", 3, "no such task")
+    key = KEYS.work("w0")
+    bad = Assign("learner", 2, "eval", "FetchReach-v4", 5, {}, 0, "d", [-1, -2], [7], None)
+    with pytest.raises(ProtocolError, match="'eval' assignment of 2 ids, 1 seeds"):
+        decode(key, SECRET, JOB, encode(key, SECRET, JOB, bad))

@@ -150,3 +150,22 @@ def test_shepherd_train_names_bad_worker_flags_in_one_line(tmp_path, capsys, arg
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and message in lines[0], lines
     assert not (tmp_path / "run").exists()
+
+
+def test_a_listen_endpoint_in_use_is_one_clear_line(tmp_path, capsys):
+    import socket
+
+    from clients.cli import main
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        argv = ["train", "--run-dir", str(tmp_path / "run"), "--set", "td3.hidden=[32,32]",
+                "--listen", f"tcp/127.0.0.1:{port}", "--no-progress"]  # fmt: skip
+        assert main(argv) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert (
+        len(lines) == 1
+        and f"cannot open the workers' Zenoh session on tcp/127.0.0.1:{port}" in lines[0]
+    )

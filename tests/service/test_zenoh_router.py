@@ -62,32 +62,3 @@ def test_collection_goes_through_a_router_and_survives_its_restart(router_endpoi
     assert report["untrusted_workers"] == []
     assert report["episodes_by_worker"] == {"remote": 8}
     assert worker.returncode == 0
-
-
-def test_a_worker_started_before_its_learner_waits_for_it(tmp_path):
-    from service.protocol import JobToken
-
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    token_file = JobToken.new().write(tmp_path / "job.token")
-    worker = subprocess.Popen(
-        [sys.executable, "-m", "clients.worker", "--connect", endpoint, "--token-file",
-         str(token_file), "--worker-id", "early"], env=ENV,
-    )  # fmt: skip
-    try:
-        cfg = tiny_config()
-        shape = GymTask(cfg.task).info().shape
-        z = ZenohCollector(
-            cfg.task, 3, ExplorationConfig(),
-            EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
-            WorkerOptions(listen=(endpoint,), token_file=token_file, timeout_s=60),
-            test_set_size=2, work_dir=tmp_path,
-        )  # fmt: skip
-        try:
-            episodes = z.evaluate(Learner(cfg, shape).snapshot())
-        finally:
-            z.close()
-        assert [e.episode_id for e in episodes] == [-1, -2]
-        assert worker.wait(timeout=10) == 0  # it ends with the job
-    finally:
-        worker.kill()
-        worker.wait(timeout=10)

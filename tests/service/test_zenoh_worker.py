@@ -1,0 +1,62 @@
+"""The worker process on its own: it waits for a learner that is not up yet, and it
+reports an assignment it cannot run instead of leaving the learner waiting."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from agent.config import ExplorationConfig
+from agent.learner import Learner
+from controllers.tasks import GymTask
+from service.collection import CollectorError
+from service.protocol import EpisodeDims, JobToken
+from service.zenoh_collection import PROJECT_ROOT, WorkerOptions, ZenohCollector, free_port
+from tests.conftest import tiny_config
+
+ENV = {**os.environ, "PYTHONPATH": str(PROJECT_ROOT)}
+
+
+def test_a_worker_started_before_its_learner_waits_for_it(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    token_file = JobToken.new().write(tmp_path / "job.token")
+    worker = subprocess.Popen(
+        [sys.executable, "-m", "clients.worker", "--connect", endpoint, "--token-file",
+         str(token_file), "--worker-id", "early"], env=ENV,
+    )  # fmt: skip
+    try:
+        cfg = tiny_config()
+        shape = GymTask(cfg.task).info().shape
+        z = ZenohCollector(
+            cfg.task, 3, ExplorationConfig(),
+            EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
+            WorkerOptions(listen=(endpoint,), token_file=token_file, timeout_s=60),
+            test_set_size=2, work_dir=tmp_path,
+        )  # fmt: skip
+        try:
+            episodes = z.evaluate(Learner(cfg, shape).snapshot())
+        finally:
+            z.close()
+        assert [e.episode_id for e in episodes] == [-1, -2]
+        assert worker.wait(timeout=10) == 0  # it ends with the job
+    finally:
+        worker.kill()
+        worker.wait(timeout=10)
+
+
+def test_an_assignment_the_worker_cannot_run_fails_the_request_at_once(tmp_path):
+    cfg = tiny_config()
+    shape = GymTask(cfg.task).info().shape
+    # The learner's side knows the task; this worker's does not (say, a missing package).
+    z = ZenohCollector(
+        "NoSuchTask-v0", 3, ExplorationConfig(),
+        EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
+        WorkerOptions(local=1, timeout_s=60), test_set_size=2, work_dir=tmp_path,
+    )  # fmt: skip
+    try:
+        with pytest.raises(CollectorError, match="could not run its episodes: UnknownTaskError"):
+            z.evaluate(Learner(cfg, shape).snapshot())
+        assert len(z.report()["live_workers"]) == 1  # the worker itself goes on
+    finally:
+        z.close()
