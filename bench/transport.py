@@ -10,8 +10,14 @@ each, and the ratios
 - ``transport_ratio``: 1 worker over in-process (the overhead of the transport);
 - ``scaling_ratio``: 2 workers over 1 (bounded by the free cores of this machine).
 
+With ``--training N``, also N env steps of training at the paper's schedule (400-300
+networks, 1000 gradient steps per 1000 env steps, one torch thread), synchronous and
+in-process against ``--overlap`` on one worker, timed by the rounds' own clocks (no
+evaluation or checkpoint, the first round left out): ``overlap_ratio``.
+
     python bench/transport.py                       # FetchPush-v4, 2 rounds of 1000 steps
     python bench/transport.py --steps 2000 --rounds 3 --task FetchReach-v4
+    python bench/transport.py --training 3000
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ import os
 import statistics
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -64,11 +71,41 @@ def rate(collector, policy: PolicySnapshot, steps: int, rounds: int) -> float:
     return statistics.median(rates)
 
 
+def training_rate(task: str, steps: int, workers: WorkerOptions | None, overlap: bool) -> float:
+    """Env steps per second of a training run, over its rounds (collection and training)."""
+    import tempfile
+
+    from agent.config import TrainConfig
+    from service.jobs import start_run
+
+    cfg = TrainConfig.build({
+        "task": task, "steps": steps, "torch_threads": 1,
+        "schedule": {"overlap": overlap, "test_set_size": 1, "eval_every": 10**9,
+                     "checkpoint_every": 10**9},
+    })  # fmt: skip
+    with tempfile.TemporaryDirectory() as tmp:
+        trainer, _ = start_run(Path(tmp) / "run", cfg, workers=workers)
+        try:
+            trainer.train()
+        finally:
+            trainer.close()
+        rows = [r for r in trainer.run.read_metrics() if r["kind"] == "train"]
+    # The first round is left out: it builds the workers' environments.
+    seconds, steps = 0.0, 0
+    for before, row in itertools.pairwise(rows):
+        seconds += (row["env_steps"] - before["env_steps"]) / row["steps_per_second"]
+        steps += row["env_steps"] - before["env_steps"]
+    return steps / seconds
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", default="FetchPush-v4")
     parser.add_argument("--steps", type=int, default=1000, help="env steps per round")
     parser.add_argument("--rounds", type=int, default=2, help="timed rounds per collector")
+    parser.add_argument(
+        "--training", type=int, default=0, metavar="N", help="also time N env steps of training"
+    )
     args = parser.parse_args()
 
     task = GymTask(args.task)
@@ -93,6 +130,12 @@ def main() -> int:
         print(f"  {name:>10}: {value:7.1f} env steps/s")
     print(f"transport_ratio={rates['1 worker'] / rates['in-process']:.3f}")
     print(f"scaling_ratio={rates['2 workers'] / rates['1 worker']:.3f}")
+    if args.training:
+        sync = training_rate(args.task, args.training, None, overlap=False)
+        overlapped = training_rate(args.task, args.training, WorkerOptions(local=1), overlap=True)
+        print(f"  training, synchronous in-process: {sync:6.1f} env steps/s")
+        print(f"  training, overlapped on 1 worker: {overlapped:6.1f} env steps/s")
+        print(f"overlap_ratio={overlapped / sync:.3f}")
     return 0
 
 
