@@ -72,6 +72,9 @@ class WorkerOptions:
     """The job token: read if it exists, written otherwise (default: in the run directory)."""
     lease_s: float = 5.0
     """A worker with work that is silent this long is lost, and its work reassigned."""
+    stall_s: float = 120.0
+    """A worker that holds work, heartbeats, but returns no episode this long is lost:
+    alive, yet of no use (hung in its episode loop, or a buggy peer)."""
     timeout_s: float = 600.0
     """The longest wait for a request's episodes before the collector gives up."""
     start_timeout_s: float = 120.0
@@ -105,6 +108,7 @@ class _Worker:
     token_seen: bool = False
     authenticated: bool = False
     last_heard: float = 0.0
+    last_progress: float = 0.0
     outstanding: set[tuple[int, int]] = field(default_factory=set)
     digests: deque[str] = field(default_factory=lambda: deque(maxlen=POLICY_CACHE_SIZE))
     episodes: int = 0
@@ -463,7 +467,7 @@ class ZenohCollector:
             if worker is None or not worker.live:
                 self.rejects.reject("unassigned", key, f"an episode from unknown {worker_id}")
                 return
-            worker.last_heard = time.monotonic()
+            worker.last_heard = worker.last_progress = time.monotonic()
             if (message.request_id, message.episode.episode_id) in self._stale.get(worker_id, ()):
                 self.rejects.reject("stale", key, "work given to others when this worker left")
                 return
@@ -552,10 +556,15 @@ class ZenohCollector:
 
     def _check_leases(self, now: float) -> None:
         for worker in list(self._workers.values()):
-            if worker.outstanding and now - worker.last_heard > self.options.lease_s:
+            if not worker.outstanding:
+                continue
+            if now - worker.last_heard > self.options.lease_s:
                 self._lose(
                     worker.worker_id, f"silent for {now - worker.last_heard:.1f} s", ban=True
                 )
+            elif now - worker.last_progress > self.options.stall_s:
+                why = f"no episode for {now - worker.last_progress:.1f} s while holding work"
+                self._lose(worker.worker_id, why, ban=True)
 
     def _lose(self, worker_id: str, why: str, *, ban: bool) -> None:
         """Give the worker's unfinished episodes to the others. A worker that went silent
@@ -601,6 +610,8 @@ class ZenohCollector:
             self._send(self._workers[worker_id], request, ids)
 
     def _send(self, worker: _Worker, request: _Request, ids: list[int]) -> None:
+        if not worker.outstanding:
+            worker.last_progress = time.monotonic()  # its stall clock starts with its work
         send_policy = request.digest not in worker.digests
         message = Assign(
             sender=LEARNER,

@@ -21,7 +21,7 @@ from service.zenoh_collection import PROJECT_ROOT, WorkerOptions, ZenohCollector
 from tests.conftest import tiny_config
 
 TASK = "FetchReach-v4"
-ROUND = 1500  # 30 episodes of 50 steps: long enough to interrupt
+ROUND = 1000  # 20 episodes of 50 steps: long enough to interrupt
 
 
 @pytest.fixture(scope="module")
@@ -82,7 +82,7 @@ def test_a_worker_killed_mid_round_loses_nothing_and_training_goes_on(
         # The next round runs on the survivor and the worker started in the victim's place.
         wait_until(lambda: len(z.report()["live_workers"]) == 2)
         assert victim not in z.report()["live_workers"]
-        assert [e.episode_id for e in z.collect(policy, 30, 200)] == [30, 31, 32, 33]
+        assert [e.episode_id for e in z.collect(policy, 20, 200)] == [20, 21, 22, 23]
     finally:
         z.close()
 
@@ -114,7 +114,7 @@ def test_a_stopped_worker_is_lost_within_its_lease_and_not_trusted_when_it_wakes
         other.send_signal(signal.SIGCONT)
         # It wakes with stale work and heartbeats: all refused, none stored.
         wait_until(lambda: z.report()["rejected"].get("lost", 0) >= 1, timeout_s=20)
-        assert [e.episode_id for e in z.collect(policy, 30, 200)] == [30, 31, 32, 33]
+        assert [e.episode_id for e in z.collect(policy, 20, 200)] == [20, 21, 22, 23]
         assert delivered(z, "sleeper") == done_before
         assert "sleeper" not in z.report()["live_workers"]
         assert z.report()["untrusted_workers"] == ["sleeper"]

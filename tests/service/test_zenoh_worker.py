@@ -1,9 +1,10 @@
-"""The worker process on its own: it waits for a learner that is not up yet, and it
-reports an assignment it cannot run instead of leaving the learner waiting."""
+"""Workers on their own: one waits for a learner that is not up yet, one reports an
+assignment it cannot run, and a peer that takes work but never answers is dropped."""
 
 import os
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -60,3 +61,47 @@ def test_an_assignment_the_worker_cannot_run_fails_the_request_at_once(tmp_path)
         assert len(z.report()["live_workers"]) == 1  # the worker itself goes on
     finally:
         z.close()
+
+
+def test_a_worker_that_heartbeats_but_never_answers_is_dropped_and_its_work_reassigned(tmp_path):
+    """A peer holding the secret, with a token and heartbeats, that never returns an
+    episode (hung, or buggy): it would stall the round forever without the stall limit."""
+    import threading
+
+    import zenoh
+
+    from service.protocol import Heartbeat, encode, zenoh_config
+
+    cfg = tiny_config()
+    shape = GymTask(cfg.task).info().shape
+    z = ZenohCollector(
+        cfg.task, 3, ExplorationConfig(), EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
+        WorkerOptions(local=1, timeout_s=60, stall_s=3.0), work_dir=tmp_path,
+    )  # fmt: skip
+    stop = threading.Event()
+    keys, secret, job = z.keys, z.token.secret, z.token.job
+    with zenoh.open(zenoh_config("client", connect=[z.listen[0]])) as session:
+        token = session.liveliness().declare_token(keys.alive("mute"))
+        key = keys.from_worker("mute")
+
+        def beat():
+            while not stop.wait(0.25):
+                session.put(key, encode(key, secret, job, Heartbeat("mute", 0)))
+
+        beats = threading.Thread(target=beat, daemon=True)
+        beats.start()
+        try:
+            deadline = time.monotonic() + 30
+            while "mute" not in z.report()["live_workers"]:
+                assert time.monotonic() < deadline
+                time.sleep(0.05)
+            episodes = z.collect(Learner(cfg, shape).snapshot(), 0, 400)
+            report = z.report()
+        finally:
+            stop.set()
+            beats.join(timeout=5)
+            token.undeclare()
+            z.close()
+    assert [e.episode_id for e in episodes] == list(range(8))
+    assert "no episode for" in report["lost_workers"]["mute"]
+    assert report["untrusted_workers"] == ["mute"]
