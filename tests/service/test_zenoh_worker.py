@@ -105,3 +105,41 @@ def test_a_worker_that_heartbeats_but_never_answers_is_dropped_and_its_work_reas
     assert [e.episode_id for e in episodes] == list(range(8))
     assert "no episode for" in report["lost_workers"]["mute"]
     assert report["untrusted_workers"] == ["mute"]
+
+
+LEARNER = """
+import sys
+from agent.config import ExplorationConfig
+from service.protocol import EpisodeDims
+from service.zenoh_collection import WorkerOptions, ZenohCollector
+z = ZenohCollector("FetchReach-v4", 0, ExplorationConfig(), EpisodeDims(10, 3, 4),
+                   WorkerOptions(local=1), work_dir=__import__("pathlib").Path(sys.argv[1]))
+print(*z.worker_pids().values(), flush=True)
+__import__("time").sleep(120)
+"""
+
+
+def test_local_workers_end_when_their_learner_is_killed(tmp_path):
+    learner = subprocess.Popen(
+        [sys.executable, "-c", LEARNER, str(tmp_path)], env=ENV, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert learner.stdout is not None
+        (pid,) = [int(p) for p in learner.stdout.readline().split()]
+        learner.kill()
+        learner.wait(timeout=10)
+        deadline = time.monotonic() + 10
+        while os.path.exists(f"/proc/{pid}") and "Z" not in _state(pid):
+            assert time.monotonic() < deadline, "the orphaned worker kept running"
+            time.sleep(0.1)
+    finally:
+        learner.kill()
+        learner.wait(timeout=10)
+
+
+def _state(pid):
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0]
+    except FileNotFoundError:
+        return "gone"
