@@ -70,6 +70,8 @@ class Worker:
         self.policies: OrderedDict[str, PolicySnapshot] = OrderedDict()
         self.tasks: dict[str, GymTask] = {}
         self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
+        self.heartbeat_s = 1.25
+        """A quarter of the lease; a learner with a shorter one shortens it."""
         self._out_key = self.keys.from_worker(self.worker_id)
         self._publisher = session.declare_publisher(self._out_key)
 
@@ -96,6 +98,8 @@ class Worker:
 
     def run(self, assign: Assign, stop: threading.Event) -> None:
         """Run an assignment's episodes in order, sending each whole one as it ends."""
+        if assign.lease_s > 0:
+            self.heartbeat_s = min(self.heartbeat_s, assign.lease_s / 4)
         if assign.policy is not None:
             self.policies[assign.policy_digest] = assign.policy
             while len(self.policies) > POLICY_CACHE_SIZE:
@@ -141,10 +145,15 @@ class Worker:
             self.stats.episodes += 1
 
 
-def _beat(worker: Worker, period_s: float, stop: threading.Event) -> None:
+def _beat(worker: Worker, stop: threading.Event) -> None:
     """Heartbeats from their own thread, so that a long episode does not look like a
     dead worker; a stopped process (SIGSTOP) stops these too, and its lease runs out."""
-    while not stop.wait(period_s):
+    last = time.monotonic()
+    # Short waits, so that a shorter period from the learner takes effect at once.
+    while not stop.wait(min(0.1, worker.heartbeat_s)):
+        if time.monotonic() - last < worker.heartbeat_s:
+            continue
+        last = time.monotonic()
         try:
             worker.heartbeat()
         except Exception as exc:  # a closing session; the main loop ends the worker
@@ -189,6 +198,7 @@ def serve(
         return WorkerStats()
     with session:
         worker = Worker(session, token, worker_id)
+        worker.heartbeat_s = lease_s / 4
         keys = worker.keys
         subscriptions = [
             session.declare_subscriber(keys.work(worker_id), worker.on_sample),
@@ -196,9 +206,7 @@ def serve(
         ]
         alive = session.liveliness().declare_token(keys.alive(worker_id))
         worker.heartbeat()
-        beats = threading.Thread(
-            target=_beat, args=(worker, lease_s / 4, stop), daemon=True, name="heartbeat"
-        )
+        beats = threading.Thread(target=_beat, args=(worker, stop), daemon=True, name="heartbeat")
         beats.start()
         log.info("worker %s serving job %s via %s", worker_id, token.job, ", ".join(connect))
         try:
@@ -249,8 +257,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--worker-id", help="a unique name (default: HOSTNAME-PID)")
     parser.add_argument(
-        "--lease", type=float, default=5.0, help="seconds of silence after which the "
-        "learner counts this worker lost (default 5; use the learner's value)",
+        "--lease", type=float, default=5.0, help="heartbeat every quarter of this many "
+        "seconds (default 5; a learner with a shorter --worker-lease shortens it)",
     )  # fmt: skip
     parser.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
 

@@ -219,6 +219,8 @@ class Assign:
     episode_ids: list[int]
     reset_seeds: list[int]
     policy: PolicySnapshot | None = None
+    lease_s: float = 5.0
+    """The learner's lease: the worker heartbeats at least every quarter of it."""
 
 
 @dataclass(frozen=True)
@@ -307,6 +309,7 @@ def encode(key: str, secret: bytes, job: str, message: Message) -> bytes:
             exploration=message.exploration,
             policy_version=message.policy_version,
             policy_digest=message.policy_digest,
+            lease_s=message.lease_s,
             episode_ids=message.episode_ids,
             reset_seeds=message.reset_seeds,
         )
@@ -481,6 +484,7 @@ def _decode(key: str, secret: bytes, job: str, data: bytes) -> Message:
             exploration={str(k): float(v) for k, v in exploration.items()},
             policy_version=_field(header, "policy_version", int),
             policy_digest=_field(header, "policy_digest", str),
+            lease_s=float(_field(header, "lease_s", (int, float))),
             episode_ids=ids,
             reset_seeds=seeds,
             policy=policy,

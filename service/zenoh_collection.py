@@ -625,6 +625,7 @@ class ZenohCollector:
             episode_ids=ids,
             reset_seeds=[request.reset_seeds[i] for i in ids] if request.kind == "eval" else [],
             policy=request.policy if send_policy else None,
+            lease_s=self.options.lease_s,
         )
         key = self.keys.work(worker.worker_id)
         self._session.put(key, encode(key, self.token.secret, self.token.job, message))

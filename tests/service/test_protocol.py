@@ -94,6 +94,7 @@ def test_an_assignment_carries_the_policy_and_its_digest():
     key = KEYS.work("w0")
     got = decode(key, SECRET, JOB, encode(key, SECRET, JOB, msg))
     assert isinstance(got, Assign) and got.episode_ids == [10, 11] and got.policy is not None
+    assert got.lease_s == msg.lease_s
     assert policy_digest(got.policy) == msg.policy_digest
     x = np.ones((2, 10), np.float32), np.ones((2, 3), np.float32)
     np.testing.assert_array_equal(got.policy.act(*x), p.act(*x))

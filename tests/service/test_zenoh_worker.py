@@ -143,3 +143,35 @@ def _state(pid):
             return f.read().split(")")[-1].split()[0]
     except FileNotFoundError:
         return "gone"
+
+
+def test_a_worker_started_with_a_long_lease_heartbeats_at_the_learners_pace(tmp_path):
+    """A worker's --lease of 60 s would mean a heartbeat every 15 s; the learner's 1 s lease
+    travels with its work, so the worker is not dropped while it runs."""
+    cfg = tiny_config()
+    shape = GymTask(cfg.task).info().shape
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    token_file = JobToken.new().write(tmp_path / "job.token")
+    z = ZenohCollector(
+        cfg.task, 3, ExplorationConfig(), EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
+        WorkerOptions(listen=(endpoint,), token_file=token_file, timeout_s=60, lease_s=1.0),
+        work_dir=tmp_path,
+    )  # fmt: skip
+    worker = subprocess.Popen(
+        [sys.executable, "-m", "clients.worker", "--connect", endpoint, "--token-file",
+         str(token_file), "--worker-id", "slowbeat", "--lease", "60"], env=ENV,
+    )  # fmt: skip
+    beats = []
+    try:
+        policy = Learner(cfg, shape).snapshot()
+        assert [e.episode_id for e in z.collect(policy, 0, 200)] == [0, 1, 2, 3]
+        # Idle now: count its frames (heartbeats only) for two seconds.
+        sub = z._session.declare_subscriber(z.keys.from_worker("slowbeat"), beats.append)
+        time.sleep(2.0)
+        sub.undeclare()
+        report = z.report()
+    finally:
+        z.close()
+        worker.wait(timeout=10)
+    assert len(beats) >= 5  # every 0.25 s, not every 15 s
+    assert report["lost_workers"] == {}
