@@ -10,6 +10,10 @@ each, and the ratios
 - ``transport_ratio``: 1 worker over in-process (the overhead of the transport);
 - ``scaling_ratio``: 2 workers over 1 (bounded by the free cores of this machine).
 
+Both rates depend on what else runs on the cores; the per-episode cost of the protocol
+(encoding, MAC and decoding of one episode's frame), printed beside the episode loop's
+own time per episode, does not.
+
 With ``--training N``, also N env steps of training at the paper's schedule (400-300
 networks, 1000 gradient steps per 1000 env steps, one torch thread), synchronous and
 in-process against ``--overlap`` on one worker, timed by the rounds' own clocks (no
@@ -98,6 +102,23 @@ def training_rate(task: str, steps: int, workers: WorkerOptions | None, overlap:
     return steps / seconds
 
 
+def frame_cost(task: GymTask, policy: PolicySnapshot, repeats: int = 200) -> tuple[float, float]:
+    """Seconds per episode of the protocol (encode + decode) and of the episode loop."""
+    from agent.rollout import episode_seeds, run_episode
+    from service.protocol import EpisodeResult, decode, encode
+
+    reset_seed, rng = episode_seeds(0, 0)
+    started = time.perf_counter()
+    episode = run_episode(task, policy, episode_id=0, reset_seed=reset_seed,
+                          exploration=ExplorationConfig(), rng=rng)  # fmt: skip
+    loop_s = time.perf_counter() - started
+    secret, key = b"k" * 32, "shepherd/bench/from/w"
+    started = time.perf_counter()
+    for _ in range(repeats):
+        decode(key, secret, "bench", encode(key, secret, "bench", EpisodeResult("w", 0, episode)))
+    return (time.perf_counter() - started) / repeats, loop_s
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", default="FetchPush-v4")
@@ -128,6 +149,9 @@ def main() -> int:
           f"load average {load:.1f} (other processes share these cores)")  # fmt: skip
     for name, value in rates.items():
         print(f"  {name:>10}: {value:7.1f} env steps/s")
+    codec_s, loop_s = frame_cost(task, policy)
+    print(f"  protocol: {codec_s * 1e6:.0f} us per episode (encode + decode), against "
+          f"{loop_s * 1e3:.0f} ms for the episode loop ({codec_s / loop_s:.2%})")  # fmt: skip
     print(f"transport_ratio={rates['1 worker'] / rates['in-process']:.3f}")
     print(f"scaling_ratio={rates['2 workers'] / rates['1 worker']:.3f}")
     if args.training:
