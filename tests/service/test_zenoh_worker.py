@@ -175,3 +175,62 @@ def test_a_worker_started_with_a_long_lease_heartbeats_at_the_learners_pace(tmp_
         worker.wait(timeout=10)
     assert len(beats) >= 5  # every 0.25 s, not every 15 s
     assert report["lost_workers"] == {}
+
+
+def test_an_episode_sent_twice_is_stored_once(tmp_path):
+    """A real worker whose every episode arrives twice (a retrying link, say): the learner
+    keeps the first of each id and counts the second as a duplicate."""
+    import queue
+    import threading
+
+    import zenoh
+
+    from clients.worker import Worker, _beat
+    from service.protocol import EpisodeResult, zenoh_config
+
+    class SendsTwice(Worker):
+        def send(self, message):
+            super().send(message)
+            if isinstance(message, EpisodeResult):
+                super().send(message)
+
+    cfg = tiny_config()
+    shape = GymTask(cfg.task).info().shape
+    z = ZenohCollector(
+        cfg.task, 3, ExplorationConfig(), EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
+        WorkerOptions(timeout_s=60), work_dir=tmp_path,
+    )  # fmt: skip
+    stop = threading.Event()
+    with zenoh.open(zenoh_config("client", connect=z.listen)) as session:
+        worker = SendsTwice(session, z.token, "twice")
+        sub = session.declare_subscriber(z.keys.work("twice"), worker.on_sample)
+        token = session.liveliness().declare_token(z.keys.alive("twice"))
+        worker.tasks[cfg.task] = GymTask(cfg.task)
+        worker.heartbeat()
+        beats = threading.Thread(target=_beat, args=(worker, stop), daemon=True)
+        beats.start()
+
+        def serve():
+            while not stop.is_set():
+                try:
+                    message = worker.receive(*worker.inbox.get(timeout=0.1))
+                except queue.Empty:
+                    continue
+                worker.run(message, stop)
+
+        thread = threading.Thread(target=serve, daemon=True)
+        thread.start()
+        try:
+            episodes = z.collect(Learner(cfg, shape).snapshot(), 0, 300)
+            time.sleep(0.5)  # let the last copies arrive
+            report = z.report()
+        finally:
+            stop.set()
+            thread.join(timeout=10)
+            beats.join(timeout=10)
+            token.undeclare()
+            sub.undeclare()
+            z.close()
+    assert [e.episode_id for e in episodes] == list(range(6))
+    assert report["episodes_by_worker"] == {"twice": 6}
+    assert sum(report["discarded"].values()) == 6  # duplicates, or copies after the round
