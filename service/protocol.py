@@ -273,10 +273,12 @@ def policy_digest(policy: PolicySnapshot) -> str:
 
 def _episode_kinds() -> dict[str, str]:
     """Episode field -> "array" or the annotation, read from the dataclass itself."""
-    return {
-        f.name: "array" if "ndarray" in str(f.type) else str(f.type)
-        for f in dataclasses.fields(Episode)
-    }
+    kinds = {}
+    for f in dataclasses.fields(Episode):
+        # A string under postponed annotations, else the type itself.
+        name = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+        kinds[f.name] = "array" if "ndarray" in name else name
+    return kinds
 
 
 def _frame(key: str, secret: bytes, header: dict[str, Any], arrays: dict[str, np.ndarray]) -> bytes:

@@ -262,3 +262,27 @@ def test_a_failure_round_trips_and_an_eval_assignment_needs_a_seed_per_id():
     bad = Assign("learner", 2, "eval", "FetchReach-v4", 5, {}, 0, "d", [-1, -2], [7], None)
     with pytest.raises(ProtocolError, match="'eval' assignment of 2 ids, 1 seeds"):
         decode(key, SECRET, JOB, encode(key, SECRET, JOB, bad))
+
+
+def test_a_field_added_to_episode_passes_without_a_protocol_change(monkeypatch):
+    """What the supervisor issue will add (who acted, takeovers) travels as it is."""
+    import service.protocol
+
+    @dataclasses.dataclass(frozen=True)
+    class WithTakeovers(Episode):
+        guide_acted: np.ndarray
+        takeovers: int
+
+    monkeypatch.setattr(service.protocol, "Episode", WithTakeovers)
+    base = episode()
+    ep = WithTakeovers(**{f.name: getattr(base, f.name) for f in dataclasses.fields(Episode)},
+                       guide_acted=np.array([0, 1, 1, 0, 0], bool), takeovers=1)  # fmt: skip
+    got = decode(KEY, SECRET, JOB, encode(KEY, SECRET, JOB, EpisodeResult("w0", 0, ep))).episode
+    assert isinstance(got, WithTakeovers) and got.takeovers == 1
+    np.testing.assert_array_equal(got.guide_acted, ep.guide_acted)
+    # A worker still on the old Episode is refused, with the missing fields named.
+    monkeypatch.setattr(service.protocol, "Episode", Episode)
+    old = encode(KEY, SECRET, JOB, EpisodeResult("w0", 0, base))
+    monkeypatch.setattr(service.protocol, "Episode", WithTakeovers)
+    with pytest.raises(ProtocolError, match="missing \\['guide_acted', 'takeovers'\\]"):
+        decode(KEY, SECRET, JOB, old)
