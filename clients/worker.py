@@ -61,6 +61,8 @@ class Worker:
     """One worker's state: its policies by digest, its tasks by env id, its counters."""
 
     def __init__(self, session: Any, token: JobToken, worker_id: str) -> None:
+        import zenoh
+
         self.session = session
         self.token = token
         self.worker_id = check_name(worker_id, "worker id")
@@ -73,7 +75,10 @@ class Worker:
         self.heartbeat_s = 1.25
         """A quarter of the lease; a learner with a shorter one shortens it."""
         self._out_key = self.keys.from_worker(self.worker_id)
-        self._publisher = session.declare_publisher(self._out_key)
+        # Episodes are not dropped under congestion (Zenoh's default): each is work done.
+        self._publisher = session.declare_publisher(
+            self._out_key, congestion_control=zenoh.CongestionControl.BLOCK
+        )
 
     def on_sample(self, sample: Any) -> None:
         """Zenoh's callback thread only queues; the main thread decodes and works."""

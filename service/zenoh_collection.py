@@ -610,6 +610,8 @@ class ZenohCollector:
             self._send(self._workers[worker_id], request, ids)
 
     def _send(self, worker: _Worker, request: _Request, ids: list[int]) -> None:
+        import zenoh
+
         if not worker.outstanding:
             worker.last_progress = time.monotonic()  # its stall clock starts with its work
         send_policy = request.digest not in worker.digests
@@ -628,7 +630,13 @@ class ZenohCollector:
             lease_s=self.options.lease_s,
         )
         key = self.keys.work(worker.worker_id)
-        self._session.put(key, encode(key, self.token.secret, self.token.job, message))
+        # BLOCK, not Zenoh's default of dropping under congestion: an assignment that
+        # carries the weights must arrive, or the worker cannot run what follows it.
+        self._session.put(
+            key,
+            encode(key, self.token.secret, self.token.job, message),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
         if send_policy:
             worker.digests.append(request.digest)
         stale = self._stale.get(worker.worker_id, set())
