@@ -190,11 +190,13 @@ def _train_with_progress(trainer: Trainer, resumed: bool, run_dir: Path, quiet: 
         disable=quiet,
         desc="env steps",
     ) as bar:
+        report = getattr(trainer.collector, "report", None)
 
         def show(p: Progress) -> None:
             bar.update(p.env_steps - bar.n)
             success = "-" if p.last_success_rate is None else f"{p.last_success_rate:.2f}"
-            bar.set_postfix_str(f"eval success {success}")
+            workers = "" if report is None else f", {len(report()['live_workers'])} workers"
+            bar.set_postfix_str(f"eval success {success}{workers}")
 
         trainer.on_progress = show
         last = trainer.train()
