@@ -26,6 +26,20 @@ from agent.run_dir import RunDirectory, RunDirError
 from controllers.protocols import Actor, TaskShape
 
 
+class TrainingDiverged(ValueError):
+    """A loss or an observation is NaN or infinite. Raised before the round is logged or
+    checkpointed, so the run directory keeps its last finite checkpoint."""
+
+
+def non_finite_episode(episodes: list[Episode]) -> str | None:
+    """What is not finite in these episodes (None if all is)."""
+    for e in episodes:
+        for name in ("obs", "achieved_goal", "desired_goal", "rewards"):
+            if not np.all(np.isfinite(getattr(e, name))):
+                return f"{name} of episode {e.episode_id}"
+    return None
+
+
 class PendingEpisodes(Protocol):
     def result(self) -> list[Episode]:
         """Block until the episodes are here (collectors bound every wait)."""
@@ -159,6 +173,7 @@ class Trainer:
         )
         while True:
             episodes = pending.result()
+            self._check_finite(episodes, None)
             self.learner.add_episodes(episodes)
             steps = sum(len(e) for e in episodes)
             c.env_steps += steps
@@ -174,6 +189,7 @@ class Trainer:
                     self.in_flight, c.episodes, min(sched.train_every, remaining)
                 )
             row = self._train_round(steps, episodes)
+            self._check_finite(None, row)
             elapsed = time.perf_counter() - started
             c.wall_time += elapsed
             row.update(wall_time=round(c.wall_time, 3), steps_per_second=round(steps / elapsed, 2))
@@ -197,6 +213,19 @@ class Trainer:
                 pending = self.collector.submit(
                     self.learner.snapshot(), c.episodes, min(sched.train_every, remaining)
                 )
+
+    def _check_finite(self, episodes: list[Episode] | None, row: dict[str, Any] | None) -> None:
+        """Stop on a NaN or infinity before it is stored (it would poison the buffer and
+        normalisers for good) or checkpointed (the last checkpoint stays a finite one)."""
+        what = None if episodes is None else non_finite_episode(episodes)
+        if row is not None:
+            bad = [k for k, v in row.items() if isinstance(v, float) and not math.isfinite(v)]
+            what = ", ".join(bad) if bad else None
+        if what is not None:
+            raise TrainingDiverged(
+                f"{what} not finite (NaN or infinity) at {self.counters.env_steps} env steps; "
+                f"the last checkpoint is kept"
+            )
 
     def _train_round(self, steps: int, episodes: list[Episode]) -> dict[str, Any]:
         """The round's gradient steps; returns its metrics row (timing added by the caller)."""

@@ -1,4 +1,4 @@
-"""``shepherd``: train, resume and plot from the command line.
+"""``shepherd``: train, resume and plot from the command line, and serve and use the service.
 
 User mistakes (an unknown task, a bad setting, a foreign run directory) end with one
 line naming the problem and exit status 2; nothing stored is touched.
@@ -16,7 +16,8 @@ from typing import Any
 
 from agent.config import ConfigError, TrainConfig
 from agent.run_dir import RunDirError
-from agent.training import Progress, Trainer
+from agent.training import Progress, Trainer, TrainingDiverged
+from clients.client import ServiceError
 from controllers.guides import GuideError
 from controllers.tasks import UnknownTaskError
 
@@ -149,6 +150,14 @@ def _train_with_progress(trainer: Trainer, resumed: bool, run_dir: Path, quiet: 
 def cmd_plot(args: argparse.Namespace) -> int:
     from clients.plotting import load_eval_curves, plot_success
 
+    if len(args.run_dirs) == 1 and _is_job_id(args.run_dirs[0]):
+        with _client(args) as client:
+            png = client.plot(args.run_dirs[0])
+        out = Path(args.output)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_bytes(png)
+        print(f"wrote {out}")
+        return 0
     curves = load_eval_curves([Path(p) for p in args.run_dirs])
     out = plot_success(curves, Path(args.output))
     for c in curves:
@@ -158,6 +167,188 @@ def cmd_plot(args: argparse.Namespace) -> int:
         )
     print(f"wrote {out}")
     return 0
+
+
+def _url(args: argparse.Namespace) -> str:
+    from service.settings import DEFAULT_URL
+
+    return str(args.url or os.environ.get("SHEPHERD_URL") or DEFAULT_URL)
+
+
+def _client(args: argparse.Namespace) -> Any:
+    from clients.client import ShepherdClient
+
+    token_file = Path(args.token_file) if args.token_file else None
+    return ShepherdClient(_url(args), token_file=token_file)
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from service.api import serve
+    from service.settings import ServiceSettings, default_data_dir, service_token
+
+    data_dir = Path(args.data_dir) if args.data_dir else default_data_dir()
+    token_file = Path(args.token_file) if args.token_file else None
+    values: dict[str, Any] = {
+        "data_dir": data_dir,
+        "token": service_token(token_file, data_dir),
+        "host": args.host,
+        "port": args.port,
+        "open_reads": args.open_reads,
+    }
+    if args.max_jobs is not None:
+        values["max_jobs"] = args.max_jobs
+    settings = ServiceSettings.build(**values)
+    where = (
+        "$SHEPHERD_TOKEN" if os.environ.get("SHEPHERD_TOKEN") else token_file or data_dir / "token"
+    )
+    print(
+        f"shepherd service on http://{settings.host}:{settings.port}: data in {data_dir}, "
+        f"token in {where}, {settings.max_jobs} job(s) at once",
+        flush=True,
+    )
+    serve(settings)
+    return 0
+
+
+def _job_line(job: dict[str, Any]) -> str:
+    spec, p = job["spec"], job["progress"]
+    success = "-" if p["success_rate"] is None else f"{p['success_rate']:.2f}"
+    reason = f" ({job['reason']})" if job.get("reason") else ""
+    return (
+        f"{job['id']}  {job['status']:<9}  {spec['task']} {spec['method']} seed {spec['seed']}  "
+        f"{p['env_steps']}/{p['total_steps']} steps  success {success}{reason}"
+    )
+
+
+def cmd_submit(args: argparse.Namespace) -> int:
+    from service.experiment import parse_list
+    from service.jobs import DEFAULT_JOB
+
+    if args.config is not None:
+        base = TrainConfig.build(_read_config(args.config))
+    else:
+        base = TrainConfig.build(DEFAULT_JOB if args.task is None else {})
+    cfg = base.with_overrides(_train_overrides(args))  # refused here, as train would
+    seeds = [cfg.seed]
+    if args.seeds is not None:
+        try:
+            seeds = [int(s) for s in parse_list(args.seeds, "seeds")]
+        except ValueError:
+            raise ConfigError(f"--seeds must be integers, got '{args.seeds}'") from None
+    specs = [cfg.with_overrides({"seed": s}) for s in seeds]
+    with _client(args) as client:
+        for spec in specs:
+            key = args.idempotency_key
+            if key and len(specs) > 1:
+                key = f"{key}/seed={spec.seed}"  # one key per job, each retry-safe
+            job = client.submit(spec.model_dump(mode="json"), key)
+            print(f"submitted {_job_line(job)}")
+    return 0
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    with _client(args) as client:
+        if args.watch:
+            return _watch(client, args.job)
+        if args.job is None:
+            page = client.jobs(status=args.filter, limit=args.limit)
+            for job in page["items"]:
+                print(_job_line(job))
+            print(f"{page['total']} job(s)" + (f" {args.filter}" if args.filter else ""))
+            return 0
+        job = client.job(args.job)
+        p = job["progress"]
+        print(_job_line(job))
+        for key in DETAIL_KEYS:
+            if p[key] is not None:
+                print(f"  {key}: {p[key]}")
+        return 0
+
+
+def _watch(client: Any, job_id: str | None) -> int:
+    """A rich progress bar per job, until every watched job has ended."""
+    import time
+
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeRemainingColumn
+    from rich.progress import Progress as Bars
+
+    if job_id is not None:
+        jobs = [client.job(job_id)]
+    else:
+        jobs = [j for j in client.jobs(limit=500)["items"] if j["status"] in ACTIVE]
+        if not jobs:
+            print("no queued or running jobs")
+            return 0
+    columns = (
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[state]}"),
+        TimeRemainingColumn(),
+    )
+    with Bars(*columns) as bars:
+        ids = {
+            j["id"]: bars.add_task(
+                f"{j['id']} {j['spec']['task']} {j['spec']['method']} seed {j['spec']['seed']}",
+                total=j["progress"]["total_steps"],
+                state=j["status"],
+            )
+            for j in jobs
+        }
+        while True:
+            jobs = [client.job(i) for i in ids]
+            for j in jobs:
+                p = j["progress"]
+                success = "" if p["success_rate"] is None else f" success {p['success_rate']:.2f}"
+                bars.update(ids[j["id"]], completed=p["env_steps"], state=j["status"] + success)
+            if all(j["status"] not in ACTIVE for j in jobs):
+                break
+            time.sleep(1.0)
+    for j in jobs:
+        print(_job_line(j))
+    return 1 if any(j["status"] == "failed" for j in jobs) else 0
+
+
+ACTIVE = ("queued", "running", "stopping")
+STATUSES = ("queued", "running", "stopping", "succeeded", "failed", "stopped")
+DETAIL_KEYS = (
+    "steps_per_second",
+    "eta_seconds",
+    "success_rate_at",
+    "bc_loss",
+    "qfilter_fraction",
+    "takeover_fraction",
+    "safety_violations",
+    "live_workers",
+)
+
+
+def cmd_metrics(args: argparse.Namespace) -> int:
+    with _client(args) as client:
+        for row in client.metrics(args.job, kind=args.kind, after_step=args.after_step):
+            print(json.dumps(row))
+    return 0
+
+
+def cmd_stop(args: argparse.Namespace) -> int:
+    with _client(args) as client:
+        print(_job_line(client.stop(args.job)))
+    return 0
+
+
+def cmd_workers(args: argparse.Namespace) -> int:
+    with _client(args) as client:
+        answer = client.workers()
+    for w in answer["workers"]:
+        print(f"{w['kind']}  job {w['job_id']}  pid {w['pid']}")
+    print(f"{len(answer['workers'])} worker(s): {answer['note']}")
+    return 0
+
+
+def _is_job_id(target: str) -> bool:
+    """A plot target that is no path: an existing directory, or anything with a slash, is a
+    run directory, as ``shepherd plot RUN_DIR...`` always took."""
+    return "/" not in target and not Path(target).exists()
 
 
 def cmd_guide_eval(args: argparse.Namespace) -> int:
@@ -254,6 +445,51 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_spec_flags(parser: argparse.ArgumentParser) -> None:
+    """The job spec's flags, shared by ``train`` and ``submit``."""
+    parser.add_argument("--task", help="gymnasium env id, e.g. FetchPush-v4")
+    parser.add_argument("--method", help="none (default), linear, naive or qfilter")
+    parser.add_argument(
+        "--guide",
+        help="guide by import path package.module:name (default: the task's built-in guide)",
+    )
+    parser.add_argument("--steps", type=int, help="total env steps")
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--eval-every", type=int, help="evaluate every N env steps (paper: 20000)")
+    parser.add_argument(
+        "--threads", type=int, help="torch threads for training (default 1; 0: torch decides)"
+    )
+    parser.add_argument(
+        "--overlap",
+        action="store_true",
+        help="collect the next round in a child process while this one trains "
+        "(faster on 2+ cores; episodes come from an actor one round staler than the paper's)",
+    )
+    parser.add_argument(
+        "--config",
+        metavar="FILE",
+        help="a JSON job spec (any config fields; '-' reads stdin); the other flags override it",
+    )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any config field, e.g. --set td3.gamma=0.95 (repeatable)",
+    )
+
+
+def _add_service_flags(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--url", help="the service (default $SHEPHERD_URL, else http://127.0.0.1:8000)"
+    )
+    parser.add_argument(
+        "--token-file",
+        help="bearer token file (default $SHEPHERD_TOKEN, else the token shepherd serve wrote "
+        "in $SHEPHERD_HOME or ~/.shepherd)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="shepherd", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -261,38 +497,9 @@ def build_parser() -> argparse.ArgumentParser:
     train = sub.add_parser(
         "train", help="train TD3 + HER on a task (default: a short FetchReach run)"
     )
-    train.add_argument("--task", help="gymnasium env id, e.g. FetchPush-v4")
-    train.add_argument("--method", help="none (default), linear, naive or qfilter")
-    train.add_argument(
-        "--guide",
-        help="guide by import path package.module:name (default: the task's built-in guide)",
-    )
-    train.add_argument("--steps", type=int, help="total env steps")
-    train.add_argument("--seed", type=int)
-    train.add_argument("--eval-every", type=int, help="evaluate every N env steps (paper: 20000)")
-    train.add_argument(
-        "--threads", type=int, help="torch threads for training (default 1; 0: torch decides)"
-    )
-    train.add_argument(
-        "--overlap",
-        action="store_true",
-        help="collect the next round in a child process while this one trains "
-        "(faster on 2+ cores; episodes come from an actor one round staler than the paper's)",
-    )
-    train.add_argument(
-        "--config",
-        metavar="FILE",
-        help="a JSON job spec (any config fields; '-' reads stdin); the other flags override it",
-    )
+    _add_spec_flags(train)
     train.add_argument("--run-dir", help="where the new run is written (default: runs/...)")
     train.add_argument("--resume", metavar="RUN_DIR", help="continue a stopped or killed run")
-    train.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="any config field, e.g. --set td3.gamma=0.95 (repeatable)",
-    )
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.set_defaults(func=cmd_train)
 
@@ -345,9 +552,61 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("--no-progress", action="store_true", help="no progress bar")
     exp.set_defaults(func=cmd_experiment)
 
+    serve = sub.add_parser("serve", help="run the REST service (jobs that survive restarts)")
+    serve.add_argument("--host", default="127.0.0.1", help="address (default 127.0.0.1)")
+    serve.add_argument("--port", type=int, default=8000, help="port (default 8000)")
+    serve.add_argument(
+        "--data-dir", help="job store and run directories (default $SHEPHERD_HOME or ~/.shepherd)"
+    )
+    serve.add_argument("--max-jobs", type=int, help="job processes at once (default: one per core)")
+    serve.add_argument(
+        "--open-reads", action="store_true", help="serve GET endpoints without the token"
+    )
+    serve.add_argument(
+        "--token-file",
+        help="read the token here (default $SHEPHERD_TOKEN, else DATA_DIR/token, made if missing)",
+    )
+    serve.set_defaults(func=cmd_serve)
+
+    submit = sub.add_parser("submit", help="submit training jobs to the service")
+    _add_spec_flags(submit)
+    submit.add_argument("--seeds", help="comma-separated: one job per seed, e.g. 0,1,2")
+    submit.add_argument(
+        "--idempotency-key", help="resubmitting with the same key makes no second job"
+    )
+    _add_service_flags(submit)
+    submit.set_defaults(func=cmd_submit)
+
+    status = sub.add_parser("status", help="jobs and their progress")
+    status.add_argument("job", nargs="?", metavar="JOB", help="one job (default: all)")
+    status.add_argument("--watch", action="store_true", help="progress bars until the jobs end")
+    status.add_argument("--filter", choices=STATUSES, help="only jobs in this status")
+    status.add_argument("--limit", type=int, default=50, help="jobs listed (default 50)")
+    _add_service_flags(status)
+    status.set_defaults(func=cmd_status)
+
+    metrics = sub.add_parser("metrics", help="a job's metrics rows as JSON lines")
+    metrics.add_argument("job", metavar="JOB")
+    metrics.add_argument("--kind", choices=["train", "eval"], help="only rows of this kind")
+    metrics.add_argument("--after-step", type=int, default=0, help="rows after this env step")
+    _add_service_flags(metrics)
+    metrics.set_defaults(func=cmd_metrics)
+
+    stop = sub.add_parser("stop", help="stop a job; it keeps its last checkpoint")
+    stop.add_argument("job", metavar="JOB")
+    _add_service_flags(stop)
+    stop.set_defaults(func=cmd_stop)
+
+    workers = sub.add_parser("workers", help="what trains now")
+    _add_service_flags(workers)
+    workers.set_defaults(func=cmd_workers)
+
     plot = sub.add_parser("plot", help="plot success rate against env steps")
-    plot.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
+    plot.add_argument(
+        "run_dirs", nargs="+", metavar="RUN_DIR|JOB", help="run directories, or one service job"
+    )
     plot.add_argument("-o", "--output", default="success.png", help="PNG file to write")
+    _add_service_flags(plot)
     plot.set_defaults(func=cmd_plot)
     return parser
 
@@ -359,6 +618,12 @@ def main(argv: list[str] | None = None) -> int:
     except USER_ERRORS as exc:
         print(f"shepherd: error: {exc}", file=sys.stderr)
         return 2
+    except TrainingDiverged as exc:
+        print(f"shepherd: error: training diverged: {exc}", file=sys.stderr)
+        return 1
+    except ServiceError as exc:
+        print(f"shepherd: error: {exc}", file=sys.stderr)
+        return 2 if exc.status is not None and exc.status < 500 else 1
     except KeyboardInterrupt:
         print(
             "shepherd: interrupted; continue with 'shepherd train --resume RUN_DIR'",

@@ -1,0 +1,286 @@
+"""Job processes: each job trains in its own ``shepherd train`` child, never in the API.
+
+One thread (not the event loop) starts queued jobs up to the concurrency limit, watches
+its children and records how each ended. A child gets its spec on stdin, as
+``service/experiment.py`` starts grid cells, and resumes with ``shepherd train --resume``
+when its run directory already holds a run.
+
+Durability: children die with the service (``PR_SET_PDEATHSIG`` on Linux), so a
+killed service leaves no training process behind; a restarted service first makes
+sure that no process of an earlier life still writes a job's run directory, then
+queues the jobs that were running so they resume from their last checkpoints.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import json
+import logging
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+from service.store import Job, JobStore
+
+_PR_SET_PDEATHSIG = 1
+logger = logging.getLogger("shepherd.jobs")
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: SIGKILL when the thread that started it ends, which is
+    the runner thread, alive as long as the service (Linux; elsewhere a no-op)."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError):
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+
+
+def run_dir_of(data_dir: Path, job_id: str) -> Path:
+    return data_dir / "runs" / job_id
+
+
+def log_of(data_dir: Path, job_id: str) -> Path:
+    return data_dir / "runs" / f"{job_id}.log"
+
+
+def failure_reason(log: Path, returncode: int) -> str:
+    """The child's own one-line error if it printed one, else how it ended."""
+    try:
+        lines = [ln.strip() for ln in log.read_text(errors="replace").splitlines() if ln.strip()]
+    except FileNotFoundError:
+        lines = []
+    for line in reversed(lines):
+        if line.startswith("shepherd: error: "):
+            return line.removeprefix("shepherd: error: ")
+    if returncode < 0:
+        return f"job process killed by {signal.Signals(-returncode).name}"
+    tail = f": {lines[-1]}" if lines else ""
+    return f"job process exited with status {returncode}{tail}"
+
+
+def _process_writes(pid: int, run_dir: Path) -> bool:
+    """Whether ``pid`` is alive and is a training process of ``run_dir`` (a pid may have
+    been reused by something else since it was stored)."""
+    try:
+        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError, IndexError, PermissionError):
+        return False
+    return state != "Z" and str(run_dir).encode() in cmdline
+
+
+def ensure_no_writer(pid: int | None, run_dir: Path, timeout_s: float = 30.0) -> None:
+    """Kill an earlier life's training process of ``run_dir`` and wait until it is gone."""
+    if pid is None or not _process_writes(pid, run_dir):
+        return
+    with contextlib.suppress(ProcessLookupError):
+        os.kill(pid, signal.SIGKILL)
+    deadline = time.monotonic() + timeout_s
+    while _process_writes(pid, run_dir):
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"process {pid} still writes {run_dir} after SIGKILL")
+        time.sleep(0.05)
+
+
+@dataclass
+class _Child:
+    job_id: str
+    proc: subprocess.Popen[bytes]
+    log: IO[bytes]
+    started_at: float
+    interrupted_at: float | None = None
+
+
+@dataclass
+class RunnerSettings:
+    data_dir: Path
+    max_jobs: int
+    poll_seconds: float = 0.5
+    stop_grace_seconds: float = 60.0
+    """How long a stopped job may take to exit after SIGINT before it is killed."""
+    env: dict[str, str] = field(default_factory=dict)
+    """Extra environment for job processes."""
+
+
+class JobRunner:
+    """Starts, watches and stops the job processes of one service."""
+
+    def __init__(self, store: JobStore, settings: RunnerSettings) -> None:
+        self.store = store
+        self.settings = settings
+        self._children: dict[str, _Child] = {}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._wake = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="shepherd-jobs", daemon=True)
+
+    # -- lifecycle -----------------------------------------------------------------
+
+    def start(self) -> None:
+        self.recover()
+        self._thread.start()
+
+    def shutdown(self) -> None:
+        """Interrupt the children and queue their jobs again, to resume on the next start."""
+        self._stop.set()
+        self._wake.set()
+        if self._thread.is_alive():
+            self._thread.join()
+
+    def wake(self) -> None:
+        """Look at the store now rather than at the next poll (a job was submitted or stopped)."""
+        self._wake.set()
+
+    def recover(self) -> None:
+        """After a restart (or a kill): what the last life left running resumes."""
+        for job in self.store.with_status("running", "stopping"):
+            ensure_no_writer(job.pid, run_dir_of(self.settings.data_dir, job.id))
+            if job.status == "stopping":
+                self.store.transition(job.id, ("stopping",), "stopped", pid=None)
+            else:
+                self.store.transition(job.id, ("running",), "queued", pid=None)
+
+    def live(self) -> list[dict[str, Any]]:
+        """The job processes running now."""
+        with self._lock:
+            return [
+                {
+                    "kind": "job-process",
+                    "job_id": c.job_id,
+                    "pid": c.proc.pid,
+                    "started_at": c.started_at,
+                }
+                for c in self._children.values()
+            ]
+
+    def live_workers(self, job_id: str) -> int:
+        with self._lock:
+            return int(job_id in self._children)
+
+    # -- the loop ------------------------------------------------------------------
+
+    def _loop(self) -> None:
+        try:
+            while not self._stop.is_set():
+                try:
+                    self._tick()
+                except Exception:  # a full disk, say: keep supervising what runs
+                    logger.exception("job runner tick failed")
+                self._wake.wait(self.settings.poll_seconds)
+                self._wake.clear()
+        finally:
+            self._interrupt_all()
+
+    def _tick(self) -> None:
+        for child in list(self._children.values()):
+            rc = child.proc.poll()
+            if rc is not None:
+                self._finished(child, rc)
+        stopping = {j.id for j in self.store.with_status("stopping")}
+        now = time.monotonic()
+        for job_id, child in list(self._children.items()):
+            if job_id not in stopping:
+                continue
+            if child.interrupted_at is None:
+                child.proc.send_signal(signal.SIGINT)  # as Ctrl-C: the checkpoint is kept
+                child.interrupted_at = now
+            elif now - child.interrupted_at > self.settings.stop_grace_seconds:
+                child.proc.kill()
+        if len(self._children) < self.settings.max_jobs:
+            for job in self.store.with_status("queued"):
+                if len(self._children) >= self.settings.max_jobs:
+                    break
+                self._launch(job)
+
+    def _command(self, job: Job) -> tuple[list[str], bytes]:
+        run_dir = run_dir_of(self.settings.data_dir, job.id)
+        cmd = [sys.executable, "-m", "clients.cli", "train", "--no-progress"]
+        if (run_dir / "config.json").exists():
+            return [*cmd, "--resume", str(run_dir)], b""
+        if run_dir.exists():
+            shutil.rmtree(run_dir)  # left by a process killed before it wrote its config
+        return [*cmd, "--config", "-", "--run-dir", str(run_dir)], json.dumps(job.spec).encode()
+
+    def _launch(self, job: Job) -> None:
+        # Claim first: a stop that lands between the claim and the start is seen next tick.
+        if not self.store.transition(
+            job.id, ("queued",), "running", started_at=time.time(), attempts=job.attempts + 1
+        ):
+            return
+        cmd, stdin = self._command(job)
+        log_path = log_of(self.settings.data_dir, job.id)
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        out = open(log_path, "ab")  # noqa: SIM115 (closed when the child ends)
+        try:
+            proc = self._spawn(cmd, out)
+        except OSError as exc:
+            out.close()
+            self.store.transition(
+                job.id, ("running",), "failed", reason=f"cannot start the job process: {exc}"
+            )
+            return
+        assert proc.stdin is not None
+        with contextlib.suppress(BrokenPipeError):
+            proc.stdin.write(stdin)
+        proc.stdin.close()
+        self.store.set_pid(job.id, proc.pid)
+        with self._lock:
+            self._children[job.id] = _Child(job.id, proc, out, time.time())
+
+    def _spawn(self, cmd: list[str], out: IO[bytes]) -> subprocess.Popen[bytes]:
+        return subprocess.Popen(
+            cmd,
+            stdin=subprocess.PIPE,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            env={**os.environ, **self.settings.env, "PYTHONUNBUFFERED": "1"},
+            # Its own session: a Ctrl-C at the service's terminal reaches the service, which
+            # then decides what its children do.
+            start_new_session=True,
+            preexec_fn=_die_with_parent,
+        )
+
+    def _finished(self, child: _Child, rc: int) -> None:
+        with self._lock:
+            del self._children[child.job_id]
+        child.log.close()
+        job = self.store.get(child.job_id)
+        if job is None:
+            return
+        if rc == 0:
+            self.store.transition(job.id, ("running", "stopping"), "succeeded", pid=None)
+        elif job.status == "stopping":
+            self.store.transition(job.id, ("stopping",), "stopped", pid=None)
+        else:
+            reason = failure_reason(log_of(self.settings.data_dir, job.id), rc)
+            self.store.transition(job.id, ("running",), "failed", pid=None, reason=reason)
+
+    def _interrupt_all(self) -> None:
+        """On shutdown: SIGINT every child, wait, and queue the running jobs again."""
+        children = list(self._children.values())
+        for child in children:
+            with contextlib.suppress(ProcessLookupError):
+                child.proc.send_signal(signal.SIGINT)
+        deadline = time.monotonic() + self.settings.stop_grace_seconds
+        for child in children:
+            try:
+                child.proc.wait(timeout=max(deadline - time.monotonic(), 0.1))
+            except subprocess.TimeoutExpired:
+                child.proc.kill()
+                child.proc.wait()
+            child.log.close()
+            job = self.store.get(child.job_id)
+            if job is not None and child.proc.returncode == 0:
+                self.store.transition(job.id, ("running", "stopping"), "succeeded", pid=None)
+            elif job is not None:
+                self.store.transition(job.id, ("stopping",), "stopped", pid=None)
+                self.store.transition(job.id, ("running",), "queued", pid=None)
+        with self._lock:
+            self._children.clear()

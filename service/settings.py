@@ -1,0 +1,86 @@
+"""The service's settings, validated when it starts, and where its bearer token comes from."""
+
+from __future__ import annotations
+
+import os
+import secrets
+from pathlib import Path
+
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError
+
+from agent.config import ConfigError
+
+DEFAULT_URL = "http://127.0.0.1:8000"
+TOKEN_ENV = "SHEPHERD_TOKEN"
+
+
+def default_data_dir() -> Path:
+    """``$SHEPHERD_HOME``, else ``~/.shepherd``: the job store, run directories, token."""
+    return Path(os.environ.get("SHEPHERD_HOME") or Path.home() / ".shepherd")
+
+
+class ServiceSettings(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    data_dir: Path = Field(description="Holds jobs.sqlite, runs/ (one run directory per job).")
+    token: SecretStr = Field(description="Bearer token required by every mutating endpoint.")
+    host: str = Field("127.0.0.1", min_length=1, description="Address to listen on.")
+    port: int = Field(8000, ge=0, le=65535, description="Port to listen on (0: any free one).")
+    max_jobs: int = Field(
+        default_factory=lambda: len(os.sched_getaffinity(0)),
+        ge=0,
+        description="Job processes at once (default: one per core, as each trains on one "
+        "torch thread); the rest wait queued. 0 accepts jobs and starts none.",
+    )
+    open_reads: bool = Field(False, description="Serve GET endpoints without the token.")
+    poll_seconds: float = Field(
+        0.5, gt=0.0, le=10.0, description="How often the job runner looks at its processes."
+    )
+    stop_grace_seconds: float = Field(
+        60.0, gt=0.0, description="How long a stopping job may take before it is killed."
+    )
+
+    @property
+    def store_path(self) -> Path:
+        return self.data_dir / "jobs.sqlite"
+
+    @classmethod
+    def build(cls, **values: object) -> ServiceSettings:
+        try:
+            return cls.model_validate(values)
+        except ValidationError as exc:
+            bad = "; ".join(
+                f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors()
+            )
+            raise ConfigError(f"service settings: {bad}") from None
+
+
+def read_token(token_file: Path | None = None, data_dir: Path | None = None) -> str | None:
+    """``$SHEPHERD_TOKEN``, else the token file (default ``DATA_DIR/token``), else None."""
+    if os.environ.get(TOKEN_ENV):
+        return os.environ[TOKEN_ENV].strip()
+    path = token_file or (data_dir or default_data_dir()) / "token"
+    try:
+        token = path.read_text().strip()
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        raise ConfigError(f"cannot read token file '{path}': {exc.strerror}") from None
+    return token or None
+
+
+def service_token(token_file: Path | None, data_dir: Path) -> str:
+    """The token a service starts with: as ``read_token``, and for local use one made and
+    written to ``DATA_DIR/token`` (mode 0600) for the CLI to read, if none exists."""
+    token = read_token(token_file, data_dir)
+    if token is not None:
+        return token
+    if token_file is not None:
+        raise ConfigError(f"token file '{token_file}' does not exist")
+    path = data_dir / "token"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    token = secrets.token_urlsafe(32)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(token + "\n")
+    return token

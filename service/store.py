@@ -1,0 +1,214 @@
+"""The job store: one SQLite file in WAL mode, the service's only record of its jobs.
+
+A job row holds its spec (a resolved ``TrainConfig`` as JSON), its status and, once it
+has one, the pid of its ``shepherd train`` process. Metrics are not stored here: they
+live in the job's run directory, where the training process writes them.
+
+Every status change is one conditional ``UPDATE`` (``WHERE status = ...``), so the API
+threads and the job runner never overwrite each other's decisions.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sqlite3
+import threading
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+STATUSES = ("queued", "running", "stopping", "succeeded", "failed", "stopped")
+TERMINAL = frozenset({"succeeded", "failed", "stopped"})
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS jobs (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    id TEXT NOT NULL UNIQUE,
+    spec TEXT NOT NULL,
+    spec_hash TEXT NOT NULL,
+    idempotency_key TEXT UNIQUE,
+    status TEXT NOT NULL,
+    reason TEXT,
+    pid INTEGER,
+    attempts INTEGER NOT NULL DEFAULT 0,
+    created_at REAL NOT NULL,
+    started_at REAL,
+    finished_at REAL
+);
+CREATE INDEX IF NOT EXISTS jobs_status ON jobs (status, seq);
+"""
+
+
+class IdempotencyConflict(Exception):
+    """The idempotency key was used before with another spec."""
+
+    def __init__(self, job_id: str) -> None:
+        super().__init__(job_id)
+        self.job_id = job_id
+
+
+@dataclass(frozen=True)
+class Job:
+    id: str
+    spec: dict[str, Any]
+    status: str
+    reason: str | None
+    pid: int | None
+    attempts: int
+    created_at: float
+    started_at: float | None
+    finished_at: float | None
+    idempotency_key: str | None
+
+    @property
+    def terminal(self) -> bool:
+        return self.status in TERMINAL
+
+
+def spec_hash(spec: dict[str, Any]) -> str:
+    """Of the resolved spec, so ``{}`` and the same defaults spelled out are one spec."""
+    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()
+
+
+_COLUMNS = (
+    "id, spec, status, reason, pid, attempts, created_at, started_at, finished_at, idempotency_key"
+)
+
+
+def _job(row: tuple[Any, ...]) -> Job:
+    return Job(
+        id=row[0],
+        spec=json.loads(row[1]),
+        status=row[2],
+        reason=row[3],
+        pid=row[4],
+        attempts=row[5],
+        created_at=row[6],
+        started_at=row[7],
+        finished_at=row[8],
+        idempotency_key=row[9],
+    )
+
+
+class JobStore:
+    """Thread-safe access to the jobs table (one connection, one lock)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.Lock()
+        # isolation_level=None: autocommit; each statement below is its own transaction,
+        # and the multi-statement ones open theirs explicitly.
+        self._db = sqlite3.connect(
+            self.path, check_same_thread=False, isolation_level=None, timeout=10.0
+        )
+        with self._lock:
+            self._db.execute("PRAGMA journal_mode=WAL")
+            # FULL: a committed status survives even a power cut, not only a killed service.
+            self._db.execute("PRAGMA synchronous=FULL")
+            self._db.executescript(_SCHEMA)
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+    def journal_mode(self) -> str:
+        with self._lock:
+            return str(self._db.execute("PRAGMA journal_mode").fetchone()[0])
+
+    def create(self, spec: dict[str, Any], idempotency_key: str | None = None) -> tuple[Job, bool]:
+        """Store a new queued job; returns it and whether it is new. With a key already
+        used for the same spec, the job made then; with another spec, IdempotencyConflict."""
+        digest = spec_hash(spec)
+        job_id = "j" + uuid.uuid4().hex[:12]
+        with self._lock:
+            try:
+                self._db.execute(
+                    "INSERT INTO jobs (id, spec, spec_hash, idempotency_key, status, created_at)"
+                    " VALUES (?, ?, ?, ?, 'queued', ?)",
+                    (job_id, json.dumps(spec), digest, idempotency_key, time.time()),
+                )
+                return self._get(job_id), True
+            except sqlite3.IntegrityError:
+                # The key's UNIQUE constraint: whoever inserted first made the job.
+                row = self._db.execute(
+                    "SELECT id, spec_hash FROM jobs WHERE idempotency_key = ?", (idempotency_key,)
+                ).fetchone()
+                if row is None:
+                    raise
+                if row[1] != digest:
+                    raise IdempotencyConflict(row[0]) from None
+                return self._get(row[0]), False
+
+    def _get(self, job_id: str) -> Job:
+        row = self._db.execute(f"SELECT {_COLUMNS} FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        if row is None:
+            raise KeyError(job_id)
+        return _job(row)
+
+    def get(self, job_id: str) -> Job | None:
+        with self._lock:
+            try:
+                return self._get(job_id)
+            except KeyError:
+                return None
+
+    def page(
+        self, status: str | None = None, limit: int = 50, offset: int = 0
+    ) -> tuple[list[Job], int]:
+        """Newest first; returns one page and the number of jobs that match."""
+        where, args = ("WHERE status = ?", [status]) if status else ("", [])
+        with self._lock:
+            total = self._db.execute(f"SELECT COUNT(*) FROM jobs {where}", args).fetchone()[0]
+            rows = self._db.execute(
+                f"SELECT {_COLUMNS} FROM jobs {where} ORDER BY seq DESC LIMIT ? OFFSET ?",
+                [*args, limit, offset],
+            ).fetchall()
+        return [_job(r) for r in rows], int(total)
+
+    def with_status(self, *statuses: str) -> list[Job]:
+        """Oldest first: the order in which queued jobs are started."""
+        marks = ", ".join("?" for _ in statuses)
+        with self._lock:
+            rows = self._db.execute(
+                f"SELECT {_COLUMNS} FROM jobs WHERE status IN ({marks}) ORDER BY seq", statuses
+            ).fetchall()
+        return [_job(r) for r in rows]
+
+    def counts(self) -> dict[str, int]:
+        with self._lock:
+            rows = self._db.execute("SELECT status, COUNT(*) FROM jobs GROUP BY status").fetchall()
+        return {s: 0 for s in STATUSES} | {s: int(n) for s, n in rows}
+
+    def transition(
+        self, job_id: str, from_statuses: tuple[str, ...], to: str, **fields: Any
+    ) -> bool:
+        """Move a job to ``to`` if it is in one of ``from_statuses``; set ``fields`` too.
+        Returns whether it moved (False: someone else moved it first)."""
+        assert to in STATUSES
+        if to in TERMINAL:
+            fields.setdefault("finished_at", time.time())
+        sets = ", ".join(["status = ?", *(f"{k} = ?" for k in fields)])
+        marks = ", ".join("?" for _ in from_statuses)
+        with self._lock:
+            cur = self._db.execute(
+                f"UPDATE jobs SET {sets} WHERE id = ? AND status IN ({marks})",
+                [to, *fields.values(), job_id, *from_statuses],
+            )
+        return cur.rowcount == 1
+
+    def set_pid(self, job_id: str, pid: int | None) -> None:
+        with self._lock:
+            self._db.execute("UPDATE jobs SET pid = ? WHERE id = ?", (pid, job_id))
+
+    def delete(self, job_id: str) -> bool:
+        """Remove a terminal job's row; False if it is not (or no longer) terminal."""
+        marks = ", ".join("?" for _ in TERMINAL)
+        with self._lock:
+            cur = self._db.execute(
+                f"DELETE FROM jobs WHERE id = ? AND status IN ({marks})", (job_id, *TERMINAL)
+            )
+        return cur.rowcount == 1
