@@ -16,7 +16,7 @@ import asyncio
 import json
 import secrets
 import shutil
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Sequence
 from contextlib import asynccontextmanager
 from functools import cache
 from typing import Annotated, Any, Literal
@@ -25,12 +25,12 @@ from fastapi import APIRouter, Depends, FastAPI, Header, Path, Query, Request, R
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, StreamingResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-from pydantic import BaseModel
+from pydantic import BaseModel, ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from agent.config import TrainConfig
 from controllers.guides import GuideError, Proficiency, resolve_guide
-from controllers.tasks import UnknownTaskError, make_env
+from controllers.tasks import GymTask, UnknownTaskError
 from service.progress import MetricsReader, page_rows, progress_of, render_plot
 from service.runner import JobRunner, RunnerSettings, log_of, run_dir_of
 from service.settings import ServiceSettings
@@ -125,9 +125,9 @@ def _problem_response(status: int, detail: str, headers: dict[str, str] | None =
     return JSONResponse(body.model_dump(), status_code=status, media_type=PROBLEM, headers=headers)
 
 
-def _field_errors(exc: RequestValidationError) -> str:
+def _field_errors(errors: Sequence[Any]) -> str:
     parts = []
-    for err in exc.errors():
+    for err in errors:
         loc = [str(p) for p in err["loc"]]
         if loc[:1] == ["body"] and len(loc) > 1:
             loc = loc[1:]  # the spec's own field names, as the CLI prints them
@@ -152,7 +152,9 @@ _PROBLEMS: dict[int | str, dict[str, Any]] = {
 
 @cache
 def _known_task(env_id: str) -> None:
-    make_env(env_id).close()  # raises UnknownTaskError naming close matches; cached when good
+    # Raises UnknownTaskError naming close matches, or what makes the task untrainable;
+    # cached once good, so a task's environment is built once per service.
+    GymTask(env_id).env.close()
 
 
 def check_runnable(cfg: TrainConfig) -> None:
@@ -214,6 +216,27 @@ def require_read(settings: Settings, credentials: Credentials) -> None:
         _authorize(settings, credentials)
 
 
+async def strict_spec(request: Request) -> None:
+    """The spec as JSON means it: ``false`` is not a number and ``"5"`` not an integer.
+    (The config's own validation is lax, for ``--set`` on the command line.)"""
+    try:
+        TrainConfig.model_validate_json(await request.body(), strict=True)
+    except ValidationError as exc:
+        errors = [{**e, "loc": ("body", *e["loc"])} for e in exc.errors()]
+        raise Problem(422, _field_errors(errors)) from None
+
+
+def reject_unknown_query(request: Request) -> None:
+    """A misspelt query parameter (``?statuss=failed``) is an error, not silently ignored."""
+    route = request.scope.get("route")
+    known = {p.alias for p in getattr(getattr(route, "dependant", None), "query_params", [])}
+    for dep in getattr(getattr(route, "dependant", None), "dependencies", []):
+        known |= {p.alias for p in dep.query_params}
+    unknown = sorted(set(request.query_params) - known)
+    if unknown:
+        raise Problem(422, f"query.{unknown[0]}: unknown query parameter")
+
+
 WRITE = [Depends(require_write)]
 READ = [Depends(require_read)]
 
@@ -248,15 +271,20 @@ def job_or_404(store: JobStore, job_id: str) -> Job:
 
 # -- routes --------------------------------------------------------------------------
 
-jobs = APIRouter(prefix="/jobs", tags=["jobs"], responses=_PROBLEMS)
-system = APIRouter(tags=["service"])
+jobs = APIRouter(
+    prefix="/jobs",
+    tags=["jobs"],
+    responses=_PROBLEMS,
+    dependencies=[Depends(reject_unknown_query)],
+)
+system = APIRouter(tags=["service"], dependencies=[Depends(reject_unknown_query)])
 
 
 @jobs.post(
     "",
     status_code=201,
     response_model=JobPublic,
-    dependencies=WRITE,
+    dependencies=[*WRITE, Depends(strict_spec)],
     responses={200: {"model": JobPublic, "description": "The job this key made before"}},
 )
 def submit_job(
@@ -469,7 +497,7 @@ async def _on_problem(_: Request, exc: Exception) -> Response:
 
 async def _on_invalid(_: Request, exc: Exception) -> Response:
     assert isinstance(exc, RequestValidationError)
-    return _problem_response(422, _field_errors(exc))
+    return _problem_response(422, _field_errors(exc.errors()))
 
 
 async def _on_http(_: Request, exc: Exception) -> Response:

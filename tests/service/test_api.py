@@ -138,7 +138,12 @@ def test_open_reads_serve_gets_without_the_token_but_not_writes(tmp_path):
         ({"steps": 0}, "steps: Input should be greater than or equal to 1"),
         ({"task": "FetchPsh-v4"}, "task: unknown task 'FetchPsh-v4'; did you mean FetchPush-v4"),
         ({"task": "Pendulum-v1", "method": "linear"}, "guidance.guide: no built-in guide"),
-        ([1, 2], "body: Input should be a valid dictionary"),
+        ([1, 2], "body: Input should be an object"),
+        (
+            {"guidance": {"random_prob": False}},
+            "guidance.random_prob: Input should be a valid number",
+        ),
+        ({"steps": "5"}, "steps: Input should be a valid integer"),
     ],
 )
 def test_a_bad_spec_is_refused_naming_the_field_and_stores_nothing(idle, body, detail):
@@ -192,6 +197,11 @@ def test_stop_delete_filter_and_pages(idle):
     assert ids[:2] == made[::-1][:2] and len(set(ids)) == len(ids)
     assert first["total"] == second["total"] >= 3
     assert http.get("/jobs", params={"status": "done"}).status_code == 422
+    typo = http.get("/jobs", params={"statuss": "stopped"})
+    assert (
+        typo.status_code == 422
+        and typo.json()["detail"] == "query.statuss: unknown query parameter"
+    )
     assert http.get("/jobs", params={"limit": 0}).json()["detail"].startswith("query.limit")
     no_eval = http.get(f"/jobs/{made[1]}/plot.png")
     assert no_eval.status_code == 409 and "no evaluation yet" in no_eval.json()["detail"]
