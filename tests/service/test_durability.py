@@ -8,6 +8,7 @@ import sys
 
 from agent.run_dir import RunDirectory
 from service.runner import ensure_no_writer
+from service.store import JobStore
 from tests.service.live import ServiceProcess, tiny_spec, wait_for
 
 
@@ -85,3 +86,37 @@ def test_a_leftover_writer_of_a_run_dir_is_killed_before_a_resume(tmp_path):
         for p in (stray, bystander):
             p.kill()
             p.wait()
+
+
+def test_sigterm_interrupts_jobs_and_the_next_start_resumes_them(tmp_path):
+    data = tmp_path / "data"
+    service = ServiceProcess(data, "--max-jobs", "1").start()
+    try:
+        with service.client() as http:
+            job = http.post("/jobs", json=tiny_spec(steps=800)).json()
+            run = RunDirectory(data / "runs" / job["id"])
+            wait_for("a checkpoint", lambda: run.checkpoint_path.exists(), every_s=0.05)
+            (child,) = http.get("/workers").json()["workers"]
+        service.stop()
+        assert not alive(child["pid"])
+        store = JobStore(data / "jobs.sqlite")
+        interrupted = store.get(job["id"])
+        store.close()
+        # Interrupted at its first checkpoint of 8: queued again, no process recorded.
+        assert interrupted is not None
+        assert (interrupted.status, interrupted.pid) == ("queued", None)
+        service.start()
+        with service.client() as http:
+            ended = wait_for(
+                "the resumed job to end",
+                lambda: (
+                    (j := http.get(f"/jobs/{job['id']}").json())["status"]
+                    in ("succeeded", "failed")
+                    and j
+                ),
+            )
+        assert ended["status"] == "succeeded" and ended["attempts"] == 2
+    finally:
+        service.stop()
+    rows = run.read_metrics()
+    assert [r["env_steps"] for r in rows if r["kind"] == "train"] == list(range(100, 801, 100))
