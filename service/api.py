@@ -397,7 +397,8 @@ async def _event_stream(
             return
         if job.status != last_status:
             last_status = job.status
-            body = public(request, job).model_dump(mode="json", exclude={"spec"})
+            current = await asyncio.to_thread(public, request, job)
+            body = current.model_dump(mode="json", exclude={"spec"})
             yield f"event: status\ndata: {json.dumps(body)}\n\n"
         if job.terminal:
             yield f"event: end\ndata: {json.dumps({'status': job.status})}\n\n"

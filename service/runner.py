@@ -24,6 +24,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -34,12 +35,18 @@ _PR_SET_PDEATHSIG = 1
 logger = logging.getLogger("shepherd.jobs")
 
 
-def _die_with_parent() -> None:
-    """In the child before exec: SIGKILL when the thread that started it ends, which is
+def _dying_with(parent: int) -> Callable[[], None]:
+    """For the child before exec: SIGKILL when the thread that started it ends, which is
     the runner thread, alive as long as the service (Linux; elsewhere a no-op)."""
-    if sys.platform.startswith("linux"):
-        with contextlib.suppress(OSError):
-            ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+
+    def arm() -> None:
+        if sys.platform.startswith("linux"):
+            with contextlib.suppress(OSError):
+                ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+            if os.getppid() != parent:
+                os._exit(1)  # the service died between fork and prctl: no orphan either
+
+    return arm
 
 
 def run_dir_of(data_dir: Path, job_id: str) -> Path:
@@ -244,7 +251,7 @@ class JobRunner:
             # Its own session: a Ctrl-C at the service's terminal reaches the service, which
             # then decides what its children do.
             start_new_session=True,
-            preexec_fn=_die_with_parent,
+            preexec_fn=_dying_with(os.getpid()),
         )
 
     def _finished(self, child: _Child, rc: int) -> None:

@@ -1,0 +1,157 @@
+"""The service under load: ``GET /jobs/{id}`` latency with concurrent clients while a job
+trains, and a job's training rate under the service against plain ``shepherd train``.
+
+Everything runs on this machine, on loopback: ``shepherd serve`` in its own process
+(one job at a time), the clients in this one (asyncio + httpx), the job in a child of the
+service, and the plain run as ``shepherd train`` with the same spec.
+
+    python bench/service_latency.py                          # 50 clients x 40 requests
+    python bench/service_latency.py --clients 20 --requests 20 --steps 2000
+
+Printed: p50, p99 and max latency and the request rate; then the env steps per second of
+each run's training rounds (evaluation excluded) and their ratio, ``rate_ratio=X``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import secrets
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def spec(steps: int, seed: int) -> dict[str, Any]:
+    """FetchReach at the paper's schedule and networks, evaluated only at the end."""
+    return {
+        "task": "FetchReach-v4",
+        "steps": steps,
+        "seed": seed,
+        "schedule": {"eval_every": 10**9, "checkpoint_every": 10**9, "test_set_size": 1},
+    }
+
+
+def rate(rows: list[dict[str, Any]]) -> float:
+    """Median env steps per second over the rounds that train (after learning starts)."""
+    return statistics.median(
+        r["steps_per_second"] for r in rows if r["kind"] == "train" and r["gradient_steps"] > 0
+    )
+
+
+def wait_for(what: str, check: Any, timeout_s: float = 600.0) -> Any:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = check()
+        if value:
+            return value
+        time.sleep(0.2)
+    raise SystemExit(f"gave up waiting for {what}")
+
+
+async def hammer(url: str, token: str, job_id: str, clients: int, requests: int) -> list[float]:
+    latencies: list[float] = []
+    limits = httpx.Limits(max_connections=clients)
+    headers = {"Authorization": f"Bearer {token}"}
+    async with httpx.AsyncClient(base_url=url, headers=headers, limits=limits, timeout=60) as c:
+
+        async def one_client() -> None:
+            for _ in range(requests):
+                started = time.perf_counter()
+                response = await c.get(f"/jobs/{job_id}")
+                latencies.append(time.perf_counter() - started)
+                response.raise_for_status()
+
+        await asyncio.gather(*(one_client() for _ in range(clients)))
+    return latencies
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--clients", type=int, default=50)
+    parser.add_argument("--requests", type=int, default=40, help="per client")
+    parser.add_argument("--steps", type=int, default=4000, help="env steps of each run")
+    args = parser.parse_args()
+
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    token = secrets.token_urlsafe(16)
+    with tempfile.TemporaryDirectory() as tmp, socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        s.close()
+        url = f"http://127.0.0.1:{port}"
+        server = subprocess.Popen(
+            [sys.executable, "-m", "clients.cli", "serve", "--port", str(port),
+             "--data-dir", f"{tmp}/data", "--max-jobs", "1"],
+            env={**env, "SHEPHERD_TOKEN": token},
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+        try:
+            http = httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"})
+
+            def healthy() -> bool:
+                try:
+                    return http.get("/healthz").status_code == 200
+                except httpx.TransportError:
+                    return False
+
+            wait_for("the service", healthy, 60)
+
+            def job_rows(job_id: str) -> list[dict[str, Any]]:
+                return list(http.get(f"/jobs/{job_id}/metrics").json()["rows"])
+
+            def ended(job_id: str) -> bool:
+                return http.get(f"/jobs/{job_id}").json()["status"] in ("succeeded", "failed")
+
+            # 1. A job trains with nothing else asking: its rate under the service.
+            quiet = http.post("/jobs", json=spec(args.steps, 0)).json()["id"]
+            wait_for("the quiet job", lambda: ended(quiet))
+            service_rate = rate(job_rows(quiet))
+
+            # 2. Another job trains while the clients ask for it.
+            busy = http.post("/jobs", json=spec(args.steps, 1)).json()["id"]
+            wait_for("the busy job to train", lambda: len(job_rows(busy)) >= 2)
+            started = time.perf_counter()
+            latencies = asyncio.run(hammer(url, token, busy, args.clients, args.requests))
+            elapsed = time.perf_counter() - started
+            still_training = not ended(busy)
+            wait_for("the busy job", lambda: ended(busy))
+        finally:
+            server.send_signal(signal.SIGTERM)
+            server.wait(timeout=120)
+
+        # 3. The same spec as job 1, by plain shepherd train.
+        cmd = [sys.executable, "-m", "clients.cli", "train", "--no-progress", "--config", "-",
+               "--run-dir", f"{tmp}/plain"]  # fmt: skip
+        subprocess.run(cmd, input=json.dumps(spec(args.steps, 0)).encode(), env=env,
+                       check=True, stdout=subprocess.DEVNULL)  # fmt: skip
+        plain_rows = [json.loads(x) for x in Path(f"{tmp}/plain/metrics.jsonl").read_text().split()]
+        plain_rate = rate(plain_rows)
+
+    ms = sorted(1000 * x for x in latencies)
+    p99 = ms[min(len(ms) - 1, int(0.99 * len(ms)))]
+    print(f"GET /jobs/{{id}}: {len(ms)} requests from {args.clients} concurrent clients in "
+          f"{elapsed:.1f} s ({len(ms) / elapsed:.0f}/s) while a job trained"
+          f"{'' if still_training else ' (it ended during the load)'}")  # fmt: skip
+    print(f"latency p50 {statistics.median(ms):.1f} ms, p99 {p99:.1f} ms, max {ms[-1]:.1f} ms")
+    print(f"training rate: under the service {service_rate:.1f} env steps/s, plain shepherd "
+          f"train {plain_rate:.1f} env steps/s")  # fmt: skip
+    print(f"p99_ms={p99:.1f}")
+    print(f"rate_ratio={service_rate / plain_rate:.3f}")
+
+
+if __name__ == "__main__":
+    main()
