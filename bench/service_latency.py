@@ -122,34 +122,42 @@ def main() -> None:
             service_rate = rate(job_rows(quiet))
 
             # 2. Another job trains while the clients ask for it.
-            busy = http.post("/jobs", json=spec(args.steps, 1)).json()["id"]
+            # Long enough to outlast the load; stopped after it.
+            busy = http.post("/jobs", json=spec(100 * args.steps, 1)).json()["id"]
             wait_for("the busy job to train", lambda: len(job_rows(busy)) >= 2)
             started = time.perf_counter()
             latencies = asyncio.run(hammer(url, token, busy, args.clients, args.requests))
             elapsed = time.perf_counter() - started
             still_training = not ended(busy)
-            wait_for("the busy job", lambda: ended(busy))
+            http.post(f"/jobs/{busy}/stop")
+            wait_for(
+                "the busy job to stop",
+                lambda: ended(busy) or http.get(f"/jobs/{busy}").json()["status"] == "stopped",
+            )
         finally:
             server.send_signal(signal.SIGTERM)
             server.wait(timeout=120)
+
+        ms = sorted(1000 * x for x in latencies)
+        p99 = ms[min(len(ms) - 1, int(0.99 * len(ms)))]
+        print(f"GET /jobs/{{id}}: {len(ms)} requests from {args.clients} concurrent clients in "
+              f"{elapsed:.1f} s ({len(ms) / elapsed:.0f}/s) while a job trained"
+              f"{'' if still_training else ' (it ended during the load)'}")  # fmt: skip
+        print(f"latency p50 {statistics.median(ms):.1f} ms, p99 {p99:.1f} ms, max {ms[-1]:.1f} ms")
+        print(f"p99_ms={p99:.1f}", flush=True)
 
         # 3. The same spec as job 1, by plain shepherd train.
         cmd = [sys.executable, "-m", "clients.cli", "train", "--no-progress", "--config", "-",
                "--run-dir", f"{tmp}/plain"]  # fmt: skip
         subprocess.run(cmd, input=json.dumps(spec(args.steps, 0)).encode(), env=env,
                        check=True, stdout=subprocess.DEVNULL)  # fmt: skip
-        plain_rows = [json.loads(x) for x in Path(f"{tmp}/plain/metrics.jsonl").read_text().split()]
+        plain_rows = [
+            json.loads(x) for x in Path(f"{tmp}/plain/metrics.jsonl").read_text().splitlines()
+        ]
         plain_rate = rate(plain_rows)
 
-    ms = sorted(1000 * x for x in latencies)
-    p99 = ms[min(len(ms) - 1, int(0.99 * len(ms)))]
-    print(f"GET /jobs/{{id}}: {len(ms)} requests from {args.clients} concurrent clients in "
-          f"{elapsed:.1f} s ({len(ms) / elapsed:.0f}/s) while a job trained"
-          f"{'' if still_training else ' (it ended during the load)'}")  # fmt: skip
-    print(f"latency p50 {statistics.median(ms):.1f} ms, p99 {p99:.1f} ms, max {ms[-1]:.1f} ms")
     print(f"training rate: under the service {service_rate:.1f} env steps/s, plain shepherd "
           f"train {plain_rate:.1f} env steps/s")  # fmt: skip
-    print(f"p99_ms={p99:.1f}")
     print(f"rate_ratio={service_rate / plain_rate:.3f}")
 
 

@@ -173,20 +173,22 @@ def check_runnable(cfg: TrainConfig) -> None:
 
 
 # -- dependencies ------------------------------------------------------------------
+# They do no I/O, so they are coroutines: FastAPI would run plain functions on its thread
+# pool, a thread hop each per request.
 
 _bearer = HTTPBearer(auto_error=False, description="The service's token (shepherd serve)")
 Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
 
 
-def settings_of(request: Request) -> ServiceSettings:
+async def settings_of(request: Request) -> ServiceSettings:
     return request.app.state.settings
 
 
-def store_of(request: Request) -> JobStore:
+async def store_of(request: Request) -> JobStore:
     return request.app.state.store
 
 
-def runner_of(request: Request) -> JobRunner:
+async def runner_of(request: Request) -> JobRunner:
     return request.app.state.runner
 
 
@@ -207,11 +209,11 @@ def _authorize(settings: ServiceSettings, credentials: HTTPAuthorizationCredenti
         raise Problem(403, "Authorization: the bearer token is wrong")
 
 
-def require_write(settings: Settings, credentials: Credentials) -> None:
+async def require_write(settings: Settings, credentials: Credentials) -> None:
     _authorize(settings, credentials)
 
 
-def require_read(settings: Settings, credentials: Credentials) -> None:
+async def require_read(settings: Settings, credentials: Credentials) -> None:
     if not settings.open_reads:
         _authorize(settings, credentials)
 
@@ -226,7 +228,7 @@ async def strict_spec(request: Request) -> None:
         raise Problem(422, _field_errors(errors)) from None
 
 
-def reject_unknown_query(request: Request) -> None:
+async def reject_unknown_query(request: Request) -> None:
     """A misspelt query parameter (``?statuss=failed``) is an error, not silently ignored."""
     route = request.scope.get("route")
     known = {p.alias for p in getattr(getattr(route, "dependant", None), "query_params", [])}
@@ -243,12 +245,14 @@ READ = [Depends(require_read)]
 
 def metrics_rows(request: Request, job_id: str) -> list[dict[str, Any]]:
     reader: MetricsReader = request.app.state.reader
-    return reader.rows(run_dir_of(settings_of(request).data_dir, job_id) / "metrics.jsonl")
+    return reader.rows(run_dir_of(request.app.state.settings.data_dir, job_id) / "metrics.jsonl")
 
 
 def public(request: Request, job: Job) -> JobPublic:
     rows = metrics_rows(request, job.id)
-    progress = progress_of(rows, int(job.spec["steps"]), runner_of(request).live_workers(job.id))
+    progress = progress_of(
+        rows, int(job.spec["steps"]), request.app.state.runner.live_workers(job.id)
+    )
     return JobPublic(
         id=job.id,
         status=job.status,
@@ -374,7 +378,7 @@ async def job_events(
     except ValueError:
         raise Problem(422, "Last-Event-ID: must be an event id this stream sent") from None
     return StreamingResponse(
-        _event_stream(request, store, job_id, start, settings_of(request).poll_seconds),
+        _event_stream(request, store, job_id, start, request.app.state.settings.poll_seconds),
         media_type="text/event-stream",
         headers={"Cache-Control": "no-cache"},
     )

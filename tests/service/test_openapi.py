@@ -3,12 +3,21 @@ sent, it answers without a server error, and data outside the schema is rejected
 
 import pytest
 import schemathesis
+import torch
 from hypothesis import HealthCheck, settings
 from schemathesis.checks import negative_data_rejection, not_a_server_error
 
 from service.api import create_app
 from service.settings import ServiceSettings
 from tests.service.live import ThreadServer, auth
+
+
+@pytest.fixture(scope="module", autouse=True)
+def subnormal_floats():
+    # A Learner built earlier in this process flushes denormals (agent/learner.py), and
+    # hypothesis cannot generate floats then. The setting is the process's; every Learner
+    # sets it again, so it need not be restored.
+    torch.set_flush_denormal(False)
 
 
 @pytest.fixture(scope="module")
