@@ -20,8 +20,9 @@ from agent.training import Progress, Trainer, TrainingDiverged
 from clients.client import ServiceError
 from controllers.guides import GuideError
 from controllers.tasks import UnknownTaskError
+from service.store import DataDirBusy
 
-USER_ERRORS = (ConfigError, RunDirError, UnknownTaskError, GuideError)
+USER_ERRORS = (ConfigError, RunDirError, UnknownTaskError, GuideError, DataDirBusy)
 
 
 def _parse_value(text: str) -> Any:
@@ -185,6 +186,7 @@ def _client(args: argparse.Namespace) -> Any:
 def cmd_serve(args: argparse.Namespace) -> int:
     from service.api import serve
     from service.settings import ServiceSettings, default_data_dir, service_token
+    from service.store import exclusive_data_dir
 
     data_dir = Path(args.data_dir) if args.data_dir else default_data_dir()
     token_file = Path(args.token_file) if args.token_file else None
@@ -198,6 +200,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     if args.max_jobs is not None:
         values["max_jobs"] = args.max_jobs
     settings = ServiceSettings.build(**values)
+    with exclusive_data_dir(data_dir):
+        pass  # refused here in one line, rather than by uvicorn's startup with a traceback
     where = (
         "$SHEPHERD_TOKEN" if os.environ.get("SHEPHERD_TOKEN") else token_file or data_dir / "token"
     )
@@ -624,6 +628,7 @@ def main(argv: list[str] | None = None) -> int:
     except ServiceError as exc:
         print(f"shepherd: error: {exc}", file=sys.stderr)
         return 2 if exc.status is not None and exc.status < 500 else 1
+
     except KeyboardInterrupt:
         print(
             "shepherd: interrupted; continue with 'shepherd train --resume RUN_DIR'",

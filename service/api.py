@@ -34,7 +34,7 @@ from controllers.tasks import GymTask, UnknownTaskError
 from service.progress import MetricsReader, page_rows, progress_of, render_plot
 from service.runner import JobRunner, RunnerSettings, log_of, run_dir_of
 from service.settings import ServiceSettings
-from service.store import IdempotencyConflict, Job, JobStore
+from service.store import IdempotencyConflict, Job, JobStore, exclusive_data_dir
 
 PROBLEM = "application/problem+json"
 JobId = Annotated[str, Path(pattern=r"^j[0-9a-f]{12}$", description="A job id, as POST /jobs gave")]
@@ -476,6 +476,13 @@ def healthz(store: Store, settings: Settings) -> Health:
 @asynccontextmanager
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: ServiceSettings = app.state.settings
+    with exclusive_data_dir(settings.data_dir):
+        async with _store_and_runner(app, settings):
+            yield
+
+
+@asynccontextmanager
+async def _store_and_runner(app: FastAPI, settings: ServiceSettings) -> AsyncIterator[None]:
     store = JobStore(settings.store_path)
     runner = JobRunner(
         store,

@@ -10,12 +10,16 @@ threads and the job runner never overwrite each other's decisions.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
+import os
 import sqlite3
 import threading
 import time
 import uuid
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -40,6 +44,29 @@ CREATE TABLE IF NOT EXISTS jobs (
 );
 CREATE INDEX IF NOT EXISTS jobs_status ON jobs (status, seq);
 """
+
+
+class DataDirBusy(RuntimeError):
+    """Another live service uses this data directory."""
+
+
+@contextlib.contextmanager
+def exclusive_data_dir(data_dir: Path) -> Iterator[None]:
+    """Hold ``DATA_DIR/service.lock`` for as long as the service lives. A second service
+    on the same directory would take the first one's running jobs for leftovers and kill
+    them; the lock goes with the process that holds it, even when it is SIGKILLed."""
+    data_dir.mkdir(parents=True, exist_ok=True)
+    fd = os.open(data_dir / "service.lock", os.O_RDWR | os.O_CREAT, 0o600)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise DataDirBusy(
+                f"another shepherd service is using the data directory '{data_dir}'"
+            ) from None
+        yield
+    finally:
+        os.close(fd)
 
 
 class IdempotencyConflict(Exception):

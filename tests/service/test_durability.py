@@ -9,7 +9,7 @@ import sys
 from agent.run_dir import RunDirectory
 from service.runner import ensure_no_writer
 from service.store import JobStore
-from tests.service.live import ServiceProcess, tiny_spec, wait_for
+from tests.service.live import ServiceProcess, child_env, tiny_spec, wait_for
 
 
 def alive(pid):
@@ -120,3 +120,24 @@ def test_sigterm_interrupts_jobs_and_the_next_start_resumes_them(tmp_path):
         service.stop()
     rows = run.read_metrics()
     assert [r["env_steps"] for r in rows if r["kind"] == "train"] == list(range(100, 801, 100))
+
+
+def test_a_second_service_on_the_same_data_dir_is_refused(tmp_path):
+    data = tmp_path / "data"
+    service = ServiceProcess(data, "--max-jobs", "0").start()
+    try:
+        second = subprocess.run(
+            [sys.executable, "-m", "clients.cli", "serve", "--port", "0", "--data-dir", str(data)],
+            env={**child_env(), "SHEPHERD_TOKEN": "x"},
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert second.returncode == 2
+        assert second.stderr.strip() == (
+            f"shepherd: error: another shepherd service is using the data directory '{data}'"
+        )
+        with service.client() as http:
+            assert http.get("/healthz").json()["status"] == "ok"
+    finally:
+        service.stop()
