@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from clients.client import ServiceError, ShepherdClient
 from service.store import JobStore
 from tests.service.live import TOKEN, ThreadServer, tiny_spec, wait_for
 
@@ -74,6 +75,17 @@ def test_jobs_train_to_the_end_or_fail_with_their_reason(tmp_path):
         assert ids == [str(n) for n in range(3, len(rows) + 1)]
         assert "event: status" in events[-2] and '"succeeded"' in events[-2]
         assert events[-1].startswith("event: end")
+
+        # The Python client reads the same stream, pages and plot.
+        with ShepherdClient(server.url, token=TOKEN) as client:
+            streamed = list(client.events(good["id"], last_event_id=2))
+            assert [e for e, _, _ in streamed] == ["metrics"] * (len(rows) - 2) + ["status", "end"]
+            assert [d for e, _, d in streamed if e == "metrics"] == rows[2:]
+            assert streamed[-2][2]["progress"]["env_steps"] == 200
+            assert client.metrics(good["id"]) == rows
+            assert client.plot(good["id"])[:4] == b"\x89PNG"
+            with pytest.raises(ServiceError, match="no job 'j000000000000'"):
+                list(client.events("j000000000000"))
 
         png = http.get(f"/jobs/{good['id']}/plot.png")
         assert png.headers["content-type"] == "image/png" and png.content[:4] == b"\x89PNG"
