@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 from datetime import datetime
 from pathlib import Path
@@ -350,9 +351,9 @@ def cmd_workers(args: argparse.Namespace) -> int:
 
 
 def _is_job_id(target: str) -> bool:
-    """A plot target that is no path: an existing directory, or anything with a slash, is a
-    run directory, as ``shepherd plot RUN_DIR...`` always took."""
-    return "/" not in target and not Path(target).exists()
+    """A plot target shaped like a job id (``j`` and 12 hex digits) that names no existing
+    path; anything else is a run directory, as ``shepherd plot RUN_DIR...`` always took."""
+    return re.fullmatch(r"j[0-9a-f]{12}", target) is not None and not Path(target).exists()
 
 
 def cmd_guide_eval(args: argparse.Namespace) -> int:

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from clients.cli import main
+from clients.cli import _is_job_id, main
 from tests.clients.test_cli import TINY
 from tests.service.live import TOKEN, ThreadServer, wait_for
 
@@ -86,3 +86,11 @@ def test_service_errors_are_one_line(service, monkeypatch, capsys):
     assert err == "shepherd: error: Authorization: the bearer token is wrong (HTTP 403)"
     assert main(["stop", "j000000000000", "--url", service.url]) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_plot_takes_a_job_id_only_when_it_is_no_path(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert _is_job_id("j0123456789ab")
+    assert not _is_job_id("myrun") and not _is_job_id("runs/j0123456789ab")
+    (tmp_path / "j0123456789ab").mkdir()
+    assert not _is_job_id("j0123456789ab")  # an existing run directory of that name
