@@ -1,6 +1,8 @@
 """The REST service on a real uvicorn server on loopback, with real job processes."""
 
 import json
+import os
+import signal
 import threading
 
 import numpy as np
@@ -228,3 +230,17 @@ def test_the_store_is_sqlite_in_wal_mode(idle):
     health = idle.client(token=None).get("/healthz").json()
     assert health["max_jobs"] == 0 and set(health["jobs"]) >= {"queued", "stopped"}
     assert json.loads(idle.client().get("/openapi.json").text)["paths"]["/jobs"]["post"]
+
+
+def test_a_job_whose_process_is_killed_fails_with_that_reason(tmp_path):
+    with ThreadServer(tmp_path / "data", max_jobs=1, poll_seconds=0.2) as server:
+        http = server.client()
+        job = http.post("/jobs", json=tiny_spec(steps=100_000)).json()
+        workers = wait_for("the job process", lambda: http.get("/workers").json()["workers"])
+        os.kill(workers[0]["pid"], signal.SIGKILL)  # as the kernel's OOM killer would
+        failed = wait_for(
+            "the job to fail",
+            lambda: (j := http.get(f"/jobs/{job['id']}").json())["status"] != "running" and j,
+        )
+        assert (failed["status"], failed["reason"]) == ("failed", "job process killed by SIGKILL")
+        assert failed["progress"]["live_workers"] == 0
