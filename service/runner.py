@@ -38,13 +38,16 @@ logger = logging.getLogger("shepherd.jobs")
 def _dying_with(parent: int) -> Callable[[], None]:
     """For the child before exec: SIGKILL when the thread that started it ends, which is
     the runner thread, alive as long as the service (Linux; elsewhere a no-op)."""
+    if not sys.platform.startswith("linux"):
+        return lambda: None
+    # Resolved here, in the parent: loading a library between fork and exec of a threaded
+    # process could wait forever on a loader lock that another thread held at the fork.
+    prctl = ctypes.CDLL(None, use_errno=True).prctl
 
     def arm() -> None:
-        if sys.platform.startswith("linux"):
-            with contextlib.suppress(OSError):
-                ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
-            if os.getppid() != parent:
-                os._exit(1)  # the service died between fork and prctl: no orphan either
+        prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+        if os.getppid() != parent:
+            os._exit(1)  # the service died between fork and prctl: no orphan either
 
     return arm
 
@@ -221,17 +224,19 @@ class JobRunner:
             job.id, ("queued",), "running", started_at=time.time(), attempts=job.attempts + 1
         ):
             return
-        cmd, stdin = self._command(job)
-        log_path = log_of(self.settings.data_dir, job.id)
-        log_path.parent.mkdir(parents=True, exist_ok=True)
-        out = open(log_path, "ab")  # noqa: SIM115 (closed when the child ends)
+        try:
+            cmd, stdin = self._command(job)
+            log_path = log_of(self.settings.data_dir, job.id)
+            log_path.parent.mkdir(parents=True, exist_ok=True)
+            out = open(log_path, "ab")  # noqa: SIM115 (closed when the child ends)
+        except OSError as exc:
+            self._failed_to_start(job, exc)
+            return
         try:
             proc = self._spawn(cmd, out)
         except OSError as exc:
             out.close()
-            self.store.transition(
-                job.id, ("running",), "failed", reason=f"cannot start the job process: {exc}"
-            )
+            self._failed_to_start(job, exc)
             return
         assert proc.stdin is not None
         with contextlib.suppress(BrokenPipeError):
@@ -240,6 +245,11 @@ class JobRunner:
         self.store.set_pid(job.id, proc.pid)
         with self._lock:
             self._children[job.id] = _Child(job.id, proc, out, time.time())
+
+    def _failed_to_start(self, job: Job, exc: OSError) -> None:
+        # Claimed as running, it must not stay so without a process.
+        reason = f"cannot start the job process: {exc}"
+        self.store.transition(job.id, ("running",), "failed", reason=reason)
 
     def _spawn(self, cmd: list[str], out: IO[bytes]) -> subprocess.Popen[bytes]:
         return subprocess.Popen(
