@@ -3,7 +3,7 @@
 A guide is a pure, batched function ``(obs [B, o], goal [B, g]) -> actions [B, a]`` in
 ``[-1, 1]``: the same inputs always give the same actions, so its action can be
 recomputed for any stored state under any relabelled goal. Built-in guides cover the
-Fetch tasks; any other is named by import path, ``package.module:name``, where
+Fetch tasks and CartPoleGoal; any other is named by import path, ``package.module:name``, where
 ``name`` is such a function (or an object with an ``act`` method of that signature).
 """
 
@@ -18,9 +18,13 @@ from typing import Any
 
 import numpy as np
 
+from controllers.cartpole import lqr_guide
 from controllers.fetch_guides import FETCH_GUIDES
 
 GuideFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+BUILTIN_GUIDES: dict[str, GuideFn] = {**FETCH_GUIDES, "CartPoleGoal": lqr_guide}
+"""Built-in guides by task family."""
 
 
 class GuideError(ValueError):
@@ -127,10 +131,10 @@ def resolve_guide(
     if spec:
         return Guide(spec, load_by_path(spec), proficiency)
     family = builtin_guide_name(env_id)
-    if family not in FETCH_GUIDES:
-        known = ", ".join(sorted(FETCH_GUIDES))
+    if family not in BUILTIN_GUIDES:
+        known = ", ".join(sorted(BUILTIN_GUIDES))
         raise GuideError(
             f"no built-in guide for '{env_id}' (built-in: {known}); "
             "name one with --guide package.module:name"
         )
-    return Guide(family, FETCH_GUIDES[family], proficiency)
+    return Guide(family, BUILTIN_GUIDES[family], proficiency)

@@ -34,6 +34,34 @@ class StepResult(NamedTuple):
     terminated: bool
     truncated: bool
     success: float
+    unsafe: bool = False
+    """The task's own unsafe predicate after the step; False for tasks that define none."""
+
+
+class Decision(NamedTuple):
+    """What a supervisor made of one proposed action."""
+
+    action: np.ndarray
+    """The action to apply: the proposed one, or the guide's."""
+    guide_acted: bool
+    """True when the supervisor gave this step to the guide."""
+    takeover: bool
+    """True on the step where control passed from the learner to the guide."""
+    margin: float
+    """The estimator's margin of the state: 1 deep inside the estimated region of
+    attraction, 0 on its boundary, negative outside."""
+
+
+class Supervisor(Protocol):
+    """Watches every step and hands control to the guide when the state needs it."""
+
+    def reset(self) -> None:
+        """Forget the last episode: the learner has control at the start of each."""
+        ...
+
+    def decide(self, obs: np.ndarray, goal: np.ndarray, proposed: np.ndarray) -> Decision:
+        """One step, unbatched: let ``proposed`` through or replace it with the guide's."""
+        ...
 
 
 class ArrayEnv(Protocol):

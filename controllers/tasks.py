@@ -18,6 +18,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from controllers import cartpole
 from controllers.protocols import StepResult, TaskShape
 
 TEST_SET_SIZE = 100
@@ -97,7 +98,10 @@ class GymTask:
         obs, reward, terminated, truncated, info = self.env.step(scaled.astype(np.float32))
         o, ag, dg = self._split(obs)
         success = float(info.get("is_success", np.nan))
-        return StepResult(o, ag, dg, float(reward), bool(terminated), bool(truncated), success)
+        unsafe = bool(info.get("unsafe", False))
+        return StepResult(
+            o, ag, dg, float(reward), bool(terminated), bool(truncated), success, unsafe
+        )
 
     def compute_reward(self, achieved_goal: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """Vectorised reward, from the task's own ``compute_reward``."""
@@ -131,6 +135,7 @@ def _sparse_reward(task: GymTask) -> bool:
 
 def make_env(env_id: str) -> gym.Env:
     """``gym.make(env_id)`` with Shepherd's checks: a clear error for unknown ids."""
+    cartpole.register()  # Shepherd's own tasks
     if env_id not in gym.registry:  # the robotics ids exist once gymnasium_robotics is loaded
         _register_robotics()
     if env_id not in gym.registry:

@@ -1,0 +1,72 @@
+"""The tasks with a symbolic model, as problems for the model-based estimator."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from controllers import cartpole
+from supervisor.lyapunov import ModelProblem
+
+
+class NoModelError(ValueError):
+    """The task has no symbolic model for the model-based estimate."""
+
+
+def cartpole_problem(p: cartpole.CartPoleParams = cartpole.PARAMS) -> ModelProblem:
+    """The cart-pole under its LQR guide, in error coordinates ``e = s - s_goal``.
+
+    The plant is the same at every goal position except for the rail's ends, so one
+    estimate serves every goal: its safe box keeps the cart ``unsafe_position - goal_range``
+    from its goal, which keeps it off the rail's end for every goal of the task.
+    """
+    import casadi as ca
+
+    step = cartpole.discrete_step(p)
+    k = cartpole.lqr_gain(p)
+    e = ca.SX.sym("e", 4)
+    closed_loop = ca.Function("closed_loop", [e], [step(e, -ca.mtimes(k, e))])
+    env = cartpole.CartPoleGoalEnv(p)
+    model, data = env.model, env.data
+    gain = k.ravel()
+
+    def simulate(starts: np.ndarray, steps: int) -> np.ndarray:
+        # The guide of the goal at 0 (the error is the state), inlined: this loop runs
+        # some hundred thousand MuJoCo steps per estimate.
+        out = np.empty((len(starts), steps + 1, 4))
+        for i, start in enumerate(starts):
+            env.set_state(start)
+            out[i, 0] = env.state
+            for t in range(steps):
+                data.ctrl[0] = min(1.0, max(-1.0, -float(gain @ out[i, t])))
+                mujoco.mj_step(model, data, nstep=p.frame_skip)
+                out[i, t + 1] = (data.qpos[0], data.qpos[1], data.qvel[0], data.qvel[1])
+            out[i, :, 1] = cartpole.wrap_angle(out[i, :, 1])
+        return out
+
+    x_room = p.unsafe_position - p.goal_range
+
+    def unsafe(errors: np.ndarray) -> np.ndarray:
+        return cartpole.is_unsafe(errors, p) | (np.abs(errors[..., 0]) > x_room)
+
+    return ModelProblem(
+        closed_loop=closed_loop,
+        simulate=simulate,
+        unsafe=unsafe,
+        safe_bounds=np.array([x_room, p.unsafe_angle, np.inf, np.inf]),
+        sample_box=np.array([x_room, p.unsafe_angle, 1.5, 3.0]),
+        goal_to_state=cartpole.GOAL_TO_STATE,
+        wrap_dims=(1,),
+    )
+
+
+MODEL_PROBLEMS = {cartpole.ENV_ID: cartpole_problem}
+
+
+def model_problem(env_id: str) -> ModelProblem:
+    if env_id not in MODEL_PROBLEMS:
+        raise NoModelError(
+            f"task '{env_id}' has no symbolic model for the model-based RoA estimate "
+            f"(tasks with one: {', '.join(sorted(MODEL_PROBLEMS))})"
+        )
+    return MODEL_PROBLEMS[env_id]()
