@@ -168,6 +168,46 @@ class GuidanceConfig(_Frozen):
     )
 
 
+class SupervisorConfig(_Frozen):
+    """The supervisor: the guide takes over near the edge of its estimated region of
+    attraction (RoA) and keeps control until the state is well inside again (DESIGN.md)."""
+
+    enabled: bool = Field(
+        False, description="Supervise every step (collection and, see below, evaluation)."
+    )
+    estimator: Literal["model"] = Field(
+        "model",
+        description="'model': a Lyapunov level set from the task's symbolic model, certified "
+        "by IPOPT and checked in simulation (tasks with a model: CartPoleGoal-v0).",
+    )
+    takeover_margin: float | None = Field(
+        None,
+        lt=1.0,
+        description="The guide takes over when the estimate's margin (1 inside, 0 on its "
+        "boundary) falls below this. None: the estimate's certified one-step margin, above "
+        "which no single action can leave the estimate.",
+    )
+    release_margin: float = Field(
+        0.8, gt=0.0, le=1.0, description="The guide hands back once the margin is this or more."
+    )
+    in_evaluation: bool = Field(
+        True, description="Supervise the evaluation episodes too (the deployed system)."
+    )
+    starts: int = Field(24, ge=1, description="IPOPT starts for the level set's certificate.")
+    check_samples: int = Field(
+        200, ge=1, description="States inside the level set simulated to check it."
+    )
+    conservatism_samples: int = Field(
+        600, ge=1, description="States in a box around the estimate simulated for its report."
+    )
+
+    @model_validator(mode="after")
+    def _margins_ordered(self) -> SupervisorConfig:
+        if self.takeover_margin is not None and self.takeover_margin >= self.release_margin:
+            raise ValueError("takeover_margin must be below release_margin")
+        return self
+
+
 class TrainConfig(_Frozen):
     """One training run: task, method, budget, seed and every component's settings."""
 
@@ -193,6 +233,7 @@ class TrainConfig(_Frozen):
     exploration: ExplorationConfig = Field(default_factory=ExplorationConfig)
     schedule: ScheduleConfig = Field(default_factory=ScheduleConfig)
     guidance: GuidanceConfig = Field(default_factory=GuidanceConfig)
+    supervisor: SupervisorConfig = Field(default_factory=SupervisorConfig)
 
     @property
     def uses_guide_q(self) -> bool:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -32,6 +32,25 @@ class Episode:
     False when the episode ended on its time limit (bootstrapping goes on, as in the paper)."""
     success: float
     """The task's ``is_success`` after the last step; NaN for tasks that define none."""
+    guide_acted: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    """``[T]``: True where the supervisor gave the step to the guide (``actions`` then holds
+    the guide's action, the one applied). All False without a supervisor."""
+    takeover: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    """``[T]``: True on the steps where control passed from the learner to the guide."""
+    margin: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    """``[T]``: the supervisor's estimate margin of the state each action was taken in;
+    NaN without a supervisor."""
+    unsafe: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    """``[T]``: the task's own unsafe predicate after each step (never the estimate's)."""
+
+    def __post_init__(self) -> None:
+        # Episodes built without the supervisor's records get the "no supervisor" ones.
+        steps = len(self.actions)
+        for name, fill in (("guide_acted", False), ("takeover", False), ("unsafe", False)):
+            if len(getattr(self, name)) != steps:
+                object.__setattr__(self, name, np.full(steps, fill, bool))
+        if len(self.margin) != steps:
+            object.__setattr__(self, "margin", np.full(steps, np.nan, np.float32))
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -39,3 +58,8 @@ class Episode:
     @property
     def total_reward(self) -> float:
         return float(self.rewards.sum())
+
+    @property
+    def violated(self) -> bool:
+        """Whether the episode entered the task's unsafe set at any step."""
+        return bool(self.unsafe.any())

@@ -11,7 +11,7 @@ import numpy as np
 
 from agent.config import ExplorationConfig
 from agent.episode import Episode
-from controllers.protocols import Actor, ArrayEnv
+from controllers.protocols import Actor, ArrayEnv, Supervisor
 
 
 def episode_seeds(run_seed: int, episode_id: int) -> tuple[int, np.random.Generator]:
@@ -44,17 +44,33 @@ def run_episode(
     policy_version: int = 0,
     exploration: ExplorationConfig | None = None,
     rng: np.random.Generator | None = None,
+    supervisor: Supervisor | None = None,
 ) -> Episode:
-    """Run one episode to its end; with ``exploration`` the behaviour policy adds noise."""
+    """Run one episode to its end; with ``exploration`` the behaviour policy adds noise.
+
+    With a ``supervisor``, every action (noise included: exploration is what it guards
+    against) is let through or replaced by the guide's, and the episode records the
+    action applied and who applied it.
+    """
     if exploration is not None and rng is None:
         raise ValueError("exploration needs a random generator")
     obs, ag, dg = env.reset(reset_seed)
     all_obs, all_ag, all_dg, actions, rewards = [obs], [ag], [], [], []
+    guide_acted, takeover, margin, unsafe = [], [], [], []
+    if supervisor is not None:
+        supervisor.reset()
     while True:
         action = actor.act(obs[None], dg[None])[0]
         if exploration is not None and rng is not None:
             action = explore(action, exploration, rng)
+        if supervisor is not None:
+            decision = supervisor.decide(obs, dg, action)
+            action = decision.action
+            guide_acted.append(decision.guide_acted)
+            takeover.append(decision.takeover)
+            margin.append(decision.margin)
         step = env.step(action)
+        unsafe.append(step.unsafe)
         all_dg.append(dg)
         actions.append(action)
         rewards.append(step.reward)
@@ -73,4 +89,8 @@ def run_episode(
         rewards=np.asarray(rewards, np.float32),
         terminated=bool(step.terminated),
         success=float(step.success),
+        guide_acted=np.asarray(guide_acted, bool),
+        takeover=np.asarray(takeover, bool),
+        margin=np.asarray(margin, np.float32),
+        unsafe=np.asarray(unsafe, bool),
     )

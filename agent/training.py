@@ -57,6 +57,10 @@ class Progress:
     total_steps: int
     steps_per_second: float
     last_success_rate: float | None
+    takeover_fraction: float = 0.0
+    """The last round's share of steps where the supervisor gave control to the guide."""
+    safety_violations: int = 0
+    """Training episodes so far that entered the task's unsafe set."""
 
 
 @dataclass
@@ -67,6 +71,21 @@ class Counters:
     next_eval: int = 0
     next_checkpoint: int = 0
     wall_time: float = 0.0
+    safety_violations: int = 0
+    """Training episodes so far that entered the unsafe set (older checkpoints: from 0)."""
+
+
+def supervision_stats(episodes: list[Episode]) -> dict[str, Any]:
+    """What the supervisor did and how safe the episodes were; recorded with the
+    supervisor off too (takeovers are then 0), so runs can be compared."""
+    steps = sum(len(e) for e in episodes)
+    return {
+        "takeover_fraction": float(sum(e.guide_acted.sum() for e in episodes) / max(1, steps)),
+        "takeovers_per_episode": float(
+            sum(e.takeover.sum() for e in episodes) / max(1, len(episodes))
+        ),
+        "safety_violations": int(sum(e.violated for e in episodes)),
+    }
 
 
 def evaluation_row(episodes: list[Episode], env_steps: int, wall_time: float) -> dict[str, Any]:
@@ -78,6 +97,7 @@ def evaluation_row(episodes: list[Episode], env_steps: int, wall_time: float) ->
         "success_rate": float(np.mean(success)) if not np.all(np.isnan(success)) else None,
         "mean_return": float(np.mean([e.total_reward for e in episodes])),
         "episodes": len(episodes),
+        **supervision_stats(episodes),
     }
 
 
@@ -174,6 +194,8 @@ class Trainer:
                     self.in_flight, c.episodes, min(sched.train_every, remaining)
                 )
             row = self._train_round(steps, episodes)
+            c.safety_violations += row["safety_violations"]
+            row["safety_violations_total"] = c.safety_violations
             elapsed = time.perf_counter() - started
             c.wall_time += elapsed
             row.update(wall_time=round(c.wall_time, 3), steps_per_second=round(steps / elapsed, 2))
@@ -188,7 +210,14 @@ class Trainer:
                 self.checkpoint()
             if self.on_progress is not None:
                 self.on_progress(
-                    Progress(c.env_steps, cfg.steps, steps / elapsed, self.last_success)
+                    Progress(
+                        c.env_steps,
+                        cfg.steps,
+                        steps / elapsed,
+                        self.last_success,
+                        row["takeover_fraction"],
+                        c.safety_violations,
+                    )
                 )
             if remaining <= 0:
                 return last_eval
@@ -219,6 +248,7 @@ class Trainer:
             "train_seconds": round(train_seconds, 4),
             "train_success_rate": float(np.mean(successes)) if successes else None,
             "buffer_size": self.learner.buffer.size,
+            **supervision_stats(episodes),
             **losses,
         }
 

@@ -19,8 +19,10 @@ from agent.run_dir import RunDirError
 from agent.training import Progress, Trainer
 from controllers.guides import GuideError
 from controllers.tasks import UnknownTaskError
+from supervisor.lyapunov import EstimateError
+from supervisor.models import NoModelError
 
-USER_ERRORS = (ConfigError, RunDirError, UnknownTaskError, GuideError)
+USER_ERRORS = (ConfigError, RunDirError, UnknownTaskError, GuideError, NoModelError, EstimateError)
 
 
 def _parse_value(text: str) -> Any:
@@ -51,6 +53,7 @@ def _train_overrides(args: argparse.Namespace) -> dict[str, Any]:
         "torch_threads": args.threads,
         "schedule.overlap": True if args.overlap else None,
         "guidance.guide": args.guide,
+        "supervisor.enabled": None if args.supervisor is None else args.supervisor == "on",
     }
     overrides = {k: v for k, v in flags.items() if v is not None}
     overrides.update(_parse_sets(args.set))
@@ -112,6 +115,9 @@ def _train_with_progress(trainer: Trainer, resumed: bool, run_dir: Path, quiet: 
               f"{r['gather_seconds'] + r['fit_seconds']:.0f} s (not counted in the run's env "
               f"steps); V^G(s0) error {r['v0_mean_error']:+.2f}, correlation "
               f"{r['v0_correlation']:.2f} with the guide's returns")  # fmt: skip
+    roa_path = run_dir / "roa.json"
+    if cfg.supervisor.enabled and roa_path.exists():
+        print(_describe_roa(json.loads(roa_path.read_text())["report"]))
     if resumed:
         print(f"resuming {run_dir} at {trainer.counters.env_steps} env steps of {cfg.steps}")
     if trainer.counters.env_steps >= cfg.steps:
@@ -135,7 +141,10 @@ def _train_with_progress(trainer: Trainer, resumed: bool, run_dir: Path, quiet: 
         def show(p: Progress) -> None:
             bar.update(p.env_steps - bar.n)
             success = "-" if p.last_success_rate is None else f"{p.last_success_rate:.2f}"
-            bar.set_postfix_str(f"eval success {success}")
+            bar.set_postfix_str(
+                f"eval success {success}, takeover {p.takeover_fraction:.2f}, "
+                f"violations {p.safety_violations}"
+            )
 
         trainer.on_progress = show
         last = trainer.train()
@@ -143,6 +152,35 @@ def _train_with_progress(trainer: Trainer, resumed: bool, run_dir: Path, quiet: 
     if last is not None and last["success_rate"] is not None:
         print(f"test success rate at {last['env_steps']} env steps: {last['success_rate']:.2f}")
     print(f"metrics: {run_dir / 'metrics.jsonl'}\nplot: {plot}")
+    return 0
+
+
+def _describe_roa(r: dict[str, Any]) -> str:
+    margin = r.get("takeover_margin")
+    return (
+        f"RoA estimate ({r['cache']}): level {r['level']:.3g} (decrease {r['level_decrease']:.3g}, "
+        f"safe box {r['level_safe']:.3g}, {r['shrinks']} shrink(s) after simulation), holds "
+        f"for {r['holds_in_simulation']:.2f} of {r['check_samples']} sampled states; "
+        f"conservatism {r['conservatism']:.2f}"
+        + ("" if margin is None else f"; certified takeover margin {margin:.3f}")
+    )
+
+
+def cmd_roa_estimate(args: argparse.Namespace) -> int:
+    from agent.config import SupervisorConfig
+    from clients.roa_plot import plot_roa_slice
+    from service.roa_store import load_or_estimate
+    from supervisor.models import model_problem
+
+    if args.starts is not None and args.starts < 1:
+        raise ConfigError("--starts must be at least 1")
+    cfg = SupervisorConfig() if args.starts is None else SupervisorConfig(starts=args.starts)
+    problem = model_problem(args.task)
+    print(f"estimating the region of attraction of the built-in guide on {args.task} ...")
+    estimate, report = load_or_estimate(args.task, cfg)
+    print(_describe_roa(report))
+    out = plot_roa_slice(problem, estimate, report, Path(args.output))
+    print(f"wrote {out}")
     return 0
 
 
@@ -280,6 +318,12 @@ def build_parser() -> argparse.ArgumentParser:
         "(faster on 2+ cores; episodes come from an actor one round staler than the paper's)",
     )
     train.add_argument(
+        "--supervisor",
+        choices=("on", "off"),
+        help="the guide takes over near the edge of its estimated region of attraction "
+        "(tasks with a model: CartPoleGoal-v0)",
+    )
+    train.add_argument(
         "--config",
         metavar="FILE",
         help="a JSON job spec (any config fields; '-' reads stdin); the other flags override it",
@@ -308,6 +352,16 @@ def build_parser() -> argparse.ArgumentParser:
         "--random-prob", type=float, default=0.0, help="proficiency: probability of a random action"
     )
     guide_eval.set_defaults(func=cmd_guide_eval)
+
+    roa = sub.add_parser("roa", help="the guide's region of attraction")
+    roa_sub = roa.add_subparsers(dest="roa_command", required=True)
+    roa_est = roa_sub.add_parser(
+        "estimate", help="estimate it (cached) and draw a 2-D slice with sampled trajectories"
+    )
+    roa_est.add_argument("--task", required=True, help="a task with a model: CartPoleGoal-v0")
+    roa_est.add_argument("-o", "--output", default="roa.png", help="PNG file to write")
+    roa_est.add_argument("--starts", type=int, help="IPOPT starts (default 24)")
+    roa_est.set_defaults(func=cmd_roa_estimate)
 
     exp = sub.add_parser(
         "experiment",

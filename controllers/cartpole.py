@@ -45,7 +45,7 @@ class CartPoleParams:
     """The pole is down (unsafe) past this angle (rad)."""
     unsafe_position: float = 0.95
     """The cart is at the end of its rail (unsafe) past this position (m)."""
-    goal_range: float = 0.5
+    goal_range: float = 0.3
     """Goals are drawn uniformly from [-goal_range, goal_range] (m)."""
     position_tolerance: float = 0.05
     angle_tolerance: float = 0.2
@@ -253,7 +253,7 @@ def linearise(p: CartPoleParams = PARAMS) -> tuple[np.ndarray, np.ndarray]:
 # --- the guide ----------------------------------------------------------------------
 
 LQR_STATE_WEIGHTS = (1.0, 1.0, 0.1, 0.1)
-LQR_ACTION_WEIGHT = 5.0
+LQR_ACTION_WEIGHT = 10.0
 """A heavy action weight: the guide moves the cart gently and reaches the goal slowly,
 which leaves the learner room to beat it."""
 

@@ -18,6 +18,7 @@ from agent.config import ExplorationConfig
 from agent.episode import Episode
 from agent.policy import PolicySnapshot
 from agent.rollout import episode_seeds, run_episode
+from controllers.protocols import Supervisor
 from controllers.tasks import GymTask, fixed_test_seeds
 
 
@@ -42,11 +43,15 @@ class LocalCollector:
         run_seed: int,
         exploration: ExplorationConfig,
         test_set_size: int = 100,
+        supervisor: Supervisor | None = None,
+        supervise_evaluation: bool = True,
     ) -> None:
         self.task = task
         self.run_seed = run_seed
         self.exploration = exploration
         self.test_seeds = fixed_test_seeds(test_set_size)
+        self.supervisor = supervisor
+        self.eval_supervisor = supervisor if supervise_evaluation else None
 
     def submit(self, policy: PolicySnapshot, first_episode_id: int, min_steps: int) -> Done:
         return Done(self.collect(policy, first_episode_id, min_steps))
@@ -67,6 +72,7 @@ class LocalCollector:
                 policy_version=policy.version,
                 exploration=self.exploration,
                 rng=rng,
+                supervisor=self.supervisor,
             )
             episodes.append(episode)
             steps += len(episode)
@@ -80,6 +86,7 @@ class LocalCollector:
                 episode_id=-1 - i,
                 reset_seed=seed,
                 policy_version=policy.version,
+                supervisor=self.eval_supervisor,
             )
             for i, seed in enumerate(self.test_seeds)
         ]
@@ -88,10 +95,23 @@ class LocalCollector:
         pass
 
 
-def _serve(conn: Any, env_id: str, run_seed: int, exploration: dict, test_set_size: int) -> None:
+def _serve(
+    conn: Any,
+    env_id: str,
+    run_seed: int,
+    exploration: dict,
+    test_set_size: int,
+    supervisor: Supervisor | None = None,
+    supervise_evaluation: bool = True,
+) -> None:
     """The child's loop: one request at a time until told to stop or the parent goes."""
     local = LocalCollector(
-        GymTask(env_id), run_seed, ExplorationConfig(**exploration), test_set_size
+        GymTask(env_id),
+        run_seed,
+        ExplorationConfig(**exploration),
+        test_set_size,
+        supervisor,
+        supervise_evaluation,
     )
     while True:
         try:
@@ -132,13 +152,25 @@ class ProcessCollector:
         exploration: ExplorationConfig,
         test_set_size: int = 100,
         timeout_s: float = 600.0,
+        supervisor: Supervisor | None = None,
+        supervise_evaluation: bool = True,
     ) -> None:
         # spawn, not fork: a forked child of a process that has run torch can deadlock.
         context = mp.get_context("spawn")
         self._conn, child_conn = context.Pipe()
         self._process = context.Process(
             target=_serve,
-            args=(child_conn, env_id, run_seed, exploration.model_dump(), test_set_size),
+            # The supervisor travels by pickle: its estimate is arrays, its guide a
+            # module-level function.
+            args=(
+                child_conn,
+                env_id,
+                run_seed,
+                exploration.model_dump(),
+                test_set_size,
+                supervisor,
+                supervise_evaluation,
+            ),
             daemon=True,
             name=f"collector-{env_id}",
         )

@@ -22,6 +22,9 @@ from controllers.protocols import TaskShape
 from controllers.tasks import GymTask
 from service.collection import LocalCollector, ProcessCollector
 from service.guide_q_store import load_or_fit
+from service.roa_store import load_or_estimate
+from supervisor.estimate import LevelSetEstimate
+from supervisor.takeover import GuideSupervisor, TakeoverRule
 
 DEFAULT_JOB: dict[str, Any] = {
     "task": "FetchReach-v4",
@@ -74,6 +77,32 @@ def _guide_q_for(
     return guide_q
 
 
+def _supervisor_for(
+    run_path: Path | None, cfg: TrainConfig
+) -> tuple[GuideSupervisor, dict[str, Any]]:
+    """The run's supervisor: the task's built-in guide, undegraded (the one the estimate
+    certifies), behind the run's own copy of the estimate (``roa.json``) or one from the
+    cache; and what ``roa.json`` holds."""
+    sc = cfg.supervisor
+    path = None if run_path is None else run_path / "roa.json"
+    if path is not None and path.exists():
+        stored = json.loads(path.read_text())
+    else:
+        estimate, report = load_or_estimate(cfg.task, sc)
+        stored = {"estimate": estimate.to_json(), "report": report}
+    takeover = sc.takeover_margin
+    if takeover is None:
+        takeover = stored["report"].get("takeover_margin") or 0.2
+    if takeover >= sc.release_margin:
+        raise ConfigError(
+            f"supervisor.release_margin: {sc.release_margin} is not above the takeover margin "
+            f"{takeover:.3f}; raise it"
+        )
+    rule = TakeoverRule(takeover, sc.release_margin)
+    estimate = LevelSetEstimate.from_json(stored["estimate"])
+    return GuideSupervisor(estimate, resolve_guide(cfg.task), rule), stored
+
+
 def start_run(
     run_dir: Path,
     cfg: TrainConfig | None = None,
@@ -99,19 +128,33 @@ def start_run(
         guide = resolve_guide(
             cfg.task, g.guide, Proficiency(g.gain_scale, g.noise_std, g.random_prob)
         )
+    supervisor, roa = None, None
+    if cfg.supervisor.enabled:
+        # Built before the run directory is written: a task without a model fails here.
+        supervisor, roa = _supervisor_for(run.path if resume else None, cfg)
     if not resume:
         run = RunDirectory.create(run_dir, cfg)
     elif cfg != run.load_config():
         run.write_config(cfg)
+    if roa is not None and not (run.path / "roa.json").exists():
+        (run.path / "roa.json").write_text(json.dumps(roa, indent=2))
     guide_q = _guide_q_for(run, cfg, task, info.shape, guide) if cfg.uses_guide_q else None
     # Started last, so that no check above can leave a collector process behind.
     collector: LocalCollector | ProcessCollector
+    in_eval = cfg.supervisor.in_evaluation
     if cfg.schedule.overlap:
         collector = ProcessCollector(
-            cfg.task, cfg.seed, cfg.exploration, cfg.schedule.test_set_size
+            cfg.task,
+            cfg.seed,
+            cfg.exploration,
+            cfg.schedule.test_set_size,
+            supervisor=supervisor,
+            supervise_evaluation=in_eval,
         )
     else:
-        collector = LocalCollector(task, cfg.seed, cfg.exploration, cfg.schedule.test_set_size)
+        collector = LocalCollector(
+            task, cfg.seed, cfg.exploration, cfg.schedule.test_set_size, supervisor, in_eval
+        )
     try:
         trainer = Trainer(cfg, info.shape, collector, run, on_progress, guide, guide_q)
         resumed = trainer.resume() if resume else False

@@ -54,6 +54,14 @@ class ModelProblem:
     """``[n]``: half-widths of the box that conservatism is measured in."""
     goal_to_state: np.ndarray
     wrap_dims: tuple[int, ...] = ()
+    lyapunov_weights: np.ndarray | None = None
+    """Diagonal of ``Q`` in the Lyapunov equation; None: ``I``. It shapes the ellipsoid:
+    a light weight on a coordinate lets the set stretch along it."""
+    open_loop: Any = None
+    """casadi ``Function`` ``(e [n], a [m]) -> e_next``, actions in ``[-1, 1]``: for the
+    takeover margin that no single action can cross. None: not computed."""
+    fingerprint: str = ""
+    """Everything the closed loop depends on (model constants, guide gains), for caching."""
     settle_tolerance: float = 0.02
     """A state is recovered when, at the end of the horizon, ``max |e_i|`` is below this."""
 
@@ -93,6 +101,9 @@ class LyapunovReport:
     recovered_in_box: float
     inside_in_box: float
     spectral_radius: float
+    takeover_margin: float | None
+    """The largest margin from which some action could still leave the set in one step:
+    above it, every action lands inside. None without an open-loop model."""
     seconds: float
     settings: dict[str, Any] = field(default_factory=dict)
 
@@ -104,10 +115,13 @@ def linearise(closed_loop: Any, n: int) -> np.ndarray:
     return np.array(ca.Function("a_cl", [e], [ca.jacobian(closed_loop(e), e)])(np.zeros(n)))
 
 
-def lyapunov_matrix(a_cl: np.ndarray, rate: float | None = None) -> np.ndarray:
-    """``P`` with ``(A/r)' P (A/r) - P = -I``, ``r = sqrt(rho(A))`` unless ``rate`` is given.
+def lyapunov_matrix(
+    a_cl: np.ndarray, rate: float | None = None, weights: np.ndarray | None = None
+) -> np.ndarray:
+    """``P`` with ``(A/r)' P (A/r) - P = -Q``, ``r = sqrt(rho(A))`` unless ``rate`` is
+    given, ``Q = diag(weights)`` (default ``I``).
 
-    Then ``A' P A - P = -(1 - r^2) P - r^2 I``: ``V`` falls by at least the share
+    Then ``A' P A - P = -(1 - r^2) P - r^2 Q``: ``V`` falls by at least the share
     ``1 - r^2`` per step in every direction. With ``A' P A - P = -I`` alone, the slow
     directions of a lightly damped loop decrease by a share of about ``1/lambda_max(P)``,
     which the smallest nonlinearity overturns, and the level set comes out tiny.
@@ -115,8 +129,9 @@ def lyapunov_matrix(a_cl: np.ndarray, rate: float | None = None) -> np.ndarray:
     from scipy.linalg import solve_discrete_lyapunov
 
     r = math.sqrt(float(np.max(np.abs(np.linalg.eigvals(a_cl))))) if rate is None else rate
-    # scipy solves a X a^H - X + q = 0; with a = A'/r that is (A/r)' X (A/r) - X + I = 0.
-    p = solve_discrete_lyapunov(a_cl.T / r, np.eye(len(a_cl)))
+    q = np.eye(len(a_cl)) if weights is None else np.diag(weights)
+    # scipy solves a X a^H - X + q = 0; with a = A'/r that is (A/r)' X (A/r) - X + Q = 0.
+    p = solve_discrete_lyapunov(a_cl.T / r, q)
     return 0.5 * (p + p.T)
 
 
@@ -169,6 +184,51 @@ def decrease_level(
     return best, feasible
 
 
+def one_step_reach(
+    open_loop: Any, p: np.ndarray, level: float, starts: int, rng: np.random.Generator
+) -> float:
+    """``max V(F(e, a))`` over ``V(e) <= level`` and actions in ``[-1, 1]``, by IPOPT
+    from ``starts`` starts (a lower bound on the true maximum, as any local search)."""
+    import casadi as ca
+
+    n = len(p)
+    m = open_loop.size1_in(1)
+    e = ca.SX.sym("e", n)
+    a = ca.SX.sym("a", m)
+    e_next = open_loop(e, a)
+    v_next = ca.mtimes([e_next.T, p, e_next])
+    solver = ca.nlpsol(
+        "reach",
+        "ipopt",
+        {"x": ca.vertcat(e, a), "f": -v_next / level, "g": ca.mtimes([e.T, p, e]) / level},
+        {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": 0, "ipopt.max_iter": 300},
+    )
+    best = 0.0
+    for x0_e in sample_in_level_set(p, level, starts, rng):
+        x0 = np.concatenate([x0_e, rng.uniform(-1.0, 1.0, m)])
+        sol = solver(x0=x0, lbx=[-np.inf] * n + [-1.0] * m, ubx=[np.inf] * n + [1.0] * m,
+                     lbg=0.0, ubg=1.0)  # fmt: skip
+        x = np.array(sol["x"]).ravel()
+        if float(x[:n] @ p @ x[:n]) <= level * (1 + 1e-6):
+            best = max(best, float(-sol["f"]) * level)
+    return best
+
+
+def certified_takeover_margin(
+    open_loop: Any, p: np.ndarray, level: float, starts: int, rng: np.random.Generator
+) -> float:
+    """The smallest margin ``1 - t / level`` such that from ``V(e) <= t`` no action leaves
+    ``{V <= level}`` in one step, by bisection on ``t``."""
+    low, high = 0.0, level
+    for _ in range(10):
+        mid = 0.5 * (low + high)
+        if one_step_reach(open_loop, p, mid, starts, rng) <= level:
+            low = mid
+        else:
+            high = mid
+    return 1.0 - low / level
+
+
 def sample_in_level_set(
     p: np.ndarray, level: float, count: int, rng: np.random.Generator
 ) -> np.ndarray:
@@ -207,7 +267,7 @@ def estimate_level_set(
             "the guide does not stabilise the linearised closed loop "
             f"(spectral radius {radius:.3f})"
         )
-    p = lyapunov_matrix(a_cl, settings.rate)
+    p = lyapunov_matrix(a_cl, settings.rate, problem.lyapunov_weights)
     c_safe = safe_level(p, problem.safe_bounds)
     scale = c_safe if math.isfinite(c_safe) else float(np.trace(p))
     c_dec, feasible = decrease_level(problem.closed_loop, p, settings.starts, scale, rng)
@@ -237,6 +297,9 @@ def estimate_level_set(
     recovered = _recovered(problem.simulate(box, settings.horizon), problem)
     inside = np.einsum("ni,ij,nj->n", box, p, box) <= level
     conservatism = float((recovered & ~inside).sum() / max(1, recovered.sum()))
+    takeover = None
+    if problem.open_loop is not None:
+        takeover = certified_takeover_margin(problem.open_loop, p, level, settings.starts, rng)
     estimate = LevelSetEstimate(p, level, problem.goal_to_state, problem.wrap_dims)
     report = LyapunovReport(
         level=level,
@@ -251,6 +314,7 @@ def estimate_level_set(
         recovered_in_box=float(recovered.mean()),
         inside_in_box=float(inside.mean()),
         spectral_radius=radius,
+        takeover_margin=takeover,
         seconds=round(time.perf_counter() - started, 2),
         settings=asdict(settings),
     )

@@ -26,6 +26,8 @@ def cartpole_problem(p: cartpole.CartPoleParams = cartpole.PARAMS) -> ModelProbl
     k = cartpole.lqr_gain(p)
     e = ca.SX.sym("e", 4)
     closed_loop = ca.Function("closed_loop", [e], [step(e, -ca.mtimes(k, e))])
+    a = ca.SX.sym("a", 1)
+    open_loop = ca.Function("open_loop", [e, a], [step(e, a)])
     env = cartpole.CartPoleGoalEnv(p)
     model, data = env.model, env.data
     gain = k.ravel()
@@ -45,6 +47,9 @@ def cartpole_problem(p: cartpole.CartPoleParams = cartpole.PARAMS) -> ModelProbl
         return out
 
     x_room = p.unsafe_position - p.goal_range
+    # A light weight on the cart's distance to its goal: with Q = I the ellipsoid reaches
+    # only part of the rail room that the safe box allows.
+    weights = np.array([0.01, 1.0, 1.0, 1.0])
 
     def unsafe(errors: np.ndarray) -> np.ndarray:
         return cartpole.is_unsafe(errors, p) | (np.abs(errors[..., 0]) > x_room)
@@ -57,6 +62,9 @@ def cartpole_problem(p: cartpole.CartPoleParams = cartpole.PARAMS) -> ModelProbl
         sample_box=np.array([x_room, p.unsafe_angle, 1.5, 3.0]),
         goal_to_state=cartpole.GOAL_TO_STATE,
         wrap_dims=(1,),
+        lyapunov_weights=weights,
+        open_loop=open_loop,
+        fingerprint=repr((p, k.round(12).tolist(), weights.tolist())),
     )
 
 

@@ -1,0 +1,77 @@
+"""A 2-D slice of a level-set RoA estimate, with trajectories of the guide from a grid."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from supervisor.estimate import LevelSetEstimate
+from supervisor.lyapunov import ModelProblem
+
+SLICE = (0, 1)
+"""The plotted coordinates of the error state (cart-pole: cart to goal, pole angle); the
+others are 0 at the start of every trajectory."""
+
+
+def plot_roa_slice(
+    problem: ModelProblem,
+    estimate: LevelSetEstimate,
+    report: dict[str, Any],
+    out: Path,
+    grid: int = 13,
+    steps: int = 200,
+) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    i, j = SLICE
+    n = len(problem.safe_bounds)
+    half = problem.sample_box[[i, j]]
+    u, w = np.meshgrid(np.linspace(-half[0], half[0], grid), np.linspace(-half[1], half[1], grid))
+    starts = np.zeros((grid * grid, n))
+    starts[:, i], starts[:, j] = u.ravel(), w.ravel()
+    paths = problem.simulate(starts, steps)
+    unsafe = problem.unsafe(paths).any(axis=1)
+    settled = np.abs(paths[:, -1]).max(axis=1) <= problem.settle_tolerance
+    recovered = settled & ~unsafe
+
+    fig, ax = plt.subplots(figsize=(6.4, 5.2))
+    fu, fw = np.meshgrid(np.linspace(-half[0], half[0], 201), np.linspace(-half[1], half[1], 201))
+    flat = np.zeros((fu.size, n))
+    flat[:, i], flat[:, j] = fu.ravel(), fw.ravel()
+    v = estimate.value(flat).reshape(fu.shape) / estimate.level
+    levels, styles, names = [1.0], ["-"], ["estimate (V = c)"]
+    takeover = report.get("takeover_margin")
+    if takeover is not None:
+        levels.insert(0, 1.0 - takeover)
+        styles.insert(0, "--")
+        names.insert(0, f"takeover (margin {takeover:.2f})")
+    ax.contour(fu, fw, v, levels=levels, colors="k", linestyles=styles)
+    for path, ok in zip(paths, recovered, strict=True):
+        color = "tab:green" if ok else "tab:red"
+        ax.plot(path[:, i], path[:, j], color=color, lw=0.5, alpha=0.4, zorder=1)
+    for mask, color, name in ((recovered, "tab:green", "start: guide recovers"),
+                              (~recovered, "tab:red", "start: guide fails")):  # fmt: skip
+        ax.scatter(u.ravel()[mask], w.ravel()[mask], s=16, c=color, edgecolors="k",
+                   linewidths=0.4, label=name, zorder=3)  # fmt: skip
+    for name, style in zip(names, styles, strict=True):
+        ax.plot([], [], "k" + style, label=name)
+    ax.set_xlim(-half[0], half[0])
+    ax.set_ylim(-half[1], half[1])
+    ax.set_xlabel("cart to goal (m)")
+    ax.set_ylabel("pole angle (rad)")
+    ax.set_title(
+        f"RoA estimate, slice at zero rates; conservatism {report['conservatism']:.2f}",
+        fontsize=10,
+    )
+    ax.legend(loc="upper right", fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
