@@ -105,7 +105,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 def _train_with_progress(trainer: Trainer, resumed: bool, run_dir: Path, quiet: bool) -> int:
     from tqdm import tqdm
 
-    from clients.plotting import load_eval_curves, plot_success
+    from clients.plotting import load_eval_curves, plot_safety, plot_success
 
     cfg = trainer.cfg
     report_path = run_dir / "guide_q.json"
@@ -149,9 +149,16 @@ def _train_with_progress(trainer: Trainer, resumed: bool, run_dir: Path, quiet: 
         trainer.on_progress = show
         last = trainer.train()
     plot = plot_success(load_eval_curves([run_dir]), run_dir / "success.png")
+    safety = plot_safety([run_dir], run_dir / "safety.png")
     if last is not None and last["success_rate"] is not None:
         print(f"test success rate at {last['env_steps']} env steps: {last['success_rate']:.2f}")
-    print(f"metrics: {run_dir / 'metrics.jsonl'}\nplot: {plot}")
+    if last is not None:
+        print(
+            f"safety: {trainer.counters.safety_violations} unsafe training episodes, "
+            f"{last['safety_violations']} unsafe test episodes, takeover fraction "
+            f"{last['takeover_fraction']:.2f} in the last evaluation"
+        )
+    print(f"metrics: {run_dir / 'metrics.jsonl'}\nplot: {plot}, {safety}")
     return 0
 
 
@@ -172,9 +179,16 @@ def cmd_roa_estimate(args: argparse.Namespace) -> int:
     from service.roa_store import load_or_estimate
     from supervisor.models import model_problem
 
-    if args.starts is not None and args.starts < 1:
-        raise ConfigError("--starts must be at least 1")
-    cfg = SupervisorConfig() if args.starts is None else SupervisorConfig(starts=args.starts)
+    settings: dict[str, int] = {}
+    for flag, value, fields in (
+        ("--starts", args.starts, ("starts",)),
+        ("--samples", args.samples, ("check_samples", "conservatism_samples")),
+    ):
+        if value is not None:
+            if value < 1:
+                raise ConfigError(f"{flag} must be at least 1")
+            settings.update(dict.fromkeys(fields, value))
+    cfg = SupervisorConfig.model_validate(settings)
     problem = model_problem(args.task)
     print(f"estimating the region of attraction of the built-in guide on {args.task} ...")
     estimate, report = load_or_estimate(args.task, cfg)
@@ -361,6 +375,12 @@ def build_parser() -> argparse.ArgumentParser:
     roa_est.add_argument("--task", required=True, help="a task with a model: CartPoleGoal-v0")
     roa_est.add_argument("-o", "--output", default="roa.png", help="PNG file to write")
     roa_est.add_argument("--starts", type=int, help="IPOPT starts (default 24)")
+    roa_est.add_argument(
+        "--samples",
+        type=int,
+        help="states simulated to check the estimate and to measure its conservatism "
+        "(default 200 and 600)",
+    )
     roa_est.set_defaults(func=cmd_roa_estimate)
 
     exp = sub.add_parser(

@@ -87,3 +87,44 @@ def plot_success(curves: list[Curve], out: Path) -> Path:
     fig.savefig(out, dpi=120)
     plt.close(fig)
     return out
+
+
+def plot_safety(run_dirs: list[Path], out: Path) -> Path:
+    """Beside the test success rate: the supervisor's takeover fraction per training round
+    and the training episodes that entered the unsafe set so far, one line per run."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(14, 3.6))
+    for path in run_dirs:
+        run = RunDirectory.open(path)
+        cfg = run.load_config()
+        label = f"{cfg.method}, supervisor {'on' if cfg.supervisor.enabled else 'off'}"
+        metrics = run.read_metrics()
+        evals = [
+            r for r in metrics if r.get("kind") == "eval" and r.get("success_rate") is not None
+        ]
+        train = [r for r in metrics if r.get("kind") == "train" and "takeover_fraction" in r]
+        axes[0].plot([r["env_steps"] for r in evals], [r["success_rate"] for r in evals],
+                     marker="o", ms=3, label=label)  # fmt: skip
+        steps = [r["env_steps"] for r in train]
+        axes[1].plot(steps, [r["takeover_fraction"] for r in train], label=label)
+        axes[2].plot(steps, np.cumsum([r["safety_violations"] for r in train]), label=label)
+    for ax, name in zip(
+        axes,
+        ("test success rate", "takeover fraction (training)", "unsafe training episodes"),
+        strict=True,
+    ):
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(name)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylim(-0.02, 1.02)
+    axes[1].set_ylim(-0.02, 1.02)
+    axes[0].legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out

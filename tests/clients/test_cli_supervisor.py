@@ -1,0 +1,61 @@
+"""The supervisor's command lines: the RoA estimate and its plot, and refusals in one line."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from clients.cli import main
+
+
+@pytest.fixture(autouse=True)
+def own_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("SHEPHERD_CACHE", str(tmp_path / "cache"))
+
+
+def test_roa_estimate_reports_and_draws_the_slice(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "roa.png"
+    argv = ["roa", "estimate", "--task", "CartPoleGoal-v0", "--starts", "4", "--samples", "30"]
+    assert main([*argv, "-o", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "RoA estimate (miss)" in printed and "conservatism" in printed
+    assert out.stat().st_size > 10_000
+    assert main([*argv, "-o", str(out)]) == 0
+    assert "RoA estimate (hit)" in capsys.readouterr().out  # cached like Q^G
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["roa", "estimate", "--task", "FetchReach-v4"], "no symbolic model"),
+        (
+            ["roa", "estimate", "--task", "CartPoleGoal-v0", "--starts", "0"],
+            "--starts must be at least 1",
+        ),
+        (
+            ["train", "--task", "FetchReach-v4", "--supervisor", "on", "--run-dir", "RUN"],
+            "no symbolic model",
+        ),
+        (
+            [
+                "train",
+                "--task",
+                "CartPoleGoal-v0",
+                "--supervisor",
+                "on",
+                "--set",
+                "supervisor.release_margin=0.1",
+                "--run-dir",
+                "RUN",
+            ],
+            "supervisor.release_margin",
+        ),
+    ],
+)
+def test_bad_supervisor_input_ends_in_one_line(tmp_path: Path, capsys, argv, message) -> None:
+    argv = [str(tmp_path / "run") if a == "RUN" else a for a in argv]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err
+    assert not (tmp_path / "run").exists()
