@@ -20,6 +20,7 @@ import numpy as np
 
 from controllers import cartpole
 from controllers.protocols import StepResult, TaskShape
+from controllers.safety import unsafe_predicate
 
 TEST_SET_SIZE = 100
 TEST_SET_BASE_SEED = 2_000_000_000
@@ -78,6 +79,8 @@ class GymTask:
         if not (np.all(np.isfinite(self._low)) and np.all(np.isfinite(self._high))):
             raise UnknownTaskError(f"task '{env_id}' has an unbounded action space")
         self.act_dim = int(np.prod(action_space.shape))
+        self._unsafe = unsafe_predicate(env_id)
+        self._first_obs = np.zeros(0, np.float32)
 
     def _split(self, obs: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if self.goal_conditioned:
@@ -91,7 +94,9 @@ class GymTask:
 
     def reset(self, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         obs, _ = self.env.reset(seed=seed)
-        return self._split(obs)
+        split = self._split(obs)
+        self._first_obs = split[0]
+        return split
 
     def step(self, action: np.ndarray) -> StepResult:
         scaled = self._low + (np.clip(action, -1.0, 1.0) + 1.0) * 0.5 * (self._high - self._low)
@@ -99,6 +104,8 @@ class GymTask:
         o, ag, dg = self._split(obs)
         success = float(info.get("is_success", np.nan))
         unsafe = bool(info.get("unsafe", False))
+        if self._unsafe is not None and "unsafe" not in info:
+            unsafe = self._unsafe(o, self._first_obs)
         return StepResult(
             o, ag, dg, float(reward), bool(terminated), bool(truncated), success, unsafe
         )

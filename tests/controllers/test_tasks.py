@@ -63,3 +63,19 @@ def test_unknown_task_suggests_close_ids():
 def test_discrete_action_task_is_refused():
     with pytest.raises(UnknownTaskError, match="Discrete action space"):
         GymTask("CartPole-v1")
+
+
+def test_fetch_object_off_the_table_is_unsafe():
+    task = GymTask("FetchPush-v4")
+    task.reset(fixed_test_seeds(1)[0])
+    assert not task.step(np.zeros(4, np.float32)).unsafe  # resting on the table
+    # Put the object beyond the table's edge: it falls to the floor.
+    env = task.env.unwrapped
+    qpos = env._utils.get_joint_qpos(env.model, env.data, "object0:joint").copy()
+    qpos[0] += 1.0
+    env._utils.set_joint_qpos(env.model, env.data, "object0:joint", qpos)
+    unsafe = [task.step(np.zeros(4, np.float32)).unsafe for _ in range(20)]
+    assert not unsafe[0] and unsafe[-1]
+    reach = GymTask("FetchReach-v4")
+    reach.reset(fixed_test_seeds(1)[0])
+    assert reach.step(np.zeros(4, np.float32)).unsafe is False  # moves no object
