@@ -101,6 +101,16 @@ def evaluation_row(episodes: list[Episode], env_steps: int, wall_time: float) ->
     }
 
 
+def takeover_states(episodes: list[Episode]) -> list[list[float]]:
+    """``[*obs, *goal]`` of every step where the guide took over, for plotting where
+    the learner was stopped (a handful per episode, so they fit in a metrics row)."""
+    return [
+        [round(float(v), 5) for v in (*e.obs[t], *e.desired_goal[t])]
+        for e in episodes
+        for t in np.flatnonzero(e.takeover)
+    ]
+
+
 class Trainer:
     """One run, from a fresh run directory or resumed from its checkpoint."""
 
@@ -196,6 +206,8 @@ class Trainer:
             row = self._train_round(steps, episodes)
             c.safety_violations += row["safety_violations"]
             row["safety_violations_total"] = c.safety_violations
+            if cfg.supervisor.enabled:
+                row["takeover_states"] = takeover_states(episodes)
             elapsed = time.perf_counter() - started
             c.wall_time += elapsed
             row.update(wall_time=round(c.wall_time, 3), steps_per_second=round(steps / elapsed, 2))

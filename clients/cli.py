@@ -173,6 +173,24 @@ def _describe_roa(r: dict[str, Any]) -> str:
     )
 
 
+def _takeover_errors(run_dir: Path, task: str, estimate: Any) -> Any:
+    """The error states where the guide took over in a supervised run of ``task``."""
+    import numpy as np
+
+    from agent.run_dir import RunDirectory
+
+    run = RunDirectory.open(run_dir)
+    cfg = run.load_config()
+    if cfg.task != task or not cfg.supervisor.enabled:
+        raise ConfigError(f"--run '{run_dir}' is not a supervised run of {task}")
+    states = [s for r in run.read_metrics() for s in r.get("takeover_states", [])]
+    if not states:
+        return np.zeros((0, len(estimate.p)))
+    flat = np.asarray(states)
+    n = len(estimate.p)
+    return estimate.error(flat[:, :n], flat[:, n:])
+
+
 def cmd_roa_estimate(args: argparse.Namespace) -> int:
     from agent.config import SupervisorConfig
     from clients.roa_plot import plot_roa_slice
@@ -193,7 +211,11 @@ def cmd_roa_estimate(args: argparse.Namespace) -> int:
     print(f"estimating the region of attraction of the built-in guide on {args.task} ...")
     estimate, report = load_or_estimate(args.task, cfg)
     print(_describe_roa(report))
-    out = plot_roa_slice(problem, estimate, report, Path(args.output))
+    takeovers = None
+    if args.run is not None:
+        takeovers = _takeover_errors(Path(args.run), args.task, estimate)
+        print(f"{len(takeovers)} takeovers in {args.run}")
+    out = plot_roa_slice(problem, estimate, report, Path(args.output), takeovers=takeovers)
     print(f"wrote {out}")
     return 0
 
@@ -380,6 +402,11 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         help="states simulated to check the estimate and to measure its conservatism "
         "(default 200 and 600)",
+    )
+    roa_est.add_argument(
+        "--run",
+        metavar="RUN_DIR",
+        help="also mark where the guide took over in this supervised run",
     )
     roa_est.set_defaults(func=cmd_roa_estimate)
 

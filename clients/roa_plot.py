@@ -22,7 +22,10 @@ def plot_roa_slice(
     out: Path,
     grid: int = 13,
     steps: int = 200,
+    takeovers: np.ndarray | None = None,
 ) -> Path:
+    """The slice at zero for the coordinates not plotted; ``takeovers`` (error states
+    ``[K, n]`` where the guide took over in training) are drawn projected onto it."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -58,6 +61,10 @@ def plot_roa_slice(
                               (~recovered, "tab:red", "start: guide fails")):  # fmt: skip
         ax.scatter(u.ravel()[mask], w.ravel()[mask], s=16, c=color, edgecolors="k",
                    linewidths=0.4, label=name, zorder=3)  # fmt: skip
+    if takeovers is not None and len(takeovers):
+        label = f"takeovers in training ({len(takeovers)}, projected)"
+        ax.scatter(takeovers[:, i], takeovers[:, j], s=14, marker="x", c="tab:blue",
+                   lw=0.8, zorder=4, label=label)  # fmt: skip
     for name, style in zip(names, styles, strict=True):
         ax.plot([], [], "k" + style, label=name)
     ax.set_xlim(-half[0], half[0])

@@ -92,7 +92,7 @@ def test_cartpole_estimate_is_certified_and_holds_in_mujoco() -> None:
     from controllers import cartpole
     from supervisor.models import cartpole_problem
 
-    settings = LyapunovSettings(starts=6, check_samples=40, horizon=200, conservatism_samples=60)
+    settings = LyapunovSettings(starts=6, check_samples=40, horizon=300, conservatism_samples=60)
     estimate, report = estimate_level_set(cartpole_problem(), settings)
     assert report.spectral_radius < 1.0
     assert 0 < estimate.level <= min(report.level_decrease, report.level_safe)

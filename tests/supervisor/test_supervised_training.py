@@ -60,6 +60,9 @@ def test_supervised_run_has_fewer_violations_than_unsupervised_on_the_same_seeds
             assert (run / "roa.json").exists()
             assert all(r["takeover_fraction"] > 0 for r in train)
             assert all(r["takeovers_per_episode"] >= 1 for r in train)
+            # Where the guide took over, [*obs, *goal], one entry per takeover.
+            assert all(len(s) == 4 + 2 for r in train for s in r["takeover_states"])
+            assert sum(len(r["takeover_states"]) for r in train) >= len(train)
         else:
             assert all(r["takeover_fraction"] == 0.0 for r in train + evals)
     # An untrained actor with exploration noise drops the pole in every episode.
