@@ -175,10 +175,12 @@ class SupervisorConfig(_Frozen):
     enabled: bool = Field(
         False, description="Supervise every step (collection and, see below, evaluation)."
     )
-    estimator: Literal["model"] = Field(
+    estimator: Literal["model", "value"] = Field(
         "model",
         description="'model': a Lyapunov level set from the task's symbolic model, certified "
-        "by IPOPT and checked in simulation (tasks with a model: CartPoleGoal-v0).",
+        "by IPOPT and checked in simulation (tasks with a model: CartPoleGoal-v0). 'value': "
+        "for tasks without one, the guide's value V^G = Q^G(s, a_G) above a threshold "
+        "calibrated on guide rollouts from perturbed states (Q^G fitted as for qfilter).",
     )
     takeover_margin: float | None = Field(
         None,
@@ -199,6 +201,23 @@ class SupervisorConfig(_Frozen):
     )
     conservatism_samples: int = Field(
         600, ge=1, description="States in a box around the estimate simulated for its report."
+    )
+
+    value_precision: float = Field(
+        0.9,
+        gt=0.0,
+        le=1.0,
+        description="'value': the guide must recover at least this share of the calibration "
+        "states above the threshold.",
+    )
+    calibration_episodes: int = Field(
+        200, ge=10, description="'value': guide rollouts from perturbed states to calibrate on."
+    )
+    perturb_steps: int = Field(
+        20,
+        ge=0,
+        description="'value': each calibration episode starts with up to this many uniformly "
+        "random actions before the guide takes over.",
     )
 
     @model_validator(mode="after")

@@ -117,7 +117,16 @@ def _train_with_progress(trainer: Trainer, resumed: bool, run_dir: Path, quiet: 
               f"{r['v0_correlation']:.2f} with the guide's returns")  # fmt: skip
     roa_path = run_dir / "roa.json"
     if cfg.supervisor.enabled and roa_path.exists():
-        print(_describe_roa(json.loads(roa_path.read_text())["report"]))
+        roa = json.loads(roa_path.read_text())
+        if roa.get("estimator") == "value":
+            r = roa["report"]
+            print(
+                f"value estimate ({r['cache']}): V^G >= {r['threshold']:.2f}, where the guide "
+                f"recovered {r['precision']:.2f} of {r['episodes']} perturbed rollouts' states; "
+                f"conservatism {r['missed']:.2f}"
+            )
+        else:
+            print(_describe_roa(roa["report"]))
     if resumed:
         print(f"resuming {run_dir} at {trainer.counters.env_steps} env steps of {cfg.steps}")
     if trainer.counters.env_steps >= cfg.steps:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -22,9 +23,10 @@ from controllers.protocols import TaskShape
 from controllers.tasks import GymTask
 from service.collection import LocalCollector, ProcessCollector
 from service.guide_q_store import load_or_fit
-from service.roa_store import load_or_estimate
+from service.roa_store import calibrate_value, load_or_estimate
 from supervisor.estimate import LevelSetEstimate
 from supervisor.takeover import GuideSupervisor, TakeoverRule
+from supervisor.value import ValueEstimate
 
 DEFAULT_JOB: dict[str, Any] = {
     "task": "FetchReach-v4",
@@ -77,19 +79,42 @@ def _guide_q_for(
     return guide_q
 
 
+@dataclass
+class SupervisorParts:
+    """The run's supervisor and what its run directory keeps of it."""
+
+    supervisor: GuideSupervisor
+    roa: dict[str, Any]
+    """``roa.json``: the estimate (or the value threshold) and its report."""
+    guide_q: GuideQ | None = None
+    """The value estimate's Q^G (``supervisor_guide_q.pt``)."""
+
+
 def _supervisor_for(
-    run_path: Path | None, cfg: TrainConfig
-) -> tuple[GuideSupervisor, dict[str, Any]]:
+    run_path: Path | None, cfg: TrainConfig, task: GymTask, shape: TaskShape
+) -> SupervisorParts:
     """The run's supervisor: the task's built-in guide, undegraded (the one the estimate
-    certifies), behind the run's own copy of the estimate (``roa.json``) or one from the
-    cache; and what ``roa.json`` holds."""
+    is of), behind the run's own copy of the estimate or one from the cache."""
     sc = cfg.supervisor
-    path = None if run_path is None else run_path / "roa.json"
-    if path is not None and path.exists():
-        stored = json.loads(path.read_text())
+    guide = resolve_guide(cfg.task)
+    roa_path = None if run_path is None else run_path / "roa.json"
+    stored = json.loads(roa_path.read_text()) if roa_path and roa_path.exists() else None
+    guide_q = None
+    estimate: LevelSetEstimate | ValueEstimate
+    if sc.estimator == "model":
+        if stored is None:
+            level_set, report = load_or_estimate(cfg.task, sc)
+            stored = {"estimator": "model", "estimate": level_set.to_json(), "report": report}
+        estimate = LevelSetEstimate.from_json(stored["estimate"])
     else:
-        estimate, report = load_or_estimate(cfg.task, sc)
-        stored = {"estimate": estimate.to_json(), "report": report}
+        qg_path = None if run_path is None else run_path / "supervisor_guide_q.pt"
+        if qg_path is not None and qg_path.exists():
+            guide_q = GuideQ.from_state_dict(torch.load(qg_path, weights_only=False), cfg, shape)
+        else:
+            guide_q, _ = load_or_fit(cfg, task, shape, guide)
+        if stored is None:
+            stored = {"estimator": "value", "report": calibrate_value(cfg, task, guide, guide_q)}
+        estimate = ValueEstimate(guide_q, guide, stored["report"]["threshold"])
     takeover = sc.takeover_margin
     if takeover is None:
         takeover = stored["report"].get("takeover_margin") or 0.2
@@ -99,8 +124,7 @@ def _supervisor_for(
             f"{takeover:.3f}; raise it"
         )
     rule = TakeoverRule(takeover, sc.release_margin)
-    estimate = LevelSetEstimate.from_json(stored["estimate"])
-    return GuideSupervisor(estimate, resolve_guide(cfg.task), rule), stored
+    return SupervisorParts(GuideSupervisor(estimate, guide, rule), stored, guide_q)
 
 
 def start_run(
@@ -128,16 +152,21 @@ def start_run(
         guide = resolve_guide(
             cfg.task, g.guide, Proficiency(g.gain_scale, g.noise_std, g.random_prob)
         )
-    supervisor, roa = None, None
+    parts = None
     if cfg.supervisor.enabled:
         # Built before the run directory is written: a task without a model fails here.
-        supervisor, roa = _supervisor_for(run.path if resume else None, cfg)
+        parts = _supervisor_for(run.path if resume else None, cfg, task, info.shape)
     if not resume:
         run = RunDirectory.create(run_dir, cfg)
     elif cfg != run.load_config():
         run.write_config(cfg)
-    if roa is not None and not (run.path / "roa.json").exists():
-        (run.path / "roa.json").write_text(json.dumps(roa, indent=2))
+    if parts is not None and not (run.path / "roa.json").exists():
+        (run.path / "roa.json").write_text(json.dumps(parts.roa, indent=2))
+    if parts is not None and parts.guide_q is not None:
+        qg_path = run.path / "supervisor_guide_q.pt"
+        if not qg_path.exists():
+            torch.save(parts.guide_q.state_dict(), qg_path)
+    supervisor = None if parts is None else parts.supervisor
     guide_q = _guide_q_for(run, cfg, task, info.shape, guide) if cfg.uses_guide_q else None
     # Started last, so that no check above can leave a collector process behind.
     collector: LocalCollector | ProcessCollector

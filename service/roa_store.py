@@ -1,24 +1,34 @@
 """RoA estimates for a job: estimated once per (task model and guide, estimator settings), cached.
 
-As Q^G: the cache lives in ``$SHEPHERD_CACHE/roa`` under a key hashed from everything
-the estimate depends on, and each supervised run keeps its own copy (``roa.json``), so a
-resume never depends on the cache.
-"""
+The model-based level set, and the threshold of the value estimate. As for Q^G, the
+cache lives in ``$SHEPHERD_CACHE/roa`` under a key hashed from everything the estimate
+depends on, and each supervised run keeps its own copy (``roa.json``), so a resume
+never depends on the cache."""
 
 from __future__ import annotations
 
 import hashlib
 import json
 import os
+import time
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from agent.config import SupervisorConfig
+import numpy as np
+
+from agent.config import SupervisorConfig, TrainConfig
+from agent.guide_q import GuideQ
+from agent.rollout import episode_seeds, run_episode
+from controllers.guides import Guide
+from controllers.protocols import Actor
+from controllers.tasks import GymTask
 from service.guide_q_store import cache_dir as guide_q_cache_dir
+from service.guide_q_store import cache_key as guide_q_cache_key
 from supervisor.estimate import LevelSetEstimate
-from supervisor.lyapunov import LyapunovSettings, estimate_level_set
+from supervisor.lyapunov import EstimateError, LyapunovSettings, estimate_level_set
 from supervisor.models import model_problem
+from supervisor.value import calibrate_threshold
 
 ESTIMATE_VERSION = 1
 """Raised whenever the estimator's code changes what it computes."""
@@ -65,3 +75,72 @@ def load_or_estimate(env_id: str, cfg: SupervisorConfig) -> tuple[LevelSetEstima
     tmp.write_text(json.dumps(data, indent=2))
     os.replace(tmp, path)
     return estimate, {**data["report"], "cache": "miss", "cache_path": str(path)}
+
+
+CALIBRATION_SEED_OFFSET = 9_191_919
+"""Calibration episodes are seeded apart from training and Q^G's data."""
+
+
+class PerturbThenGuide:
+    """Uniformly random actions for the first ``steps`` calls, then the guide's."""
+
+    def __init__(self, guide: Actor, steps: int, rng: np.random.Generator) -> None:
+        self.guide, self.steps, self.rng, self.calls = guide, steps, rng, 0
+
+    def act(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        self.calls += 1
+        action = np.asarray(self.guide.act(obs, goal), np.float32)
+        if self.calls <= self.steps:
+            return self.rng.uniform(-1.0, 1.0, action.shape).astype(np.float32)
+        return action
+
+
+def calibration_key(cfg: TrainConfig, guide: Guide) -> str:
+    sc = cfg.supervisor
+    depends_on = {
+        "guide_q": guide_q_cache_key(cfg, guide),
+        "precision": sc.value_precision,
+        "episodes": sc.calibration_episodes,
+        "perturb_steps": sc.perturb_steps,
+        "version": ESTIMATE_VERSION,
+    }
+    return hashlib.sha256(json.dumps(depends_on, sort_keys=True).encode()).hexdigest()[:20]
+
+
+def calibrate_value(
+    cfg: TrainConfig, task: GymTask, guide: Guide, guide_q: GuideQ
+) -> dict[str, Any]:
+    """The value threshold from guide rollouts that start with random actions: each
+    rollout's state at the handover is labelled recovered when the episode ends in
+    success without entering the unsafe set. Cached by Q^G's key and the settings."""
+    sc = cfg.supervisor
+    path = cache_dir() / f"value-{calibration_key(cfg, guide)}.json"
+    if path.exists():
+        return {**json.loads(path.read_text()), "cache": "hit", "cache_path": str(path)}
+    started = time.perf_counter()
+    states, goals, labels = [], [], []
+    for i in range(sc.calibration_episodes):
+        reset_seed, rng = episode_seeds(cfg.seed + CALIBRATION_SEED_OFFSET, i)
+        k = int(rng.integers(0, sc.perturb_steps + 1))
+        e = run_episode(task, PerturbThenGuide(guide, k, rng), episode_id=i, reset_seed=reset_seed)
+        k = min(k, len(e) - 1)
+        states.append(e.obs[k])
+        goals.append(e.desired_goal[k])
+        labels.append(e.success == 1.0 and not e.unsafe[k:].any())
+    obs, goal = np.stack(states), np.stack(goals)
+    action = np.asarray(guide.act(obs, goal), np.float32)
+    values = np.asarray(guide_q.q(obs, goal, action), np.float64)
+    try:
+        calibration = calibrate_threshold(values, np.array(labels), sc.value_precision)
+    except ValueError as exc:
+        raise EstimateError(f"value estimate for {cfg.task}: {exc}") from None
+    report = {
+        **asdict(calibration),
+        "episodes": sc.calibration_episodes,
+        "seconds": round(time.perf_counter() - started, 1),
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(report, indent=2))
+    os.replace(tmp, path)
+    return {**report, "cache": "miss", "cache_path": str(path)}

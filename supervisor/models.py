@@ -75,6 +75,7 @@ def model_problem(env_id: str) -> ModelProblem:
     if env_id not in MODEL_PROBLEMS:
         raise NoModelError(
             f"task '{env_id}' has no symbolic model for the model-based RoA estimate "
-            f"(tasks with one: {', '.join(sorted(MODEL_PROBLEMS))})"
+            f"(tasks with one: {', '.join(sorted(MODEL_PROBLEMS))}); to train supervised "
+            "without one, set supervisor.estimator=value"
         )
     return MODEL_PROBLEMS[env_id]()
