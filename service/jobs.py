@@ -79,6 +79,10 @@ def _guide_q_for(
     return guide_q
 
 
+DEFAULT_TAKEOVER_MARGIN = 0.2
+"""For estimates that certify none (the value estimate)."""
+
+
 @dataclass
 class SupervisorParts:
     """The run's supervisor and what its run directory keeps of it."""
@@ -117,7 +121,8 @@ def _supervisor_for(
         estimate = ValueEstimate(guide_q, guide, stored["report"]["threshold"])
     takeover = sc.takeover_margin
     if takeover is None:
-        takeover = stored["report"].get("takeover_margin") or 0.2
+        certified = stored["report"].get("takeover_margin")
+        takeover = DEFAULT_TAKEOVER_MARGIN if certified is None else certified
     if takeover >= sc.release_margin:
         raise ConfigError(
             f"supervisor.release_margin: {sc.release_margin} is not above the takeover margin "
