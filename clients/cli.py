@@ -19,8 +19,7 @@ from agent.run_dir import RunDirError
 from agent.training import Progress, Trainer
 from controllers.guides import GuideError
 from controllers.tasks import UnknownTaskError
-from supervisor.lyapunov import EstimateError
-from supervisor.models import NoModelError
+from supervisor.lyapunov import EstimateError, NoModelError
 
 USER_ERRORS = (ConfigError, RunDirError, UnknownTaskError, GuideError, NoModelError, EstimateError)
 

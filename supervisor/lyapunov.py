@@ -38,6 +38,10 @@ class EstimateError(ValueError):
     """The estimate cannot be built: an unstable linearisation, or nothing certifiable."""
 
 
+class NoModelError(ValueError):
+    """The task has no symbolic model for the model-based estimate."""
+
+
 @dataclass(frozen=True)
 class ModelProblem:
     """What the model-based estimator needs of a task."""

@@ -6,11 +6,9 @@ import mujoco
 import numpy as np
 
 from controllers import cartpole
-from supervisor.lyapunov import ModelProblem
+from supervisor.lyapunov import ModelProblem, NoModelError
 
-
-class NoModelError(ValueError):
-    """The task has no symbolic model for the model-based estimate."""
+__all__ = ["MODEL_PROBLEMS", "NoModelError", "cartpole_problem", "model_problem"]
 
 
 def cartpole_problem(p: cartpole.CartPoleParams = cartpole.PARAMS) -> ModelProblem:
