@@ -229,8 +229,12 @@ def cmd_roa_estimate(args: argparse.Namespace) -> int:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from clients.plotting import load_eval_curves, plot_success
+    from clients.plotting import load_eval_curves, plot_safety, plot_success
 
+    if args.safety:
+        out = plot_safety([Path(p) for p in args.run_dirs], Path(args.output))
+        print(f"wrote {out}")
+        return 0
     curves = load_eval_curves([Path(p) for p in args.run_dirs])
     out = plot_success(curves, Path(args.output))
     for c in curves:
@@ -457,6 +461,11 @@ def build_parser() -> argparse.ArgumentParser:
     plot = sub.add_parser("plot", help="plot success rate against env steps")
     plot.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
     plot.add_argument("-o", "--output", default="success.png", help="PNG file to write")
+    plot.add_argument(
+        "--safety",
+        action="store_true",
+        help="test success, takeover fraction and unsafe training episodes, one line per run",
+    )
     plot.set_defaults(func=cmd_plot)
     return parser
 

@@ -59,3 +59,53 @@ def test_bad_supervisor_input_ends_in_one_line(tmp_path: Path, capsys, argv, mes
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and message in err
     assert not (tmp_path / "run").exists()
+
+
+def test_plot_safety_compares_runs_with_the_supervisor_on_and_off(tmp_path: Path, capsys) -> None:
+    fast = [
+        "--set",
+        "supervisor.starts=4",
+        "--set",
+        "supervisor.check_samples=30",
+        "--set",
+        "supervisor.conservatism_samples=30",
+    ]
+    tiny = [
+        "--steps",
+        "200",
+        "--eval-every",
+        "200",
+        "--set",
+        "schedule.test_set_size=2",
+        "--set",
+        "td3.hidden=[16]",
+        "--set",
+        "schedule.gradient_steps=5",
+        "--no-progress",
+    ]
+    runs = []
+    for mode in ("off", "on"):
+        run = tmp_path / mode
+        assert (
+            main(
+                [
+                    "train",
+                    "--task",
+                    "CartPoleGoal-v0",
+                    "--supervisor",
+                    mode,
+                    *tiny,
+                    *fast,
+                    "--run-dir",
+                    str(run),
+                ]
+            )
+            == 0
+        )
+        assert (run / "safety.png").stat().st_size > 10_000
+        runs.append(str(run))
+    printed = capsys.readouterr().out
+    assert "RoA estimate (miss)" in printed and "unsafe training episodes" in printed
+    out = tmp_path / "both.png"
+    assert main(["plot", "--safety", *runs, "-o", str(out)]) == 0
+    assert out.stat().st_size > 10_000
