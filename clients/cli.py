@@ -22,8 +22,17 @@ from clients.client import ServiceError
 from controllers.guides import GuideError
 from controllers.tasks import UnknownTaskError
 from service.store import DataDirBusy
+from supervisor.lyapunov import EstimateError, NoModelError
 
-USER_ERRORS = (ConfigError, RunDirError, UnknownTaskError, GuideError, DataDirBusy)
+USER_ERRORS = (
+    ConfigError,
+    RunDirError,
+    UnknownTaskError,
+    GuideError,
+    DataDirBusy,
+    NoModelError,
+    EstimateError,
+)
 
 
 def _parse_value(text: str) -> Any:
@@ -54,6 +63,7 @@ def _train_overrides(args: argparse.Namespace) -> dict[str, Any]:
         "torch_threads": args.threads,
         "schedule.overlap": True if args.overlap else None,
         "guidance.guide": args.guide,
+        "supervisor.enabled": None if args.supervisor is None else args.supervisor == "on",
     }
     overrides = {k: v for k, v in flags.items() if v is not None}
     overrides.update(_parse_sets(args.set))
@@ -164,7 +174,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
 def _train_with_progress(trainer: Trainer, resumed: bool, run_dir: Path, quiet: bool) -> int:
     from tqdm import tqdm
 
-    from clients.plotting import load_eval_curves, plot_success
+    from clients.plotting import load_eval_curves, plot_safety, plot_success
 
     cfg = trainer.cfg
     report_path = run_dir / "guide_q.json"
@@ -174,6 +184,18 @@ def _train_with_progress(trainer: Trainer, resumed: bool, run_dir: Path, quiet: 
               f"{r['gather_seconds'] + r['fit_seconds']:.0f} s (not counted in the run's env "
               f"steps); V^G(s0) error {r['v0_mean_error']:+.2f}, correlation "
               f"{r['v0_correlation']:.2f} with the guide's returns")  # fmt: skip
+    roa_path = run_dir / "roa.json"
+    if cfg.supervisor.enabled and roa_path.exists():
+        roa = json.loads(roa_path.read_text())
+        if roa.get("estimator") == "value":
+            r = roa["report"]
+            print(
+                f"value estimate ({r['cache']}): V^G >= {r['threshold']:.2f}, where the guide "
+                f"recovered {r['precision']:.2f} of {r['episodes']} perturbed rollouts' states; "
+                f"conservatism {r['missed']:.2f}"
+            )
+        else:
+            print(_describe_roa(roa["report"]))
     if resumed:
         print(f"resuming {run_dir} at {trainer.counters.env_steps} env steps of {cfg.steps}")
     if trainer.counters.env_steps >= cfg.steps:
@@ -199,20 +221,92 @@ def _train_with_progress(trainer: Trainer, resumed: bool, run_dir: Path, quiet: 
             bar.update(p.env_steps - bar.n)
             success = "-" if p.last_success_rate is None else f"{p.last_success_rate:.2f}"
             workers = "" if report is None else f", {len(report()['live_workers'])} workers"
-            bar.set_postfix_str(f"eval success {success}{workers}")
+            bar.set_postfix_str(
+                f"eval success {success}, takeover {p.takeover_fraction:.2f}, "
+                f"violations {p.safety_violations}{workers}"
+            )
 
         trainer.on_progress = show
         last = trainer.train()
     plot = plot_success(load_eval_curves([run_dir]), run_dir / "success.png")
+    safety = plot_safety([run_dir], run_dir / "safety.png")
     if last is not None and last["success_rate"] is not None:
         print(f"test success rate at {last['env_steps']} env steps: {last['success_rate']:.2f}")
-    print(f"metrics: {run_dir / 'metrics.jsonl'}\nplot: {plot}")
+    if last is not None:
+        print(
+            f"safety: {trainer.counters.safety_violations} unsafe training episodes, "
+            f"{last['safety_violations']} unsafe test episodes, takeover fraction "
+            f"{last['takeover_fraction']:.2f} in the last evaluation"
+        )
+    print(f"metrics: {run_dir / 'metrics.jsonl'}\nplot: {plot}, {safety}")
+    return 0
+
+
+def _describe_roa(r: dict[str, Any]) -> str:
+    margin = r.get("takeover_margin")
+    return (
+        f"RoA estimate ({r['cache']}): level {r['level']:.3g} (decrease {r['level_decrease']:.3g}, "
+        f"safe box {r['level_safe']:.3g}, {r['shrinks']} shrink(s) after simulation), holds "
+        f"for {r['holds_in_simulation']:.2f} of {r['check_samples']} sampled states; "
+        f"conservatism {r['conservatism']:.2f}"
+        + ("" if margin is None else f"; certified takeover margin {margin:.3f}")
+    )
+
+
+def _takeover_errors(run_dir: Path, task: str, estimate: Any) -> Any:
+    """The error states where the guide took over in a supervised run of ``task``."""
+    import numpy as np
+
+    from agent.run_dir import RunDirectory
+
+    run = RunDirectory.open(run_dir)
+    cfg = run.load_config()
+    if cfg.task != task or not cfg.supervisor.enabled:
+        raise ConfigError(f"--run '{run_dir}' is not a supervised run of {task}")
+    states = [s for r in run.read_metrics() for s in r.get("takeover_states", [])]
+    if not states:
+        return np.zeros((0, len(estimate.p)))
+    flat = np.asarray(states)
+    n = len(estimate.p)
+    return estimate.error(flat[:, :n], flat[:, n:])
+
+
+def cmd_roa_estimate(args: argparse.Namespace) -> int:
+    from agent.config import SupervisorConfig
+    from clients.roa_plot import plot_roa_slice
+    from service.roa_store import load_or_estimate
+    from supervisor.models import model_problem
+
+    settings: dict[str, int] = {}
+    for flag, value, fields in (
+        ("--starts", args.starts, ("starts",)),
+        ("--samples", args.samples, ("check_samples", "conservatism_samples")),
+    ):
+        if value is not None:
+            if value < 1:
+                raise ConfigError(f"{flag} must be at least 1")
+            settings.update(dict.fromkeys(fields, value))
+    cfg = SupervisorConfig.model_validate(settings)
+    problem = model_problem(args.task)
+    print(f"estimating the region of attraction of the built-in guide on {args.task} ...")
+    estimate, report = load_or_estimate(args.task, cfg)
+    print(_describe_roa(report))
+    takeovers = None
+    if args.run is not None:
+        takeovers = _takeover_errors(Path(args.run), args.task, estimate)
+        print(f"{len(takeovers)} takeovers in {args.run}")
+    out = plot_roa_slice(problem, estimate, report, Path(args.output), takeovers=takeovers)
+    print(f"wrote {out}")
     return 0
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from clients.plotting import load_eval_curves, plot_success
+    from clients.plotting import load_eval_curves, plot_safety, plot_success
 
+    if args.safety:
+        out = plot_safety([Path(p) for p in args.run_dirs], Path(args.output))
+        print(f"wrote {out}")
+        return 0
     if len(args.run_dirs) == 1 and _is_job_id(args.run_dirs[0]):
         with _client(args) as client:
             png = client.plot(args.run_dirs[0])
@@ -532,6 +626,12 @@ def _add_spec_flags(parser: argparse.ArgumentParser) -> None:
         "(faster on 2+ cores; episodes come from an actor one round staler than the paper's)",
     )
     parser.add_argument(
+        "--supervisor",
+        choices=("on", "off"),
+        help="the guide takes over near the edge of its estimated region of attraction "
+        "(tasks with a model: CartPoleGoal-v0)",
+    )
+    parser.add_argument(
         "--config",
         metavar="FILE",
         help="a JSON job spec (any config fields; '-' reads stdin); the other flags override it",
@@ -630,6 +730,27 @@ def build_parser() -> argparse.ArgumentParser:
     )
     guide_eval.set_defaults(func=cmd_guide_eval)
 
+    roa = sub.add_parser("roa", help="the guide's region of attraction")
+    roa_sub = roa.add_subparsers(dest="roa_command", required=True)
+    roa_est = roa_sub.add_parser(
+        "estimate", help="estimate it (cached) and draw a 2-D slice with sampled trajectories"
+    )
+    roa_est.add_argument("--task", required=True, help="a task with a model: CartPoleGoal-v0")
+    roa_est.add_argument("-o", "--output", default="roa.png", help="PNG file to write")
+    roa_est.add_argument("--starts", type=int, help="IPOPT starts (default 24)")
+    roa_est.add_argument(
+        "--samples",
+        type=int,
+        help="states simulated to check the estimate and to measure its conservatism "
+        "(default 200 and 600)",
+    )
+    roa_est.add_argument(
+        "--run",
+        metavar="RUN_DIR",
+        help="also mark where the guide took over in this supervised run",
+    )
+    roa_est.set_defaults(func=cmd_roa_estimate)
+
     exp = sub.add_parser(
         "experiment",
         help="a grid of tasks x methods x seeds, run in parallel, with the paper's figures",
@@ -721,6 +842,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     plot.add_argument("-o", "--output", default="success.png", help="PNG file to write")
     _add_service_flags(plot)
+    plot.add_argument(
+        "--safety",
+        action="store_true",
+        help="test success, takeover fraction and unsafe training episodes, one line per run",
+    )
     plot.set_defaults(func=cmd_plot)
     return parser
 

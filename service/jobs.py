@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +24,11 @@ from controllers.tasks import GymTask
 from service.collection import LocalCollector, ProcessCollector
 from service.guide_q_store import load_or_fit
 from service.protocol import EpisodeDims
+from service.roa_store import calibrate_value, load_or_estimate
 from service.zenoh_collection import WorkerOptions, ZenohCollector
+from supervisor.estimate import LevelSetEstimate
+from supervisor.takeover import GuideSupervisor, TakeoverRule
+from supervisor.value import ValueEstimate
 
 DEFAULT_JOB: dict[str, Any] = {
     "task": "FetchReach-v4",
@@ -76,6 +81,96 @@ def _guide_q_for(
     return guide_q
 
 
+DEFAULT_TAKEOVER_MARGIN = 0.2
+"""For estimates that certify none (the value estimate)."""
+
+
+@dataclass
+class SupervisorParts:
+    """The run's supervisor and what its run directory keeps of it."""
+
+    supervisor: GuideSupervisor
+    roa: dict[str, Any]
+    """``roa.json``: the estimate (or the value threshold) and its report."""
+    guide_q: GuideQ | None = None
+    """The value estimate's Q^G (``supervisor_guide_q.pt``)."""
+
+
+def _supervisor_for(
+    run_path: Path | None, cfg: TrainConfig, task: GymTask, shape: TaskShape
+) -> SupervisorParts:
+    """The run's supervisor: the task's built-in guide, undegraded (the one the estimate
+    is of), behind the run's own copy of the estimate or one from the cache."""
+    sc = cfg.supervisor
+    guide = resolve_guide(cfg.task)
+    roa_path = None if run_path is None else run_path / "roa.json"
+    stored = json.loads(roa_path.read_text()) if roa_path and roa_path.exists() else None
+    guide_q = None
+    estimate: LevelSetEstimate | ValueEstimate
+    if sc.estimator == "model":
+        if stored is None:
+            level_set, report = load_or_estimate(cfg.task, sc)
+            stored = {"estimator": "model", "estimate": level_set.to_json(), "report": report}
+        estimate = LevelSetEstimate.from_json(stored["estimate"])
+    else:
+        qg_path = None if run_path is None else run_path / "supervisor_guide_q.pt"
+        if qg_path is not None and qg_path.exists():
+            guide_q = GuideQ.from_state_dict(torch.load(qg_path, weights_only=False), cfg, shape)
+        else:
+            guide_q, _ = load_or_fit(cfg, task, shape, guide)
+        if stored is None:
+            stored = {"estimator": "value", "report": calibrate_value(cfg, task, guide, guide_q)}
+        estimate = ValueEstimate(guide_q, guide, stored["report"]["threshold"])
+    takeover = sc.takeover_margin
+    if takeover is None:
+        certified = stored["report"].get("takeover_margin")
+        takeover = DEFAULT_TAKEOVER_MARGIN if certified is None else certified
+    if takeover >= sc.release_margin:
+        raise ConfigError(
+            f"supervisor.release_margin: {sc.release_margin} is not above the takeover margin "
+            f"{takeover:.3f}; raise it"
+        )
+    rule = TakeoverRule(takeover, sc.release_margin)
+    return SupervisorParts(GuideSupervisor(estimate, guide, rule), stored, guide_q)
+
+
+def _collector_for(
+    cfg: TrainConfig,
+    task: GymTask,
+    info: Any,
+    run: RunDirectory,
+    workers: WorkerOptions | None,
+    supervisor: GuideSupervisor | None,
+) -> LocalCollector | ProcessCollector | ZenohCollector:
+    """In this process, in one child (overlap), or on simulator workers over Zenoh."""
+    in_eval = cfg.supervisor.in_evaluation
+    if workers is not None:
+        # Workers collect while this process trains, so with --overlap they serve as
+        # the overlapped collector too.
+        return ZenohCollector(
+            cfg.task,
+            cfg.seed,
+            cfg.exploration,
+            EpisodeDims(info.shape.obs_dim, info.shape.goal_dim, info.shape.act_dim),
+            workers,
+            test_set_size=cfg.schedule.test_set_size,
+            episode_steps_hint=info.max_episode_steps,
+            work_dir=run.path / "workers",
+        )
+    if cfg.schedule.overlap:
+        return ProcessCollector(
+            cfg.task,
+            cfg.seed,
+            cfg.exploration,
+            cfg.schedule.test_set_size,
+            supervisor=supervisor,
+            supervise_evaluation=in_eval,
+        )
+    return LocalCollector(
+        task, cfg.seed, cfg.exploration, cfg.schedule.test_set_size, supervisor, in_eval
+    )
+
+
 def start_run(
     run_dir: Path,
     cfg: TrainConfig | None = None,
@@ -97,6 +192,11 @@ def start_run(
         if cfg is None:
             raise ConfigError("a new run needs a config")
         run = RunDirectory(run_dir)
+    if workers is not None and cfg.supervisor.enabled:
+        raise ConfigError(
+            "simulator workers do not run the supervisor yet: train with --supervisor off, "
+            "or without --workers"
+        )
     task = GymTask(cfg.task)
     info = task.info()
     guide = None
@@ -105,32 +205,24 @@ def start_run(
         guide = resolve_guide(
             cfg.task, g.guide, Proficiency(g.gain_scale, g.noise_std, g.random_prob)
         )
+    parts = None
+    if cfg.supervisor.enabled:
+        # Built before the run directory is written: a task without a model fails here.
+        parts = _supervisor_for(run.path if resume else None, cfg, task, info.shape)
     if not resume:
         run = RunDirectory.create(run_dir, cfg)
     elif cfg != run.load_config():
         run.write_config(cfg)
+    if parts is not None and not (run.path / "roa.json").exists():
+        (run.path / "roa.json").write_text(json.dumps(parts.roa, indent=2))
+    if parts is not None and parts.guide_q is not None:
+        qg_path = run.path / "supervisor_guide_q.pt"
+        if not qg_path.exists():
+            torch.save(parts.guide_q.state_dict(), qg_path)
+    supervisor = None if parts is None else parts.supervisor
     guide_q = _guide_q_for(run, cfg, task, info.shape, guide) if cfg.uses_guide_q else None
     # Started last, so that no check above can leave a collector process behind.
-    collector: LocalCollector | ProcessCollector | ZenohCollector
-    if workers is not None:
-        # Workers collect while this process trains, so with --overlap they serve as
-        # the overlapped collector too.
-        collector = ZenohCollector(
-            cfg.task,
-            cfg.seed,
-            cfg.exploration,
-            EpisodeDims(info.shape.obs_dim, info.shape.goal_dim, info.shape.act_dim),
-            workers,
-            test_set_size=cfg.schedule.test_set_size,
-            episode_steps_hint=info.max_episode_steps,
-            work_dir=run.path / "workers",
-        )
-    elif cfg.schedule.overlap:
-        collector = ProcessCollector(
-            cfg.task, cfg.seed, cfg.exploration, cfg.schedule.test_set_size
-        )
-    else:
-        collector = LocalCollector(task, cfg.seed, cfg.exploration, cfg.schedule.test_set_size)
+    collector = _collector_for(cfg, task, info, run, workers, supervisor)
     try:
         trainer = Trainer(cfg, info.shape, collector, run, on_progress, guide, guide_q)
         resumed = trainer.resume() if resume else False
