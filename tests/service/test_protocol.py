@@ -265,24 +265,24 @@ def test_a_failure_round_trips_and_an_eval_assignment_needs_a_seed_per_id():
 
 
 def test_a_field_added_to_episode_passes_without_a_protocol_change(monkeypatch):
-    """What the supervisor issue will add (who acted, takeovers) travels as it is."""
+    """A per-step record added to Episode later travels as it is, with no protocol change."""
     import service.protocol
 
     @dataclasses.dataclass(frozen=True)
-    class WithTakeovers(Episode):
-        guide_acted: np.ndarray
-        takeovers: int
+    class WithMore(Episode):
+        operator_flag: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, bool))
+        interventions: int = 0
 
-    monkeypatch.setattr(service.protocol, "Episode", WithTakeovers)
+    monkeypatch.setattr(service.protocol, "Episode", WithMore)
     base = episode()
-    ep = WithTakeovers(**{f.name: getattr(base, f.name) for f in dataclasses.fields(Episode)},
-                       guide_acted=np.array([0, 1, 1, 0, 0], bool), takeovers=1)  # fmt: skip
+    ep = WithMore(**{f.name: getattr(base, f.name) for f in dataclasses.fields(Episode)},
+                  operator_flag=np.array([0, 1, 1, 0, 0], bool), interventions=1)  # fmt: skip
     got = decode(KEY, SECRET, JOB, encode(KEY, SECRET, JOB, EpisodeResult("w0", 0, ep))).episode
-    assert isinstance(got, WithTakeovers) and got.takeovers == 1
-    np.testing.assert_array_equal(got.guide_acted, ep.guide_acted)
+    assert isinstance(got, WithMore) and got.interventions == 1
+    np.testing.assert_array_equal(got.operator_flag, ep.operator_flag)
     # A worker still on the old Episode is refused, with the missing fields named.
     monkeypatch.setattr(service.protocol, "Episode", Episode)
     old = encode(KEY, SECRET, JOB, EpisodeResult("w0", 0, base))
-    monkeypatch.setattr(service.protocol, "Episode", WithTakeovers)
-    with pytest.raises(ProtocolError, match="missing \\['guide_acted', 'takeovers'\\]"):
+    monkeypatch.setattr(service.protocol, "Episode", WithMore)
+    with pytest.raises(ProtocolError, match="missing \\['interventions', 'operator_flag'\\]"):
         decode(KEY, SECRET, JOB, old)
