@@ -147,6 +147,14 @@ def _plt() -> Any:
     return plt
 
 
+def _steps_axis(ax: Any) -> None:
+    """Env steps in thousands, so that long runs keep readable ticks."""
+    from matplotlib.ticker import FuncFormatter
+
+    ax.set_xlabel("env steps")
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _pos: f"{x / 1000:g}k"))
+
+
 def _draw(ax: Any, s: Series, label: str | None = None, dashed: bool = False) -> None:
     color = COLORS.get(s.variant)
     n = len(s.seeds)
@@ -177,7 +185,7 @@ def figure1(series: list[Series], out: Path) -> Path | None:
                     if s.task == task and s.metric == metric and s.variant == variant:
                         _draw(ax, s)
             ax.set_title(f"{task}: {METRICS[metric]}", fontsize=10)
-            ax.set_xlabel("env steps")
+            _steps_axis(ax)
             ax.grid(alpha=0.3)
             if metric != "bc_loss":
                 ax.set_ylim(-0.02, 1.02)
@@ -212,7 +220,7 @@ def figure2(series: list[Series], out: Path) -> Path | None:
                     ):
                         _draw(ax, s, dashed=dashed)
             ax.set_title(f"{task}: {ablation} vs {ABLATION_OF[ablation]}", fontsize=10)
-            ax.set_xlabel("env steps")
+            _steps_axis(ax)
             ax.set_ylabel("test success rate")
             ax.set_ylim(-0.02, 1.02)
             ax.grid(alpha=0.3)
