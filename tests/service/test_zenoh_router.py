@@ -55,10 +55,13 @@ def test_collection_goes_through_a_router_and_survives_its_restart(router_endpoi
         assert [e.episode_id for e in z.collect(policy, 4, 200)] == [4, 5, 6, 7]
         report = z.report()
     finally:
-        z.close()
-        worker.terminate()
-        worker.wait(timeout=10)
+        z.close()  # sends the job's Stop: the worker ends on its own
+        try:
+            worker.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            worker.kill()
+            worker.wait(timeout=10)
     # Losing its token to the restart is no fault of the worker's: it stays trusted.
     assert report["untrusted_workers"] == []
     assert report["episodes_by_worker"] == {"remote": 8}
-    assert worker.returncode == 0
+    assert worker.returncode == 0  # ended by the learner's Stop, not killed
