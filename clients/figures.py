@@ -147,6 +147,14 @@ def _plt() -> Any:
     return plt
 
 
+def _save(plt: Any, fig: Any, out: Path) -> Path:
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
 def _steps_axis(ax: Any) -> None:
     """Env steps in thousands, so that long runs keep readable ticks."""
     from matplotlib.ticker import FuncFormatter
@@ -191,11 +199,7 @@ def figure1(series: list[Series], out: Path) -> Path | None:
                 ax.set_ylim(-0.02, 1.02)
             if ax.lines:
                 ax.legend(fontsize=8, loc="best")
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(plt, fig, out)
 
 
 def figure2(series: list[Series], out: Path) -> Path | None:
@@ -226,11 +230,7 @@ def figure2(series: list[Series], out: Path) -> Path | None:
             ax.grid(alpha=0.3)
             if ax.lines:
                 ax.legend(fontsize=8, loc="best")
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(plt, fig, out)
 
 
 @dataclass(frozen=True)
@@ -378,10 +378,7 @@ def write_sweep(
             ax.grid(alpha=0.3)
             if ax.lines:
                 ax.legend(fontsize=8, loc="best")
-    fig.tight_layout()
-    fig.savefig(out_png, dpi=110)
-    plt.close(fig)
-    return out_png, out_csv
+    return _save(plt, fig, out_png), out_csv
 
 
 def render(spec: GridSpec, cells: list[Cell], out: Path) -> list[str]:

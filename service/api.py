@@ -31,7 +31,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from agent.config import TrainConfig
 from controllers.guides import GuideError, Proficiency, resolve_guide
 from controllers.tasks import GymTask, UnknownTaskError
-from service.progress import MetricsReader, page_rows, progress_of, render_plot
+from service.progress import MetricsReader, Progress, page_rows, progress_of, render_plot
 from service.runner import JobRunner, RunnerSettings, log_of, run_dir_of
 from service.settings import ServiceSettings
 from service.store import IdempotencyConflict, Job, JobStore, exclusive_data_dir
@@ -58,21 +58,6 @@ class ProblemBody(BaseModel):
     detail: str
 
 
-class ProgressPublic(BaseModel):
-    env_steps: int
-    total_steps: int
-    fraction: float
-    steps_per_second: float | None
-    eta_seconds: float | None
-    success_rate: float | None
-    success_rate_at: int | None
-    bc_loss: float | None
-    qfilter_fraction: float | None
-    takeover_fraction: float | None
-    safety_violations: float | None
-    live_workers: int
-
-
 class JobPublic(BaseModel):
     id: str
     status: Status
@@ -83,7 +68,7 @@ class JobPublic(BaseModel):
     created_at: float
     started_at: float | None
     finished_at: float | None
-    progress: ProgressPublic
+    progress: Progress
 
 
 class JobPage(BaseModel):
@@ -262,7 +247,7 @@ def public(request: Request, job: Job) -> JobPublic:
         created_at=job.created_at,
         started_at=job.started_at,
         finished_at=job.finished_at,
-        progress=ProgressPublic(**progress.to_json()),
+        progress=progress,
     )
 
 
