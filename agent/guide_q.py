@@ -10,6 +10,7 @@ the guide's action is recomputed for the relabelled goal. The result is kept sta
 from __future__ import annotations
 
 import copy
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -48,6 +49,51 @@ class GuideQ:
             "obs_norm": self.obs_norm.state_dict(),
             "goal_norm": self.goal_norm.state_dict(),
         }
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Flat named arrays, for simulator workers: they rebuild Q^G with ``from_arrays``
+        rather than unpickle anything from the network."""
+        arrays: dict[str, np.ndarray] = {}
+        for i, (w, b) in enumerate(zip(self.critic.weights, self.critic.biases, strict=True)):
+            arrays[f"w{i}"] = w.detach().numpy().copy()
+            arrays[f"b{i}"] = b.detach().numpy().copy()
+        for name, norm in (("obs", self.obs_norm), ("goal", self.goal_norm)):
+            arrays[f"{name}_sum"] = norm.sum.copy()
+            arrays[f"{name}_sumsq"] = norm.sumsq.copy()
+            arrays[f"{name}_count"] = np.array(norm.count, np.int64)
+            arrays[f"{name}_eps"] = np.array(norm.eps, np.float64)
+            arrays[f"{name}_clip"] = np.array(norm.clip, np.float64)
+        return arrays
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> GuideQ:
+        """The inverse of ``to_arrays``; the sizes are read from the arrays' shapes.
+        Raises ValueError (or KeyError for a missing array) on arrays that do not fit."""
+        layers = sum(1 for k in arrays if re.fullmatch(r"w\d+", k))
+        weights = [np.asarray(arrays[f"w{i}"], np.float32) for i in range(layers)]
+        biases = [np.asarray(arrays[f"b{i}"], np.float32) for i in range(layers)]
+        if not weights or any(w.ndim != 3 for w in weights):
+            raise ValueError("Q^G needs at least one stacked [n, in, out] weight")
+        n, in_dim = weights[0].shape[:2]
+        hidden = tuple(w.shape[2] for w in weights[:-1])
+        critic = TwinCritic(in_dim, hidden, n)
+        state = {f"weights.{i}": torch.from_numpy(w) for i, w in enumerate(weights)}
+        state.update({f"biases.{i}": torch.from_numpy(b) for i, b in enumerate(biases)})
+        try:
+            critic.load_state_dict(state)
+        except RuntimeError as exc:  # a shape that does not chain
+            raise ValueError(f"Q^G's weights do not fit together: {exc}") from None
+        norms = []
+        for name in ("obs", "goal"):
+            total = np.asarray(arrays[f"{name}_sum"], np.float64)
+            norm = Normalizer(
+                len(total), float(arrays[f"{name}_eps"]), float(arrays[f"{name}_clip"])
+            )
+            norm.load_state_dict(
+                {"sum": total, "sumsq": arrays[f"{name}_sumsq"], "count": arrays[f"{name}_count"]}
+            )
+            norms.append(norm)
+        return cls(critic, norms[0], norms[1])
 
     @classmethod
     def from_state_dict(cls, state: dict, cfg: TrainConfig, task: TaskShape) -> GuideQ:
