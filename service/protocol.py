@@ -10,7 +10,9 @@ covers the key expression the frame was published on and everything after the MA
 with the job's secret, so a frame without the secret, or replayed onto another key, is
 refused. Episodes travel as all the fields of ``agent.episode.Episode``, read generically
 from the dataclass: a field added to ``Episode`` passes through without a protocol change,
-as long as learner and workers run the same code (a mismatch is refused, and named).
+as long as learner and workers run the same code (a mismatch is refused, and named). The
+supervisor travels as a description (``service.supervisor_spec.SupervisorSpec``), never as
+a pickle: a worker rebuilds it from numbers it has checked.
 
 Key expressions, under one job's namespace ``shepherd/<job>``:
 
@@ -41,8 +43,11 @@ import numpy as np
 
 from agent.episode import Episode
 from agent.policy import PolicySnapshot
+from service.supervisor_spec import SupervisorSpec
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
+"""2: assignments may carry the supervisor. A version 1 worker would ignore it and run
+unsupervised, so the two refuse each other's frames instead."""
 MAGIC = b"SHPD"
 _PREFIX = struct.Struct("<4sH32sI")
 MAX_HEADER_BYTES = 1 << 20
@@ -55,6 +60,8 @@ ALLOWED_DTYPES = frozenset(
 """Plain numeric dtypes only: an object dtype in a frame could not be read without pickle."""
 POLICY_CACHE_SIZE = 4
 """Policies a worker keeps by digest; the learner resends one a worker may have dropped."""
+SUPERVISOR_CACHE_SIZE = 2
+"""Supervisors a worker keeps built, by digest (a job has one)."""
 
 log = logging.getLogger(__name__)
 
@@ -221,6 +228,11 @@ class Assign:
     policy: PolicySnapshot | None = None
     lease_s: float = 5.0
     """The learner's lease: the worker heartbeats at least every quarter of it."""
+    supervisor_digest: str | None = None
+    """The supervisor to run every episode under; None: unsupervised."""
+    supervisor: SupervisorSpec | None = None
+    """The spec of ``supervisor_digest``, with the first assignment that uses it (as the
+    policy travels)."""
 
 
 @dataclass(frozen=True)
@@ -314,9 +326,13 @@ def encode(key: str, secret: bytes, job: str, message: Message) -> bytes:
             lease_s=message.lease_s,
             episode_ids=message.episode_ids,
             reset_seeds=message.reset_seeds,
+            supervisor_digest=message.supervisor_digest,
         )
         if message.policy is not None:
             arrays = {f"policy.{k}": v for k, v in message.policy.to_arrays().items()}
+        if message.supervisor is not None:
+            header["supervisor"] = message.supervisor.header()
+            arrays.update({f"supervisor.{k}": v for k, v in message.supervisor.guide_q.items()})
     elif isinstance(message, EpisodeResult):
         scalars: dict[str, Any] = {}
         for name, kind in _episode_kinds().items():
@@ -460,38 +476,71 @@ def _decode(key: str, secret: bytes, job: str, data: bytes) -> Message:
     if kind == "stop":
         return Stop(sender)
     if kind == "assign":
-        policy = None
-        if arrays:
-            try:
-                policy = PolicySnapshot.from_arrays(
-                    {k.removeprefix("policy."): v for k, v in arrays.items()}
-                )
-            except (KeyError, ValueError, TypeError) as exc:
-                raise ProtocolError(
-                    "invalid", f"the policy's arrays are incomplete: {exc}"
-                ) from None
-        exploration = _field(header, "exploration", dict)
-        work = _field(header, "kind", str)
-        ids, seeds = _int_list(header, "episode_ids"), _int_list(header, "reset_seeds")
-        if work not in ("train", "eval") or (work == "eval" and len(seeds) != len(ids)):
-            raise ProtocolError(
-                "invalid", f"a {work!r} assignment of {len(ids)} ids, {len(seeds)} seeds"
-            )
-        return Assign(
-            sender=sender,
-            request_id=_field(header, "request_id", int),
-            kind=work,
-            task=_field(header, "task", str),
-            run_seed=_field(header, "run_seed", int),
-            exploration={str(k): float(v) for k, v in exploration.items()},
-            policy_version=_field(header, "policy_version", int),
-            policy_digest=_field(header, "policy_digest", str),
-            lease_s=float(_field(header, "lease_s", (int, float))),
-            episode_ids=ids,
-            reset_seeds=seeds,
-            policy=policy,
-        )
+        return _decode_assign(sender, header, arrays)
     raise ProtocolError("malformed", f"unknown message type {kind!r}")
+
+
+def _split_arrays(arrays: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
+    """An assignment's arrays by owner: ``policy.*`` and ``supervisor.*``."""
+    owners: dict[str, dict[str, np.ndarray]] = {"policy": {}, "supervisor": {}}
+    for name, array in arrays.items():
+        owner, _, rest = name.partition(".")
+        if owner not in owners or not rest:
+            raise ProtocolError("invalid", f"an assignment's array '{name}' belongs to nothing")
+        owners[owner][rest] = array
+    return owners
+
+
+def _decode_supervisor(
+    header: dict[str, Any], arrays: dict[str, np.ndarray]
+) -> tuple[str | None, SupervisorSpec | None]:
+    digest = header.get("supervisor_digest", False)
+    if digest is not None and not isinstance(digest, str):
+        raise ProtocolError("malformed", "field 'supervisor_digest' is missing or not a string")
+    if "supervisor" not in header:
+        if arrays:
+            raise ProtocolError("invalid", "supervisor arrays without a supervisor spec")
+        return digest, None
+    if digest is None:
+        raise ProtocolError("invalid", "a supervisor spec without its digest")
+    try:
+        return digest, SupervisorSpec.from_wire(header["supervisor"], arrays)
+    except ValueError as exc:
+        raise ProtocolError("invalid", f"supervisor spec: {exc}") from None
+
+
+def _decode_assign(sender: str, header: dict[str, Any], arrays: dict[str, np.ndarray]) -> Assign:
+    owners = _split_arrays(arrays)
+    policy = None
+    if owners["policy"]:
+        try:
+            policy = PolicySnapshot.from_arrays(owners["policy"])
+        except (KeyError, ValueError, TypeError) as exc:
+            raise ProtocolError("invalid", f"the policy's arrays are incomplete: {exc}") from None
+    supervisor_digest, supervisor = _decode_supervisor(header, owners["supervisor"])
+    exploration = _field(header, "exploration", dict)
+    work = _field(header, "kind", str)
+    ids, seeds = _int_list(header, "episode_ids"), _int_list(header, "reset_seeds")
+    if work not in ("train", "eval") or (work == "eval" and len(seeds) != len(ids)):
+        raise ProtocolError(
+            "invalid", f"a {work!r} assignment of {len(ids)} ids, {len(seeds)} seeds"
+        )
+    return Assign(
+        sender=sender,
+        request_id=_field(header, "request_id", int),
+        kind=work,
+        task=_field(header, "task", str),
+        run_seed=_field(header, "run_seed", int),
+        exploration={str(k): float(v) for k, v in exploration.items()},
+        policy_version=_field(header, "policy_version", int),
+        policy_digest=_field(header, "policy_digest", str),
+        lease_s=float(_field(header, "lease_s", (int, float))),
+        episode_ids=ids,
+        reset_seeds=seeds,
+        policy=policy,
+        supervisor_digest=supervisor_digest,
+        supervisor=supervisor,
+    )
 
 
 @dataclass(frozen=True)
