@@ -28,6 +28,7 @@ from agent.policy import PolicySnapshot
 from agent.rollout import episode_seeds, run_episode
 from service.protocol import (
     POLICY_CACHE_SIZE,
+    SUPERVISOR_CACHE_SIZE,
     Assign,
     EpisodeResult,
     Failure,
@@ -46,6 +47,7 @@ from service.protocol import (
 
 if TYPE_CHECKING:
     from controllers.tasks import GymTask
+    from supervisor.takeover import GuideSupervisor
 
 log = logging.getLogger("shepherd.worker")
 
@@ -58,7 +60,8 @@ class WorkerStats:
 
 
 class Worker:
-    """One worker's state: its policies by digest, its tasks by env id, its counters."""
+    """One worker's state: its policies and supervisors by digest, its tasks by env id,
+    its counters."""
 
     def __init__(self, session: Any, token: JobToken, worker_id: str) -> None:
         import zenoh
@@ -70,6 +73,7 @@ class Worker:
         self.rejects = RejectLog(log)
         self.stats = WorkerStats()
         self.policies: OrderedDict[str, PolicySnapshot] = OrderedDict()
+        self.supervisors: OrderedDict[str, GuideSupervisor] = OrderedDict()
         self.tasks: dict[str, GymTask] = {}
         self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
         self.heartbeat_s = 1.25
@@ -115,6 +119,15 @@ class Worker:
                       assign.request_id, assign.policy_digest)  # fmt: skip
             return
         self.policies.move_to_end(assign.policy_digest)
+        supervisor = None
+        if assign.supervisor_digest is not None:
+            supervisor = self._supervisor(assign)
+            if supervisor is None:
+                # Never unsupervised instead: the learner's stall clock gives the work to
+                # another worker.
+                log.error("assignment %d names supervisor %s, which this worker does not hold",
+                          assign.request_id, assign.supervisor_digest)  # fmt: skip
+                return
         task = self.tasks.get(assign.task)
         if task is None:
             # Imported here: the CLI builds its parser from this module, and gymnasium
@@ -137,6 +150,7 @@ class Worker:
                     policy_version=assign.policy_version,
                     exploration=exploration,
                     rng=rng,
+                    supervisor=supervisor,
                 )
             else:
                 episode = run_episode(
@@ -145,9 +159,33 @@ class Worker:
                     episode_id=episode_id,
                     reset_seed=assign.reset_seeds[i],
                     policy_version=assign.policy_version,
+                    supervisor=supervisor,
                 )
             self.send(EpisodeResult(self.worker_id, assign.request_id, episode))
             self.stats.episodes += 1
+
+    def _supervisor(self, assign: Assign) -> GuideSupervisor | None:
+        """The assignment's supervisor: built from its spec once per digest, then reused
+        (``run_episode`` resets it at the start of every episode)."""
+        digest = assign.supervisor_digest
+        assert digest is not None
+        if assign.supervisor is not None:
+            # Imported here, like the task: the guides pull in the simulators.
+            from service.supervisor_spec import build_supervisor
+
+            self.supervisors[digest] = build_supervisor(assign.supervisor, assign.task)
+            if assign.supervisor.estimator == "value":
+                import torch
+
+                # Q^G of one state per step: a thread pool only costs, and local workers
+                # share the learner's cores.
+                torch.set_num_threads(1)
+            while len(self.supervisors) > SUPERVISOR_CACHE_SIZE:
+                self.supervisors.popitem(last=False)
+        supervisor = self.supervisors.get(digest)
+        if supervisor is not None:
+            self.supervisors.move_to_end(digest)
+        return supervisor
 
 
 def _beat(worker: Worker, stop: threading.Event) -> None:

@@ -25,6 +25,7 @@ from service.collection import LocalCollector, ProcessCollector
 from service.guide_q_store import load_or_fit
 from service.protocol import EpisodeDims
 from service.roa_store import calibrate_value, load_or_estimate
+from service.supervisor_spec import spec_of
 from service.zenoh_collection import WorkerOptions, ZenohCollector
 from supervisor.estimate import LevelSetEstimate
 from supervisor.takeover import GuideSupervisor, TakeoverRule
@@ -156,6 +157,10 @@ def _collector_for(
             test_set_size=cfg.schedule.test_set_size,
             episode_steps_hint=info.max_episode_steps,
             work_dir=run.path / "workers",
+            # Workers rebuild the supervisor from its description: nothing from the
+            # network is unpickled.
+            supervisor=None if supervisor is None else spec_of(supervisor, cfg.task),
+            supervise_evaluation=in_eval,
         )
     if cfg.schedule.overlap:
         return ProcessCollector(
@@ -192,11 +197,6 @@ def start_run(
         if cfg is None:
             raise ConfigError("a new run needs a config")
         run = RunDirectory(run_dir)
-    if workers is not None and cfg.supervisor.enabled:
-        raise ConfigError(
-            "simulator workers do not run the supervisor yet: train with --supervisor off, "
-            "or without --workers"
-        )
     task = GymTask(cfg.task)
     info = task.info()
     guide = None

@@ -36,6 +36,7 @@ from controllers.tasks import fixed_test_seeds
 from service.collection import CollectorError
 from service.protocol import (
     POLICY_CACHE_SIZE,
+    SUPERVISOR_CACHE_SIZE,
     Assign,
     EpisodeDims,
     EpisodeResult,
@@ -52,6 +53,7 @@ from service.protocol import (
     policy_digest,
     zenoh_config,
 )
+from service.supervisor_spec import SupervisorSpec
 
 log = logging.getLogger("shepherd.collector")
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
@@ -111,6 +113,7 @@ class _Worker:
     last_progress: float = 0.0
     outstanding: set[tuple[int, int]] = field(default_factory=set)
     digests: deque[str] = field(default_factory=lambda: deque(maxlen=POLICY_CACHE_SIZE))
+    supervisors: deque[str] = field(default_factory=lambda: deque(maxlen=SUPERVISOR_CACHE_SIZE))
     episodes: int = 0
 
     @property
@@ -160,10 +163,17 @@ class ZenohCollector:
         test_set_size: int = 100,
         episode_steps_hint: int | None = None,
         work_dir: Path | None = None,
+        supervisor: SupervisorSpec | None = None,
+        supervise_evaluation: bool = True,
     ) -> None:
+        """With ``supervisor``, workers run every training episode under it, and the
+        evaluation episodes too when ``supervise_evaluation`` (as ``LocalCollector``)."""
         import zenoh
 
         self.task_id = task_id
+        self.supervisor = supervisor
+        self.supervisor_digest = None if supervisor is None else supervisor.digest()
+        self.supervise_evaluation = supervise_evaluation
         self.run_seed = run_seed
         self.exploration = exploration.model_dump()
         self.dims = dims
@@ -615,6 +625,11 @@ class ZenohCollector:
         if not worker.outstanding:
             worker.last_progress = time.monotonic()  # its stall clock starts with its work
         send_policy = request.digest not in worker.digests
+        supervised = request.kind == "train" or self.supervise_evaluation
+        supervisor_digest = self.supervisor_digest if supervised else None
+        send_supervisor = (
+            supervisor_digest is not None and supervisor_digest not in worker.supervisors
+        )
         message = Assign(
             sender=LEARNER,
             request_id=request.request_id,
@@ -628,6 +643,8 @@ class ZenohCollector:
             reset_seeds=[request.reset_seeds[i] for i in ids] if request.kind == "eval" else [],
             policy=request.policy if send_policy else None,
             lease_s=self.options.lease_s,
+            supervisor_digest=supervisor_digest,
+            supervisor=self.supervisor if send_supervisor else None,
         )
         key = self.keys.work(worker.worker_id)
         # BLOCK, not Zenoh's default of dropping under congestion: an assignment that
@@ -639,6 +656,8 @@ class ZenohCollector:
         )
         if send_policy:
             worker.digests.append(request.digest)
+        if send_supervisor and supervisor_digest is not None:
+            worker.supervisors.append(supervisor_digest)
         stale = self._stale.get(worker.worker_id, set())
         for eid in ids:
             request.in_flight[eid] = worker.worker_id
