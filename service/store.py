@@ -40,10 +40,14 @@ CREATE TABLE IF NOT EXISTS jobs (
     attempts INTEGER NOT NULL DEFAULT 0,
     created_at REAL NOT NULL,
     started_at REAL,
-    finished_at REAL
+    finished_at REAL,
+    workers INTEGER NOT NULL DEFAULT 0
 );
 CREATE INDEX IF NOT EXISTS jobs_status ON jobs (status, seq);
 """
+_MIGRATIONS = {"workers": "ALTER TABLE jobs ADD COLUMN workers INTEGER NOT NULL DEFAULT 0"}
+"""Columns added after the first release, for stores made before them: the default is
+what those jobs did (``workers`` 0: they collected in their own process)."""
 
 
 class DataDirBusy(RuntimeError):
@@ -89,19 +93,25 @@ class Job:
     started_at: float | None
     finished_at: float | None
     idempotency_key: str | None
+    workers: int = 0
+    """Local simulator worker processes of the job (0: it collects in its own process)."""
 
     @property
     def terminal(self) -> bool:
         return self.status in TERMINAL
 
 
-def spec_hash(spec: dict[str, Any]) -> str:
-    """Of the resolved spec, so ``{}`` and the same defaults spelled out are one spec."""
-    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()
+def spec_hash(spec: dict[str, Any], workers: int = 0) -> str:
+    """Of the resolved spec, so ``{}`` and the same defaults spelled out are one spec; and
+    of the job's workers, so a retry that asks for other workers is another request. With
+    none, the hash is the spec's alone, as for jobs stored before jobs had workers."""
+    request: dict[str, Any] = spec if workers == 0 else {"spec": spec, "workers": workers}
+    return hashlib.sha256(json.dumps(request, sort_keys=True).encode()).hexdigest()
 
 
 _COLUMNS = (
-    "id, spec, status, reason, pid, attempts, created_at, started_at, finished_at, idempotency_key"
+    "id, spec, status, reason, pid, attempts, created_at, started_at, finished_at, "
+    "idempotency_key, workers"
 )
 
 
@@ -117,6 +127,7 @@ def _job(row: tuple[Any, ...]) -> Job:
         started_at=row[7],
         finished_at=row[8],
         idempotency_key=row[9],
+        workers=row[10],
     )
 
 
@@ -137,6 +148,10 @@ class JobStore:
             # FULL: a committed status survives even a power cut, not only a killed service.
             self._db.execute("PRAGMA synchronous=FULL")
             self._db.executescript(_SCHEMA)
+            have = {r[1] for r in self._db.execute("PRAGMA table_info(jobs)")}
+            for column, statement in _MIGRATIONS.items():
+                if column not in have:
+                    self._db.execute(statement)
 
     def close(self) -> None:
         with self._lock:
@@ -146,17 +161,19 @@ class JobStore:
         with self._lock:
             return str(self._db.execute("PRAGMA journal_mode").fetchone()[0])
 
-    def create(self, spec: dict[str, Any], idempotency_key: str | None = None) -> tuple[Job, bool]:
+    def create(
+        self, spec: dict[str, Any], idempotency_key: str | None = None, workers: int = 0
+    ) -> tuple[Job, bool]:
         """Store a new queued job; returns it and whether it is new. With a key already
-        used for the same spec, the job made then; with another spec, IdempotencyConflict."""
-        digest = spec_hash(spec)
+        used for the same spec and workers, the job made then; else IdempotencyConflict."""
+        digest = spec_hash(spec, workers)
         job_id = "j" + uuid.uuid4().hex[:12]
         with self._lock:
             try:
                 self._db.execute(
-                    "INSERT INTO jobs (id, spec, spec_hash, idempotency_key, status, created_at)"
-                    " VALUES (?, ?, ?, ?, 'queued', ?)",
-                    (job_id, json.dumps(spec), digest, idempotency_key, time.time()),
+                    "INSERT INTO jobs (id, spec, spec_hash, idempotency_key, status, created_at,"
+                    " workers) VALUES (?, ?, ?, ?, 'queued', ?, ?)",
+                    (job_id, json.dumps(spec), digest, idempotency_key, time.time(), workers),
                 )
                 return self._get(job_id), True
             except sqlite3.IntegrityError:
