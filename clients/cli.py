@@ -109,11 +109,21 @@ def cmd_train(args: argparse.Namespace) -> int:
     trainer, resumed = start_run(
         run_dir, cfg, resume=args.resume is not None, overrides=overrides, workers=workers
     )
+    publisher = None
     try:
+        from service.zenoh_collection import ZenohCollector
+
+        if isinstance(trainer.collector, ZenohCollector):
+            from service.worker_status import StatusPublisher, status_path
+
+            # For the service, which shows a job's workers without joining its Zenoh session.
+            publisher = StatusPublisher(trainer.collector, status_path(run_dir)).start()
         return _train_with_progress(trainer, resumed, run_dir, quiet=args.no_progress)
     finally:
         report = getattr(trainer.collector, "report", None)
         trainer.close()
+        if publisher is not None:
+            publisher.close()
         if report is not None:
             print(_workers_line(report()))
 
@@ -352,6 +362,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
         "host": args.host,
         "port": args.port,
         "open_reads": args.open_reads,
+        "workers": args.workers,
+        "worker_listen": tuple(args.worker_listen),
     }
     if args.max_jobs is not None:
         values["max_jobs"] = args.max_jobs
@@ -361,9 +373,15 @@ def cmd_serve(args: argparse.Namespace) -> int:
     where = (
         "$SHEPHERD_TOKEN" if os.environ.get("SHEPHERD_TOKEN") else token_file or data_dir / "token"
     )
+    remote = (
+        f"remote workers on {', '.join(settings.worker_listen)}"
+        if settings.worker_listen
+        else "no remote workers"
+    )
     print(
         f"shepherd service on http://{settings.host}:{settings.port}: data in {data_dir}, "
-        f"token in {where}, {settings.max_jobs} job(s) at once",
+        f"token in {where}, {settings.max_jobs} job(s) at once, {settings.workers} local "
+        f"worker(s) per job by default, {remote}",
         flush=True,
     )
     serve(settings)
@@ -401,7 +419,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
             key = args.idempotency_key
             if key and len(specs) > 1:
                 key = f"{key}/seed={spec.seed}"  # one key per job, each retry-safe
-            job = client.submit(spec.model_dump(mode="json"), key)
+            job = client.submit(spec.model_dump(mode="json"), key, args.workers)
             print(f"submitted {_job_line(job)}")
     return 0
 
@@ -500,8 +518,37 @@ def cmd_workers(args: argparse.Namespace) -> int:
     with _client(args) as client:
         answer = client.workers()
     for w in answer["workers"]:
-        print(f"{w['kind']}  job {w['job_id']}  pid {w['pid']}")
-    print(f"{len(answer['workers'])} worker(s): {answer['note']}")
+        if w["kind"] == "job-process":
+            print(f"{w['kind']}  job {w['job_id']}  pid {w['pid']}")
+            continue
+        where = "remote" if w["pid"] is None else f"pid {w['pid']}"
+        state = "live" if w["live"] else f"lost ({w['lost']})"
+        print(
+            f"  simulator {w['worker_id']}  job {w['job_id']}  {where}  {state}  "
+            f"{w['episodes']} episodes"
+        )
+    processes = sum(w["kind"] == "job-process" for w in answer["workers"])
+    live = sum(w["kind"] == "simulator" and w["live"] for w in answer["workers"])
+    print(
+        f"{len(answer['workers'])} worker(s) listed: {processes} job process(es), "
+        f"{live} live simulator(s); {answer['note']}"
+    )
+    return 0
+
+
+def cmd_worker_token(args: argparse.Namespace) -> int:
+    from service.protocol import JobToken
+
+    with _client(args) as client:
+        answer = client.worker_token(args.job)
+    token = JobToken.loads(json.dumps(answer), f"the service's token for job '{args.job}'")
+    try:
+        out = token.write(Path(args.output))  # mode 0600: it admits workers to the job
+    except OSError as exc:
+        raise ConfigError(f"cannot write -o '{args.output}': {exc.strerror}") from None
+    connect = answer["connect"][0] if answer["connect"] else "tcp/SERVICE_HOST:PORT"
+    print(f"wrote {out}; on a worker machine: shepherd worker --connect {connect} "
+          f"--token-file {out.name}  (0.0.0.0: the service's host)")  # fmt: skip
     return 0
 
 
@@ -801,6 +848,21 @@ def build_parser() -> argparse.ArgumentParser:
         "--token-file",
         help="read the token here (default $SHEPHERD_TOKEN, else DATA_DIR/token, made if missing)",
     )
+    serve.add_argument(
+        "--workers",
+        type=int,
+        default=0,
+        help="local simulator worker processes per job whose spec asks for none (default 0: "
+        "each job collects in its own process)",
+    )
+    serve.add_argument(
+        "--worker-listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="run a Zenoh router here for remote workers, e.g. tcp/0.0.0.0:7447 "
+        "(repeatable); they join jobs with workers (shepherd worker-token JOB)",
+    )
     serve.set_defaults(func=cmd_serve)
 
     submit = sub.add_parser("submit", help="submit training jobs to the service")
@@ -808,6 +870,12 @@ def build_parser() -> argparse.ArgumentParser:
     submit.add_argument("--seeds", help="comma-separated: one job per seed, e.g. 0,1,2")
     submit.add_argument(
         "--idempotency-key", help="resubmitting with the same key makes no second job"
+    )
+    submit.add_argument(
+        "--workers",
+        type=int,
+        help="local simulator worker processes per job (0: in the job process; default: the "
+        "service's --workers); the episodes are the same",
     )
     _add_service_flags(submit)
     submit.set_defaults(func=cmd_submit)
@@ -832,9 +900,17 @@ def build_parser() -> argparse.ArgumentParser:
     _add_service_flags(stop)
     stop.set_defaults(func=cmd_stop)
 
-    workers = sub.add_parser("workers", help="what trains now")
+    workers = sub.add_parser("workers", help="what trains now: job processes and their workers")
     _add_service_flags(workers)
     workers.set_defaults(func=cmd_workers)
+
+    token = sub.add_parser(
+        "worker-token", help="a job's token file, for a remote shepherd worker to join it"
+    )
+    token.add_argument("job", metavar="JOB")
+    token.add_argument("-o", "--output", default="job.token", help="file to write (mode 0600)")
+    _add_service_flags(token)
+    token.set_defaults(func=cmd_worker_token)
 
     plot = sub.add_parser("plot", help="plot success rate against env steps")
     plot.add_argument(

@@ -67,9 +67,16 @@ class ShepherdClient:
             raise ServiceError(f"{detail} (HTTP {response.status_code})", response.status_code)
         return response
 
-    def submit(self, spec: dict[str, Any], idempotency_key: str | None = None) -> dict[str, Any]:
+    def submit(
+        self,
+        spec: dict[str, Any],
+        idempotency_key: str | None = None,
+        workers: int | None = None,
+    ) -> dict[str, Any]:
+        """``workers``: the job's local simulator worker processes (default: the service's)."""
         headers = {"Idempotency-Key": idempotency_key} if idempotency_key else {}
-        return dict(self._request("POST", "/jobs", json=spec, headers=headers).json())
+        body = spec if workers is None else {**spec, "workers": workers}
+        return dict(self._request("POST", "/jobs", json=body, headers=headers).json())
 
     def jobs(self, status: str | None = None, limit: int = 50, offset: int = 0) -> dict[str, Any]:
         params: dict[str, Any] = {"limit": limit, "offset": offset}
@@ -140,6 +147,11 @@ class ShepherdClient:
 
     def delete(self, job_id: str) -> None:
         self._request("DELETE", f"/jobs/{job_id}")
+
+    def worker_token(self, job_id: str) -> dict[str, Any]:
+        """The job's token for ``shepherd worker --token-file`` (``shepherd_job``, ``secret``)
+        and the endpoints the service takes workers on (``connect``)."""
+        return dict(self._request("GET", f"/jobs/{job_id}/worker-token").json())
 
     def workers(self) -> dict[str, Any]:
         return dict(self._request("GET", "/workers").json())

@@ -25,16 +25,18 @@ from fastapi import APIRouter, Depends, FastAPI, Header, Path, Query, Request, R
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, StreamingResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel, Field, ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from agent.config import TrainConfig
 from controllers.guides import GuideError, Proficiency, resolve_guide
 from controllers.tasks import GymTask, UnknownTaskError
 from service.progress import MetricsReader, Progress, page_rows, progress_of, render_plot
+from service.protocol import JobToken
 from service.runner import JobRunner, RunnerSettings, log_of, run_dir_of
-from service.settings import ServiceSettings
+from service.settings import MAX_LOCAL_WORKERS, ServiceSettings
 from service.store import IdempotencyConflict, Job, JobStore, exclusive_data_dir
+from service.worker_router import RouterError
 
 PROBLEM = "application/problem+json"
 JobId = Annotated[str, Path(pattern=r"^j[0-9a-f]{12}$", description="A job id, as POST /jobs gave")]
@@ -58,11 +60,33 @@ class ProblemBody(BaseModel):
     detail: str
 
 
+class JobCreate(TrainConfig):
+    """A job: its spec (``shepherd train --config``'s), and where its episodes are simulated.
+
+    ``workers`` is the job's and not the spec's: the episodes, and so the run's metrics, are
+    the same on workers as in the job process, and a resume on other workers must not
+    disagree with the stored run."""
+
+    workers: int | None = Field(
+        None,
+        ge=0,
+        le=MAX_LOCAL_WORKERS,
+        description="Local simulator worker processes over Zenoh (0: the job process collects "
+        "its own episodes; default: the service's --workers). With workers, remote ones may "
+        "join through the service's router (shepherd serve --worker-listen).",
+    )
+
+    def spec(self) -> TrainConfig:
+        return TrainConfig.model_validate(self.model_dump(exclude={"workers"}))
+
+
 class JobPublic(BaseModel):
     id: str
     status: Status
     reason: str | None
     spec: TrainConfig
+    workers: int
+    """Its local simulator worker processes (0: it collects in its own process)."""
     attempts: int
     """How many times a process was started for it (a resume after a restart adds one)."""
     created_at: float
@@ -86,15 +110,38 @@ class MetricsPage(BaseModel):
 
 
 class Worker(BaseModel):
-    kind: str
+    kind: Literal["job-process", "simulator"]
+    """A running job's ``shepherd train`` process, or one of its simulator workers."""
     job_id: str
-    pid: int
-    started_at: float
+    pid: int | None
+    """The process id on this machine; None for a remote simulator worker."""
+    started_at: float | None = None
+    """When the service started the job process (simulator workers: None)."""
+    worker_id: str | None = None
+    """A simulator worker's id (``local0-PID`` for the job's own, else the remote's)."""
+    live: bool = True
+    """A simulator worker that was lost (its process exited, it went silent) is not."""
+    episodes: int | None = None
+    """Episodes the job took from the simulator worker so far."""
+    lost: str | None = None
+    """Why the job lost the simulator worker."""
 
 
 class Workers(BaseModel):
     workers: list[Worker]
+    worker_listen: list[str]
+    """Where remote simulator workers connect (shepherd serve --worker-listen); empty: none."""
     note: str
+
+
+class WorkerToken(BaseModel):
+    """The job's token file for ``shepherd worker --token-file``: it admits a worker to the
+    job, so only the service's token holders get it."""
+
+    shepherd_job: str
+    secret: str
+    connect: list[str]
+    """The service's endpoints for workers, as it listens (replace 0.0.0.0 with its host)."""
 
 
 class Health(BaseModel):
@@ -207,7 +254,7 @@ async def strict_spec(request: Request) -> None:
     """The spec as JSON means it: ``false`` is not a number and ``"5"`` not an integer.
     (The config's own validation is lax, for ``--set`` on the command line.)"""
     try:
-        TrainConfig.model_validate_json(await request.body(), strict=True)
+        JobCreate.model_validate_json(await request.body(), strict=True)
     except ValidationError as exc:
         errors = [{**e, "loc": ("body", *e["loc"])} for e in exc.errors()]
         raise Problem(422, _field_errors(errors)) from None
@@ -243,6 +290,7 @@ def public(request: Request, job: Job) -> JobPublic:
         status=job.status,
         reason=job.reason,
         spec=TrainConfig.model_validate(job.spec),
+        workers=job.workers,
         attempts=job.attempts,
         created_at=job.created_at,
         started_at=job.started_at,
@@ -277,11 +325,12 @@ system = APIRouter(tags=["service"], dependencies=[Depends(reject_unknown_query)
     responses={200: {"model": JobPublic, "description": "The job this key made before"}},
 )
 def submit_job(
-    spec: TrainConfig,
+    body: JobCreate,
     request: Request,
     response: Response,
     store: Store,
     runner: Runner,
+    settings: Settings,
     idempotency_key: Annotated[
         str | None,
         Header(
@@ -292,13 +341,17 @@ def submit_job(
         ),
     ] = None,
 ) -> JobPublic:
-    """A training job; the spec is ``shepherd train --config``'s (agent/config.py)."""
+    """A training job; the spec is ``shepherd train --config``'s (agent/config.py), and
+    ``workers`` the job's local simulator worker processes."""
+    spec = body.spec()
     check_runnable(spec)
+    workers = settings.workers if body.workers is None else body.workers
     try:
-        job, created = store.create(spec.model_dump(mode="json"), idempotency_key)
+        job, created = store.create(spec.model_dump(mode="json"), idempotency_key, workers)
     except IdempotencyConflict as exc:
         raise Problem(
-            409, f"Idempotency-Key: already used for job '{exc.job_id}' with another spec"
+            409,
+            f"Idempotency-Key: already used for job '{exc.job_id}' with another spec or workers",
         ) from None
     if created:
         runner.wake()
@@ -441,12 +494,51 @@ def delete_job(job_id: JobId, store: Store, settings: Settings) -> Response:
     return Response(status_code=204)
 
 
+@jobs.get("/{job_id}/worker-token", response_model=WorkerToken, dependencies=WRITE)
+def worker_token(job_id: JobId, store: Store, settings: Settings) -> WorkerToken:
+    """The job's token file, for a remote ``shepherd worker --connect ENDPOINT --token-file``.
+    It lets its holder submit episodes to the job, so it needs the write token even with
+    ``--open-reads``. The job process makes it when it starts its workers."""
+    job = job_or_404(store, job_id)
+    if not settings.worker_listen:
+        raise Problem(
+            409, "job_id: this service takes no remote workers; start it with --worker-listen"
+        )
+    if job.terminal:
+        raise Problem(409, f"job_id: job '{job_id}' has {job.status}; it takes no more workers")
+    if job.workers == 0:
+        raise Problem(
+            409,
+            f"job_id: job '{job_id}' collects in its own process (workers 0); "
+            "submit it with workers to take remote ones",
+        )
+    path = run_dir_of(settings.data_dir, job_id) / "workers" / "job.token"
+    try:
+        token = JobToken.read(path)
+    except ValueError:
+        # Not written yet (queued, or starting), or gone with a deleted job.
+        raise Problem(
+            409, f"job_id: job '{job_id}' is {job.status} and has no worker token yet"
+        ) from None
+    return WorkerToken(
+        shepherd_job=token.job, secret=token.secret.hex(), connect=list(settings.worker_listen)
+    )
+
+
 @system.get("/workers", response_model=Workers, dependencies=READ, responses=_PROBLEMS)
-def workers(runner: Runner) -> Workers:
-    """What trains now: one local process per running job."""
+def workers(runner: Runner, settings: Settings) -> Workers:
+    """What trains now: each running job's process, and its simulator workers over Zenoh
+    (live, and those it lost), as the job process last wrote them."""
+    listen = list(settings.worker_listen)
+    where = (
+        f"remote workers connect to {', '.join(listen)} with a job's worker token"
+        if listen
+        else "no remote workers (shepherd serve --worker-listen ENDPOINT takes them)"
+    )
     return Workers(
         workers=[Worker(**w) for w in runner.live()],
-        note="local job processes; simulator workers over Zenoh are not part of this build",
+        worker_listen=listen,
+        note=f"job processes and their simulator workers; {where}",
     )
 
 
@@ -462,8 +554,12 @@ def healthz(store: Store, settings: Settings) -> Health:
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: ServiceSettings = app.state.settings
     with exclusive_data_dir(settings.data_dir):
-        async with _store_and_runner(app, settings):
-            yield
+        try:
+            async with _store_and_runner(app, settings):
+                yield
+        except RouterError as exc:
+            app.state.startup_error = exc  # for serve() to report in one line
+            raise
 
 
 @asynccontextmanager
@@ -476,9 +572,14 @@ async def _store_and_runner(app: FastAPI, settings: ServiceSettings) -> AsyncIte
             max_jobs=settings.max_jobs,
             poll_seconds=settings.poll_seconds,
             stop_grace_seconds=settings.stop_grace_seconds,
+            worker_listen=settings.worker_listen,
         ),
     )
-    runner.start()
+    try:
+        runner.start()
+    except BaseException:
+        store.close()
+        raise
     app.state.store, app.state.runner, app.state.reader = store, runner, MetricsReader()
     try:
         yield
@@ -523,12 +624,21 @@ def serve(settings: ServiceSettings) -> None:
     """Run the service until SIGINT or SIGTERM (uvicorn's graceful shutdown)."""
     import uvicorn
 
+    app = create_app(settings)
     config = uvicorn.Config(
-        create_app(settings),
+        app,
         host=settings.host,
         port=settings.port,
         log_level="info",
         # An open event stream would otherwise hold a graceful shutdown forever.
         timeout_graceful_shutdown=5,
     )
-    uvicorn.Server(config).run()
+    try:
+        uvicorn.Server(config).run()
+    except SystemExit:
+        # uvicorn exits on a failed startup, after logging it: a user error (the workers'
+        # router's port taken) ends as the CLI's one line instead.
+        error = getattr(app.state, "startup_error", None)
+        if error is not None:
+            raise error from None
+        raise

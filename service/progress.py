@@ -83,6 +83,8 @@ class Progress:
     takeover_fraction: float | None
     safety_violations: float | None
     live_workers: int
+    """What collects the job's episodes now: its live simulator workers (local and remote),
+    or 1 for a running job that collects in its own process; 0 when it is not running."""
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)

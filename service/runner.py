@@ -3,7 +3,9 @@
 One thread (not the event loop) starts queued jobs up to the concurrency limit, watches
 its children and records how each ended. A child gets its spec on stdin, as
 ``service/experiment.py`` starts grid cells, and resumes with ``shepherd train --resume``
-when its run directory already holds a run.
+when its run directory already holds a run. A job with workers gets ``--workers N`` (and
+``--connect`` to the service's router, when it runs one for remote workers); its process
+writes its workers to ``RUN_DIR/workers/status.json``, which ``live()`` reads.
 
 Durability: children die with the service (``PR_SET_PDEATHSIG`` on Linux), so a
 killed service leaves no training process behind; a restarted service first makes
@@ -30,6 +32,8 @@ from pathlib import Path
 from typing import IO, Any
 
 from service.store import Job, JobStore
+from service.worker_router import SupervisedRouter
+from service.worker_status import read_status, status_path
 
 _PR_SET_PDEATHSIG = 1
 logger = logging.getLogger("shepherd.jobs")
@@ -105,6 +109,7 @@ class _Child:
     proc: subprocess.Popen[bytes]
     log: IO[bytes]
     started_at: float
+    workers: int = 0
     interrupted_at: float | None = None
 
 
@@ -117,6 +122,9 @@ class RunnerSettings:
     """How long a stopped job may take to exit after SIGINT before it is killed."""
     env: dict[str, str] = field(default_factory=dict)
     """Extra environment for job processes."""
+    worker_listen: tuple[str, ...] = ()
+    """Where the service's router takes remote workers; empty: no router, and a job's
+    workers are its local ones only."""
 
 
 class JobRunner:
@@ -130,19 +138,34 @@ class JobRunner:
         self._stop = threading.Event()
         self._wake = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="shepherd-jobs", daemon=True)
+        self.router = (
+            SupervisedRouter(
+                settings.worker_listen,
+                settings.data_dir / "router.log",
+                preexec_fn=_dying_with(os.getpid()),
+            )
+            if settings.worker_listen
+            else None
+        )
 
     # -- lifecycle -----------------------------------------------------------------
 
     def start(self) -> None:
+        """Start the workers' router (RouterError if it cannot), then the jobs."""
+        if self.router is not None:
+            self.router.start()
         self.recover()
         self._thread.start()
 
     def shutdown(self) -> None:
-        """Interrupt the children and queue their jobs again, to resume on the next start."""
+        """Interrupt the children and queue their jobs again, to resume on the next start;
+        then stop the router, which carried the jobs' last word to their remote workers."""
         self._stop.set()
         self._wake.set()
         if self._thread.is_alive():
             self._thread.join()
+        if self.router is not None:
+            self.router.stop()
 
     def wake(self) -> None:
         """Look at the store now rather than at the next poll (a job was submitted or stopped)."""
@@ -158,21 +181,35 @@ class JobRunner:
                 self.store.transition(job.id, ("running",), "queued", pid=None)
 
     def live(self) -> list[dict[str, Any]]:
-        """The job processes running now."""
+        """The job processes running now, each followed by its simulator workers: live,
+        and those it lost, as the job process last wrote them."""
         with self._lock:
-            return [
-                {
-                    "kind": "job-process",
-                    "job_id": c.job_id,
-                    "pid": c.proc.pid,
-                    "started_at": c.started_at,
-                }
-                for c in self._children.values()
-            ]
+            children = list(self._children.values())
+        out: list[dict[str, Any]] = []
+        for c in children:
+            out.append(
+                {"kind": "job-process", "job_id": c.job_id, "pid": c.proc.pid,
+                 "started_at": c.started_at}
+            )  # fmt: skip
+            out += [{"kind": "simulator", "job_id": c.job_id, **w} for w in self._simulators(c)]
+        return out
 
     def live_workers(self, job_id: str) -> int:
+        """What collects the job's episodes now: its live simulator workers, or, for a job
+        without workers, its own process while it runs."""
         with self._lock:
-            return int(job_id in self._children)
+            child = self._children.get(job_id)
+        if child is None:
+            return 0
+        if child.workers == 0:
+            return 1
+        return sum(bool(w.get("live")) for w in self._simulators(child))
+
+    def _simulators(self, child: _Child) -> list[dict[str, Any]]:
+        if child.workers == 0:
+            return []
+        run_dir = run_dir_of(self.settings.data_dir, child.job_id)
+        return read_status(status_path(run_dir), child.proc.pid)
 
     # -- the loop ------------------------------------------------------------------
 
@@ -203,6 +240,8 @@ class JobRunner:
                 child.interrupted_at = now
             elif now - child.interrupted_at > self.settings.stop_grace_seconds:
                 child.proc.kill()
+        if self.router is not None:
+            self.router.check()
         if len(self._children) < self.settings.max_jobs:
             for job in self.store.with_status("queued"):
                 if len(self._children) >= self.settings.max_jobs:
@@ -212,6 +251,12 @@ class JobRunner:
     def _command(self, job: Job) -> tuple[list[str], bytes]:
         run_dir = run_dir_of(self.settings.data_dir, job.id)
         cmd = [sys.executable, "-m", "clients.cli", "train", "--no-progress"]
+        if job.workers:
+            # Not part of the spec: where episodes are simulated does not change them, so
+            # a resume gets the same flags and its stored config still agrees.
+            cmd += ["--workers", str(job.workers)]
+            if self.router is not None:
+                cmd += ["--connect", self.router.connect]
         if (run_dir / "config.json").exists():
             return [*cmd, "--resume", str(run_dir)], b""
         if run_dir.exists():
@@ -244,7 +289,7 @@ class JobRunner:
         proc.stdin.close()
         self.store.set_pid(job.id, proc.pid)
         with self._lock:
-            self._children[job.id] = _Child(job.id, proc, out, time.time())
+            self._children[job.id] = _Child(job.id, proc, out, time.time(), job.workers)
 
     def _failed_to_start(self, job: Job, exc: OSError) -> None:
         # Claimed as running, it must not stay so without a process.

@@ -6,12 +6,16 @@ import os
 import secrets
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, field_validator
 
 from agent.config import ConfigError
+from service.protocol import check_endpoint
 
 DEFAULT_URL = "http://127.0.0.1:8000"
 TOKEN_ENV = "SHEPHERD_TOKEN"
+MAX_LOCAL_WORKERS = 64
+"""The most local worker processes one job may ask for: each is a simulator process on
+the service's machine, and a typo of 1000 should not start a thousand."""
 
 
 def default_data_dir() -> Path:
@@ -39,6 +43,25 @@ class ServiceSettings(BaseModel):
     stop_grace_seconds: float = Field(
         60.0, gt=0.0, description="How long a stopping job may take before it is killed."
     )
+    workers: int = Field(
+        0,
+        ge=0,
+        le=MAX_LOCAL_WORKERS,
+        description="Local simulator worker processes of a job whose spec names none "
+        "(0: the job process collects its own episodes).",
+    )
+    worker_listen: tuple[str, ...] = Field(
+        (),
+        description="Zenoh endpoints (tcp/HOST:PORT) of a router the service runs for "
+        "remote simulator workers; every job with workers reaches them through it.",
+    )
+
+    @field_validator("worker_listen")
+    @classmethod
+    def _endpoints(cls, endpoints: tuple[str, ...]) -> tuple[str, ...]:
+        for endpoint in endpoints:
+            check_endpoint(endpoint)  # ValueError: reported naming the field
+        return endpoints
 
     @property
     def store_path(self) -> Path:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import re
 import subprocess
 import sys
 import time
@@ -25,6 +26,7 @@ from service.zenoh_collection import _loopback
 log = logging.getLogger("shepherd.router")
 READY = "routing on"
 """What ``clients/router.py`` logs once its session is open."""
+_RUST_SOURCE = re.compile(r" at /\S+?\.rs:\d+")
 
 
 class RouterError(ConfigError):
@@ -86,7 +88,8 @@ class SupervisedRouter:
             if self._proc.poll() is not None or time.monotonic() > deadline:
                 self._halt()
                 tail = [ln for ln in self._log_since(offset).splitlines() if ln.strip()][-1:]
-                why = f": {tail[0].strip()}" if tail else ""
+                # Zenoh's errors name the Rust source lines they come from: of no use here.
+                why = ": " + _RUST_SOURCE.sub("", tail[0]).strip() if tail else ""
                 raise RouterError(
                     f"worker_listen: the workers' router on {', '.join(self.listen)} did not "
                     f"start{why} (see {self.log_path})"
