@@ -851,9 +851,9 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument(
         "--workers",
         type=int,
-        default=0,
-        help="local simulator worker processes per job whose spec asks for none (default 0: "
-        "each job collects in its own process)",
+        default=1,
+        help="local simulator worker processes per job whose spec asks for none (default 1; "
+        "0: each job collects in its own process)",
     )
     serve.add_argument(
         "--worker-listen",

@@ -44,7 +44,7 @@ class ServiceSettings(BaseModel):
         60.0, gt=0.0, description="How long a stopping job may take before it is killed."
     )
     workers: int = Field(
-        0,
+        1,
         ge=0,
         le=MAX_LOCAL_WORKERS,
         description="Local simulator worker processes of a job whose spec names none "

@@ -237,7 +237,8 @@ def test_a_job_whose_process_is_killed_fails_with_that_reason(tmp_path):
         http = server.client()
         job = http.post("/jobs", json=tiny_spec(steps=100_000)).json()
         workers = wait_for("the job process", lambda: http.get("/workers").json()["workers"])
-        os.kill(workers[0]["pid"], signal.SIGKILL)  # as the kernel's OOM killer would
+        (job_process,) = [w for w in workers if w["kind"] == "job-process"]
+        os.kill(job_process["pid"], signal.SIGKILL)  # as the kernel's OOM killer would
         failed = wait_for(
             "the job to fail",
             lambda: (j := http.get(f"/jobs/{job['id']}").json())["status"] != "running" and j,

@@ -46,7 +46,7 @@ def test_a_job_on_a_local_worker_trains_as_the_job_in_its_own_process(tmp_path):
     with ThreadServer(tmp_path / "data", max_jobs=2, poll_seconds=0.2) as server:
         http = server.client()
         on_worker = http.post("/jobs", json={**spec, "workers": 1}).json()
-        in_process = http.post("/jobs", json=spec).json()  # the service's default: 0
+        in_process = http.post("/jobs", json={**spec, "workers": 0}).json()
         assert (on_worker["workers"], in_process["workers"]) == (1, 0)
 
         # While it runs, its worker is live in GET /workers and in its progress.
@@ -177,9 +177,11 @@ def test_the_worker_token_needs_the_write_token_and_a_job_with_workers(idle):
     assert idle.client(token="not-" + TOKEN).get(path).status_code == 403
     not_yet = http.get(path)
     assert not_yet.status_code == 409 and "has no worker token yet" in not_yet.json()["detail"]
-    in_process = http.post("/jobs", json=tiny_spec()).json()
+    in_process = http.post("/jobs", json={**tiny_spec(), "workers": 0}).json()
     refused = http.get(f"/jobs/{in_process['id']}/worker-token")
     assert refused.status_code == 409 and "workers 0" in refused.json()["detail"]
+    # A spec that names none gets the service's default: one local worker.
+    assert http.post("/jobs", json=tiny_spec(seed=2)).json()["workers"] == 1
     assert http.get("/jobs/j000000000000/worker-token").status_code == 404
     # Same key, other workers: another request, not the job made before.
     first = http.post("/jobs", json=tiny_spec(seed=3), headers={"Idempotency-Key": "w"})

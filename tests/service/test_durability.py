@@ -36,10 +36,15 @@ def test_sigkill_mid_job_then_restart_resumes_with_continuous_metrics(tmp_path):
                 return run.checkpoint_path.exists() and progress["env_steps"] < 1200
 
             wait_for("a checkpoint before the end", checkpointed_mid_run, every_s=0.05)
-            (child,) = http.get("/workers").json()["workers"]
+            listed = http.get("/workers").json()["workers"]
+            (child,) = [w for w in listed if w["kind"] == "job-process"]
+            simulators = [w for w in listed if w["kind"] == "simulator" and w["pid"]]
         service.kill()
-        # PR_SET_PDEATHSIG: the job process dies with the service, writing nothing more.
+        # PR_SET_PDEATHSIG: the job process dies with the service, writing nothing more;
+        # its local simulator workers end once their parent is gone.
         wait_for("the job process to die with the service", lambda: not alive(child["pid"]), 30)
+        for worker in simulators:
+            wait_for("a worker to end with its job", lambda w=worker: not alive(w["pid"]), 30)
         before = run.read_metrics()
         at_kill = run.load_checkpoint()["counters"]["env_steps"]
         assert 0 < at_kill < 1200
@@ -96,7 +101,8 @@ def test_sigterm_interrupts_jobs_and_the_next_start_resumes_them(tmp_path):
             job = http.post("/jobs", json=tiny_spec(steps=800)).json()
             run = RunDirectory(data / "runs" / job["id"])
             wait_for("a checkpoint", lambda: run.checkpoint_path.exists(), every_s=0.05)
-            (child,) = http.get("/workers").json()["workers"]
+            listed = http.get("/workers").json()["workers"]
+            (child,) = [w for w in listed if w["kind"] == "job-process"]
         service.stop()
         assert not alive(child["pid"])
         store = JobStore(data / "jobs.sqlite")
