@@ -362,6 +362,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         "host": args.host,
         "port": args.port,
         "open_reads": args.open_reads,
+        "guide_modules": tuple(args.guide_module),
         "workers": args.workers,
         "worker_listen": tuple(args.worker_listen),
     }
@@ -843,6 +844,14 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--max-jobs", type=int, help="job processes at once (default: one per core)")
     serve.add_argument(
         "--open-reads", action="store_true", help="serve GET endpoints without the token"
+    )
+    serve.add_argument(
+        "--guide-module",
+        action="append",
+        default=[],
+        metavar="PACKAGE",
+        help="jobs may name guides by import path from this package or module (repeatable; "
+        "default none: the import runs its code in the service)",
     )
     serve.add_argument(
         "--token-file",

@@ -189,15 +189,30 @@ def _known_task(env_id: str) -> None:
     GymTask(env_id).env.close()
 
 
-def check_runnable(cfg: TrainConfig) -> None:
+def guide_module_allowed(guide: str, allowed: Sequence[str]) -> bool:
+    """Whether the module of ``package.module:name`` is one of ``allowed`` or inside one."""
+    module = guide.partition(":")[0]
+    return any(module == name or module.startswith(name + ".") for name in allowed)
+
+
+def check_runnable(cfg: TrainConfig, guide_modules: Sequence[str] = ()) -> None:
     """What ``shepherd train`` would refuse before training: an unknown task, a guide that
-    does not resolve. Raised here, the job is never stored."""
+    does not resolve. Raised here, the job is never stored. A guide named by import path
+    is imported only from ``guide_modules``: the import runs that module's code in the
+    service, with the service's rights."""
     try:
         _known_task(cfg.task)
     except UnknownTaskError as exc:
         raise Problem(422, f"task: {exc}") from None
     if cfg.method != "none":
         g = cfg.guidance
+        if g.guide and not guide_module_allowed(g.guide, guide_modules):
+            allowed = ", ".join(guide_modules) or "none"
+            raise Problem(
+                422,
+                f"guidance.guide: '{g.guide}' is not in a module this service imports guides "
+                f"from (allowed: {allowed}; start it with shepherd serve --guide-module PACKAGE)",
+            )
         try:
             resolve_guide(cfg.task, g.guide, Proficiency(g.gain_scale, g.noise_std, g.random_prob))
         except GuideError as exc:
@@ -344,7 +359,7 @@ def submit_job(
     """A training job; the spec is ``shepherd train --config``'s (agent/config.py), and
     ``workers`` the job's local simulator worker processes."""
     spec = body.spec()
-    check_runnable(spec)
+    check_runnable(spec, settings.guide_modules)
     workers = settings.workers if body.workers is None else body.workers
     try:
         job, created = store.create(spec.model_dump(mode="json"), idempotency_key, workers)

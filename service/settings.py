@@ -37,6 +37,12 @@ class ServiceSettings(BaseModel):
         "torch thread); the rest wait queued. 0 accepts jobs and starts none.",
     )
     open_reads: bool = Field(False, description="Serve GET endpoints without the token.")
+    guide_modules: tuple[str, ...] = Field(
+        (),
+        description="Packages or modules whose guides a job may name by import path "
+        "(guidance.guide); importing runs the module's code in the service, so none are "
+        "allowed unless listed. Built-in guides need no listing.",
+    )
     poll_seconds: float = Field(
         0.5, gt=0.0, le=10.0, description="How often the job runner looks at its processes."
     )
@@ -55,6 +61,14 @@ class ServiceSettings(BaseModel):
         description="Zenoh endpoints (tcp/HOST:PORT) of a router the service runs for "
         "remote simulator workers; every job with workers reaches them through it.",
     )
+
+    @field_validator("guide_modules")
+    @classmethod
+    def _module_names(cls, names: tuple[str, ...]) -> tuple[str, ...]:
+        for name in names:
+            if not all(part.isidentifier() for part in name.split(".")):
+                raise ValueError(f"'{name}' is not a module name (package or package.module)")
+        return names
 
     @field_validator("worker_listen")
     @classmethod
