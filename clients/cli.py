@@ -515,6 +515,12 @@ def cmd_stop(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_resume(args: argparse.Namespace) -> int:
+    with _client(args) as client:
+        print(_job_line(client.resume(args.job)))
+    return 0
+
+
 def cmd_workers(args: argparse.Namespace) -> int:
     with _client(args) as client:
         answer = client.workers()
@@ -908,6 +914,13 @@ def build_parser() -> argparse.ArgumentParser:
     stop.add_argument("job", metavar="JOB")
     _add_service_flags(stop)
     stop.set_defaults(func=cmd_stop)
+
+    resume = sub.add_parser(
+        "resume", help="queue a stopped or failed job again, from its last checkpoint"
+    )
+    resume.add_argument("job", metavar="JOB")
+    _add_service_flags(resume)
+    resume.set_defaults(func=cmd_resume)
 
     workers = sub.add_parser("workers", help="what trains now: job processes and their workers")
     _add_service_flags(workers)

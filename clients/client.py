@@ -145,6 +145,10 @@ class ShepherdClient:
     def stop(self, job_id: str) -> dict[str, Any]:
         return dict(self._request("POST", f"/jobs/{job_id}/stop").json())
 
+    def resume(self, job_id: str) -> dict[str, Any]:
+        """Queue a stopped or failed job again; it continues from its last checkpoint."""
+        return dict(self._request("POST", f"/jobs/{job_id}/resume").json())
+
     def delete(self, job_id: str) -> None:
         self._request("DELETE", f"/jobs/{job_id}")
 

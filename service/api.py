@@ -498,6 +498,23 @@ def stop_job(job_id: JobId, request: Request, store: Store, runner: Runner) -> J
     return public(request, job)
 
 
+@jobs.post("/{job_id}/resume", response_model=JobPublic, dependencies=WRITE)
+def resume_job(job_id: JobId, request: Request, store: Store, runner: Runner) -> JobPublic:
+    """A stopped or failed job is queued again and continues from its last checkpoint
+    (its metrics rows up to it kept, once each); its reason is cleared. A job that is
+    queued, running or succeeded is refused (409)."""
+    job = job_or_404(store, job_id)
+    if not store.transition(
+        job_id, ("stopped", "failed"), "queued", reason=None, finished_at=None, pid=None
+    ):
+        job = job_or_404(store, job_id)
+        raise Problem(
+            409, f"job_id: job '{job_id}' is {job.status}; only a stopped or failed job resumes"
+        )
+    runner.wake()
+    return public(request, job_or_404(store, job_id))
+
+
 @jobs.delete("/{job_id}", status_code=204, dependencies=WRITE)
 def delete_job(job_id: JobId, store: Store, settings: Settings) -> Response:
     """A finished job, its run directory and its log; a job still going is refused."""

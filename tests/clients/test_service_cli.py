@@ -74,6 +74,17 @@ def test_stop_keeps_the_checkpoint_and_workers_shows_what_runs(service, capsys):
     assert job["reason"] is None and (run_dir / "checkpoint.pt").exists()
     assert main(["workers", *url]) == 0
     assert "0 worker(s)" in capsys.readouterr().out
+    # Resumed, it runs again from its checkpoint; stopped again, it keeps it.
+    assert main(["resume", job_id, *url]) == 0
+    assert job_id in capsys.readouterr().out
+    wait_for("the job to run again", lambda: http.get(f"/jobs/{job_id}").json()["attempts"] == 2)
+    assert main(["stop", job_id, *url]) == 0
+    capsys.readouterr()
+    wait_for(
+        "the job to stop again", lambda: http.get(f"/jobs/{job_id}").json()["status"] == "stopped"
+    )
+    assert main(["resume", "j000000000000", *url]) == 2
+    assert "no job" in capsys.readouterr().err.lower()
 
 
 def test_service_errors_are_one_line(service, monkeypatch, capsys):
