@@ -69,3 +69,31 @@ class LevelSetEstimate:
             goal_to_state=np.asarray(data["goal_to_state"], np.float64),
             wrap_dims=tuple(int(d) for d in data["wrap_dims"]),
         )
+
+
+@dataclass(frozen=True)
+class Measured:
+    """An estimate against labelled states: which of them the guide recovered."""
+
+    states: int
+    inside: float
+    """Share of the states inside the estimate (margin >= 0)."""
+    precision: float
+    """Share of the states inside that the guide recovered (0 when none is inside)."""
+    coverage: float
+    """Share of the recovered states inside (1 - the estimate's conservatism; 0 when none
+    recovered)."""
+    recovered: float
+    """Share of the states the guide recovered."""
+
+
+def measure(margins: np.ndarray, recovered: np.ndarray) -> Measured:
+    inside = np.asarray(margins) >= 0.0
+    rec = np.asarray(recovered, bool)
+    return Measured(
+        states=len(rec),
+        inside=float(inside.mean()),
+        precision=float((rec & inside).sum() / max(1, inside.sum())),
+        coverage=float((rec & inside).sum() / max(1, rec.sum())),
+        recovered=float(rec.mean()),
+    )
