@@ -181,12 +181,14 @@ class SupervisorConfig(_Frozen):
     enabled: bool = Field(
         False, description="Supervise every step (collection and, see below, evaluation)."
     )
-    estimator: Literal["model", "value"] = Field(
+    estimator: Literal["model", "value", "classifier"] = Field(
         "model",
         description="'model': a Lyapunov level set from the task's symbolic model, certified "
         "by IPOPT and checked in simulation (tasks with a model: CartPoleGoal-v0). 'value': "
         "for tasks without one, the guide's value V^G = Q^G(s, a_G) above a threshold "
-        "calibrated on guide rollouts from perturbed states (Q^G fitted as for qfilter).",
+        "calibrated on guide rollouts from perturbed states (Q^G fitted as for qfilter). "
+        "'classifier': for tasks without one, P(guide recovers | s, g) from a small MLP "
+        "fitted on such rollouts, above a threshold chosen the same way.",
     )
     takeover_margin: float | None = Field(
         None,
@@ -213,8 +215,8 @@ class SupervisorConfig(_Frozen):
         0.9,
         gt=0.0,
         le=1.0,
-        description="'value': the guide must recover at least this share of the calibration "
-        "states above the threshold.",
+        description="'value' and 'classifier': the guide must recover at least this share of "
+        "the calibration states inside the estimate (above its threshold).",
     )
     calibration_episodes: int = Field(
         200, ge=10, description="'value': guide rollouts from perturbed states to calibrate on."
@@ -222,14 +224,33 @@ class SupervisorConfig(_Frozen):
     perturb_steps: int = Field(
         20,
         ge=0,
-        description="'value': each calibration episode starts with up to this many uniformly "
-        "random actions before the guide takes over.",
+        description="'value' and 'classifier': each calibration episode starts with up to "
+        "this many uniformly random actions before the guide takes over.",
+    )
+    classifier_episodes: int = Field(
+        1000,
+        ge=20,
+        description="'classifier': guide rollouts from perturbed states (one labelled state "
+        "each): 60% to fit the network on, 20% to choose its threshold on, 20% held out for "
+        "the report. More than 'value' needs: the network learns the boundary from them.",
+    )
+    classifier_hidden: tuple[int, ...] = Field(
+        (64, 64), min_length=1, description="'classifier': hidden layer widths of its MLP."
+    )
+    classifier_epochs: int = Field(
+        100, ge=1, description="'classifier': passes over the fit states (Adam, batch 128)."
     )
 
     @model_validator(mode="after")
     def _margins_ordered(self) -> SupervisorConfig:
         if self.takeover_margin is not None and self.takeover_margin >= self.release_margin:
             raise ValueError("takeover_margin must be below release_margin")
+        return self
+
+    @model_validator(mode="after")
+    def _widths_positive(self) -> SupervisorConfig:
+        if any(w <= 0 for w in self.classifier_hidden):
+            raise ValueError("classifier_hidden: every layer width must be positive")
         return self
 
 

@@ -204,6 +204,13 @@ def _train_with_progress(trainer: Trainer, resumed: bool, run_dir: Path, quiet: 
                 f"recovered {r['precision']:.2f} of {r['episodes']} perturbed rollouts' states; "
                 f"conservatism {r['missed']:.2f}"
             )
+        elif roa.get("estimator") == "classifier":
+            r, h = roa["report"], roa["report"]["held_out"]
+            print(
+                f"classifier estimate ({r['cache']}): P(guide recovers) >= {r['threshold']:.3f}, "
+                f"fitted on {r['fit_states']} of {r['episodes']} perturbed rollouts' states; "
+                f"held out: precision {h['precision']:.2f}, coverage {h['coverage']:.2f}"
+            )
         else:
             print(_describe_roa(roa["report"]))
     if resumed:

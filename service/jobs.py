@@ -24,9 +24,16 @@ from controllers.tasks import GymTask
 from service.collection import LocalCollector, ProcessCollector
 from service.guide_q_store import load_or_fit
 from service.protocol import EpisodeDims
-from service.roa_store import calibrate_value, load_or_estimate
+from service.roa_store import (
+    calibrate_classifier,
+    calibrate_value,
+    load_classifier,
+    load_or_estimate,
+    save_classifier,
+)
 from service.supervisor_spec import spec_of
 from service.zenoh_collection import WorkerOptions, ZenohCollector
+from supervisor.classifier import ClassifierEstimate, LogisticMLP
 from supervisor.estimate import LevelSetEstimate
 from supervisor.takeover import GuideSupervisor, TakeoverRule
 from supervisor.value import ValueEstimate
@@ -83,7 +90,7 @@ def _guide_q_for(
 
 
 DEFAULT_TAKEOVER_MARGIN = 0.2
-"""For estimates that certify none (the value estimate)."""
+"""For estimates that certify none (the value and classifier estimates)."""
 
 
 @dataclass
@@ -95,6 +102,11 @@ class SupervisorParts:
     """``roa.json``: the estimate (or the value threshold) and its report."""
     guide_q: GuideQ | None = None
     """The value estimate's Q^G (``supervisor_guide_q.pt``)."""
+    classifier: LogisticMLP | None = None
+    """The classifier estimate's network (``supervisor_classifier.npz``)."""
+
+
+CLASSIFIER_FILE = "supervisor_classifier.npz"
 
 
 def _supervisor_for(
@@ -107,12 +119,21 @@ def _supervisor_for(
     roa_path = None if run_path is None else run_path / "roa.json"
     stored = json.loads(roa_path.read_text()) if roa_path and roa_path.exists() else None
     guide_q = None
-    estimate: LevelSetEstimate | ValueEstimate
+    net = None
+    estimate: LevelSetEstimate | ValueEstimate | ClassifierEstimate
     if sc.estimator == "model":
         if stored is None:
             level_set, report = load_or_estimate(cfg.task, sc)
             stored = {"estimator": "model", "estimate": level_set.to_json(), "report": report}
         estimate = LevelSetEstimate.from_json(stored["estimate"])
+    elif sc.estimator == "classifier":
+        net_path = None if run_path is None else run_path / CLASSIFIER_FILE
+        if stored is not None and net_path is not None and net_path.exists():
+            estimate = ClassifierEstimate(load_classifier(net_path), stored["report"]["threshold"])
+        else:
+            estimate, report = calibrate_classifier(cfg, task, guide)
+            stored = {"estimator": "classifier", "report": report}
+        net = estimate.net
     else:
         qg_path = None if run_path is None else run_path / "supervisor_guide_q.pt"
         if qg_path is not None and qg_path.exists():
@@ -132,7 +153,18 @@ def _supervisor_for(
             f"{takeover:.3f}; raise it"
         )
     rule = TakeoverRule(takeover, sc.release_margin)
-    return SupervisorParts(GuideSupervisor(estimate, guide, rule), stored, guide_q)
+    return SupervisorParts(GuideSupervisor(estimate, guide, rule), stored, guide_q, net)
+
+
+def _keep_supervisor(run_path: Path, parts: SupervisorParts) -> None:
+    """The run's own copy of its estimate, written once: a resume reads these."""
+    if not (run_path / "roa.json").exists():
+        (run_path / "roa.json").write_text(json.dumps(parts.roa, indent=2))
+    qg_path = run_path / "supervisor_guide_q.pt"
+    if parts.guide_q is not None and not qg_path.exists():
+        torch.save(parts.guide_q.state_dict(), qg_path)
+    if parts.classifier is not None and not (run_path / CLASSIFIER_FILE).exists():
+        save_classifier(run_path / CLASSIFIER_FILE, parts.classifier)
 
 
 def _collector_for(
@@ -213,12 +245,8 @@ def start_run(
         run = RunDirectory.create(run_dir, cfg)
     elif cfg != run.load_config():
         run.write_config(cfg)
-    if parts is not None and not (run.path / "roa.json").exists():
-        (run.path / "roa.json").write_text(json.dumps(parts.roa, indent=2))
-    if parts is not None and parts.guide_q is not None:
-        qg_path = run.path / "supervisor_guide_q.pt"
-        if not qg_path.exists():
-            torch.save(parts.guide_q.state_dict(), qg_path)
+    if parts is not None:
+        _keep_supervisor(run.path, parts)
     supervisor = None if parts is None else parts.supervisor
     guide_q = _guide_q_for(run, cfg, task, info.shape, guide) if cfg.uses_guide_q else None
     # Started last, so that no check above can leave a collector process behind.
