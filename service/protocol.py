@@ -332,7 +332,7 @@ def encode(key: str, secret: bytes, job: str, message: Message) -> bytes:
             arrays = {f"policy.{k}": v for k, v in message.policy.to_arrays().items()}
         if message.supervisor is not None:
             header["supervisor"] = message.supervisor.header()
-            arrays.update({f"supervisor.{k}": v for k, v in message.supervisor.guide_q.items()})
+            arrays.update({f"supervisor.{k}": v for k, v in message.supervisor.arrays.items()})
     elif isinstance(message, EpisodeResult):
         scalars: dict[str, Any] = {}
         for name, kind in _episode_kinds().items():

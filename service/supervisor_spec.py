@@ -3,7 +3,8 @@
 The supervisor runs on the worker, next to the plant: a takeover must not wait on the
 network (DESIGN.md). A worker may be on another machine and must not unpickle anything
 it receives, so the learner sends a description instead: which estimate, its numbers,
-the takeover rule's margins, and for the value estimate Q^G's arrays. The worker rebuilds
+the takeover rule's margins, and for the value estimate Q^G's arrays (for the classifier
+estimate, its network's). The worker rebuilds
 the same ``GuideSupervisor`` from it, around the task's built-in guide, undegraded: the
 guide the estimate is of, as ``service.jobs`` builds it for local collection.
 
@@ -22,12 +23,18 @@ from typing import Any
 
 import numpy as np
 
+from supervisor.classifier import ClassifierEstimate, LogisticMLP
 from supervisor.estimate import LevelSetEstimate
 from supervisor.takeover import GuideSupervisor, TakeoverRule
 from supervisor.value import ValueEstimate
 
-ESTIMATORS = ("model", "value")
+ESTIMATORS = ("model", "value", "classifier")
 _LEVEL_SET_KEYS = {"p", "level", "goal_to_state", "wrap_dims"}
+_ESTIMATOR_KEYS = {
+    "model": {"level_set"},
+    "value": {"threshold", "top"},
+    "classifier": {"threshold"},
+}
 
 
 @dataclass(frozen=True)
@@ -35,17 +42,25 @@ class SupervisorSpec:
     """What a worker needs to rebuild the learner's supervisor."""
 
     estimator: str
-    """'model' (a Lyapunov level set) or 'value' (Q^G above a threshold)."""
+    """'model' (a Lyapunov level set), 'value' (Q^G above a threshold) or 'classifier'
+    (the probability that the guide recovers, above a threshold)."""
     takeover_margin: float
     release_margin: float
     level_set: dict[str, Any] | None = None
     """'model': the level set as ``LevelSetEstimate.to_json`` writes it."""
     threshold: float | None = None
-    """'value': the calibrated threshold on ``V^G``."""
+    """'value': the calibrated threshold on ``V^G``; 'classifier': ``p0``, in (0, 1)."""
     top: float | None = None
     """'value': the largest value the task's returns allow."""
     guide_q: dict[str, np.ndarray] = field(default_factory=dict)
     """'value': Q^G as ``GuideQ.to_arrays`` writes it; these travel as raw arrays."""
+    classifier: dict[str, np.ndarray] = field(default_factory=dict)
+    """'classifier': the network as ``LogisticMLP.to_arrays`` writes it, as raw arrays."""
+
+    @property
+    def arrays(self) -> dict[str, np.ndarray]:
+        """What travels beside the header: the one estimator's arrays (none for 'model')."""
+        return self.classifier if self.estimator == "classifier" else self.guide_q
 
     def header(self) -> dict[str, Any]:
         """The JSON part (a few numbers, and the level set's small matrices)."""
@@ -56,6 +71,8 @@ class SupervisorSpec:
         }
         if self.estimator == "model":
             out["level_set"] = self.level_set
+        elif self.estimator == "classifier":
+            out["threshold"] = self.threshold
         else:
             out.update(threshold=self.threshold, top=self.top)
         return out
@@ -63,7 +80,7 @@ class SupervisorSpec:
     def digest(self) -> str:
         """A content hash, by which workers cache what they built from a spec."""
         h = hashlib.sha256(json.dumps(self.header(), sort_keys=True).encode())
-        for name, array in sorted(self.guide_q.items()):
+        for name, array in sorted(self.arrays.items()):
             a = np.asarray(array)
             h.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
             h.update(a.tobytes())
@@ -78,7 +95,7 @@ class SupervisorSpec:
         if estimator not in ESTIMATORS:
             raise ValueError(f"estimator {estimator!r} is not one of {', '.join(ESTIMATORS)}")
         expected = {"estimator", "takeover_margin", "release_margin"}
-        expected |= {"level_set"} if estimator == "model" else {"threshold", "top"}
+        expected |= _ESTIMATOR_KEYS[estimator]
         if set(header) != expected:
             raise ValueError(f"fields {sorted(header)} are not those of a {estimator!r} spec")
         takeover = _number(header, "takeover_margin")
@@ -89,6 +106,12 @@ class SupervisorSpec:
                 raise ValueError("a 'model' spec carries no arrays")
             level_set = _check_level_set(header["level_set"])
             return cls("model", takeover, release, level_set=level_set)
+        if estimator == "classifier":
+            threshold = _number(header, "threshold")
+            if not 0.0 < threshold < 1.0:
+                raise ValueError(f"threshold {threshold} is not a probability in (0, 1)")
+            _check_classifier(arrays)
+            return cls("classifier", takeover, release, threshold=threshold, classifier=arrays)
         threshold, top = _number(header, "threshold"), _number(header, "top")
         if not threshold < top:
             raise ValueError(f"threshold {threshold} is not below top {top}")
@@ -195,6 +218,32 @@ def _check_normaliser(arrays: dict[str, np.ndarray], prefix: str) -> int:
     return int(width[0])
 
 
+def _check_classifier(arrays: dict[str, np.ndarray]) -> None:
+    """The network's arrays form an MLP from ``len(mean)`` inputs to one logit."""
+    layers = sum(1 for k in arrays if re.fullmatch(r"w\d+", k))
+    expected = {f"{k}{i}" for k in "wb" for i in range(layers)} | {"mean", "std"}
+    if layers == 0 or set(arrays) != expected:
+        missing, extra = sorted(expected - set(arrays)), sorted(set(arrays) - expected)
+        raise ValueError(f"the classifier's arrays are not an MLP: missing {missing}, "
+                         f"extra {extra}")  # fmt: skip
+    for name, a in arrays.items():
+        if a.dtype.kind != "f" or not np.isfinite(a).all():
+            raise ValueError(f"the classifier's array '{name}' is not finite floats")
+    width = arrays["mean"].shape
+    if len(width) != 1 or width[0] < 1 or arrays["std"].shape != width:
+        raise ValueError("the classifier's mean and std are not two vectors of one size")
+    if not (arrays["std"] > 0).all():
+        raise ValueError("the classifier's std is not positive")
+    size = width[0]
+    for i in range(layers):
+        w, b = arrays[f"w{i}"], arrays[f"b{i}"]
+        out = 1 if i == layers - 1 else (w.shape[1] if w.ndim == 2 else -1)
+        if w.shape != (size, out) or b.shape != (out,) or out < 1:
+            raise ValueError(f"the classifier's layer {i} has shapes {w.shape} and {b.shape}: "
+                             "no chain")  # fmt: skip
+        size = out
+
+
 def spec_of(supervisor: GuideSupervisor, env_id: str) -> SupervisorSpec:
     """The spec of the learner's supervisor. Workers rebuild it around the task's built-in
     guide, so a supervisor with any other guide cannot be described, and is refused."""
@@ -216,6 +265,11 @@ def spec_of(supervisor: GuideSupervisor, env_id: str) -> SupervisorSpec:
             "value", rule.takeover_margin, rule.release_margin,
             threshold=estimate.threshold, top=estimate.top, guide_q=estimate.value.to_arrays(),
         )  # fmt: skip
+    if isinstance(estimate, ClassifierEstimate):
+        return SupervisorSpec(
+            "classifier", rule.takeover_margin, rule.release_margin,
+            threshold=estimate.threshold, classifier=estimate.net.to_arrays(),
+        )  # fmt: skip
     raise TypeError(f"an estimate of type {type(estimate).__name__} cannot be sent to workers")
 
 
@@ -228,6 +282,10 @@ def build_supervisor(spec: SupervisorSpec, env_id: str) -> GuideSupervisor:
     if spec.estimator == "model":
         assert spec.level_set is not None
         return GuideSupervisor(LevelSetEstimate.from_json(spec.level_set), guide, rule)
+    if spec.estimator == "classifier":
+        assert spec.threshold is not None
+        net = LogisticMLP.from_arrays(spec.classifier)
+        return GuideSupervisor(ClassifierEstimate(net, spec.threshold), guide, rule)
     # Imported here: torch is slow to import, and only the value estimate needs it.
     from agent.guide_q import GuideQ
 

@@ -36,6 +36,7 @@ from service.protocol import (
 from service.roa_store import load_or_estimate
 from service.supervisor_spec import SupervisorSpec, build_supervisor, spec_of
 from service.zenoh_collection import WorkerOptions, ZenohCollector, free_port
+from supervisor.classifier import ClassifierEstimate, ClassifierSettings, fit_classifier
 from supervisor.takeover import GuideSupervisor, TakeoverRule
 from supervisor.value import ValueEstimate
 from tests.conftest import tiny_config
@@ -92,6 +93,21 @@ def value_supervisor() -> GuideSupervisor:
     low, high = np.quantile(values, [0.2, 0.8])
     estimate = ValueEstimate(qg, guide, float(low), float(high))
     return GuideSupervisor(estimate, guide, TakeoverRule(0.2, 0.5))
+
+
+def classifier_supervisor() -> GuideSupervisor:
+    """A classifier estimate on FetchReach, fitted in a second on made-up labels (the
+    gripper's x beyond the median of the states a round visits): its margins mean nothing
+    about the guide, but they are margins, on both sides of the takeover rule's two."""
+    probe = LocalCollector(GymTask("FetchReach-v4"), 3, ExplorationConfig()).collect(
+        untrained_policy("FetchReach-v4"), 10, 100
+    )
+    obs = np.concatenate([e.obs[:-1] for e in probe])
+    goal = np.concatenate([e.desired_goal for e in probe])
+    labels = obs[:, 0] > np.median(obs[:, 0])
+    settings = ClassifierSettings(hidden=(16,), epochs=20)
+    estimate, _ = fit_classifier(obs, goal, labels, precision=0.9, seed=0, settings=settings)
+    return GuideSupervisor(estimate, resolve_guide("FetchReach-v4"), TakeoverRule(0.2, 0.5))
 
 
 def assert_same_supervised(got, expected) -> None:
@@ -201,6 +217,69 @@ def test_a_value_spec_travels_as_raw_arrays_and_rebuilds_the_same_margins():
     np.testing.assert_array_equal(
         rebuilt.estimate.margin(obs, goal), supervisor.estimate.margin(obs, goal)
     )
+
+
+def test_a_worker_rebuilds_the_classifier_estimate_from_its_arrays(tmp_path):
+    supervisor = classifier_supervisor()
+    (train, evaluation), (local_train, local_eval) = collect_both(
+        "FetchReach-v4", supervisor, True, tmp_path, min_steps=100, test_set_size=2
+    )
+    assert_same_supervised(train, local_train)
+    assert_same_supervised(evaluation, local_eval)
+    acted = np.concatenate([e.guide_acted for e in train + evaluation])
+    assert acted.any() and not acted.all()
+
+
+def test_a_classifier_spec_travels_as_raw_arrays_and_rebuilds_the_same_margins():
+    supervisor = classifier_supervisor()
+    spec = spec_of(supervisor, "FetchReach-v4")
+    assert spec.estimator == "classifier" and spec.header()["threshold"] == spec.threshold
+    frame = encode(WORK_KEY, SECRET, JOB, assign(spec, spec.digest()))
+    assert spec.classifier["w0"].tobytes() in frame
+    got = decode(WORK_KEY, SECRET, JOB, frame)
+    assert isinstance(got, Assign) and got.supervisor is not None
+    assert got.supervisor.digest() == spec.digest()
+    rebuilt = build_supervisor(got.supervisor, "FetchReach-v4")
+    assert isinstance(rebuilt.estimate, ClassifierEstimate) and rebuilt.rule == supervisor.rule
+    rng = np.random.default_rng(1)
+    obs, goal = rng.standard_normal((64, 10)), rng.standard_normal((64, 3))
+    np.testing.assert_array_equal(
+        rebuilt.estimate.margin(obs, goal), supervisor.estimate.margin(obs, goal)
+    )
+    # Another threshold is another supervisor: workers must not reuse the one they built.
+    other = dataclasses.replace(spec, threshold=spec.threshold / 2)  # type: ignore[operator]
+    assert other.digest() != spec.digest()
+
+
+def test_a_malformed_classifier_spec_is_refused_and_named():
+    spec = spec_of(classifier_supervisor(), "FetchReach-v4")
+    good = encode(WORK_KEY, SECRET, JOB, assign(spec, spec.digest()))
+    header_cases = [
+        (_edit("threshold", 1.0), "threshold 1.0 is not a probability in \\(0, 1\\)"),
+        (_edit("threshold", "0.5"), "threshold is not a finite number"),
+        (_edit("top", 0.0), "are not those of a 'classifier' spec"),
+        (lambda h: h["supervisor"].pop("threshold"), "are not those of a 'classifier' spec"),
+    ]
+    for edit, message in header_cases:
+        with pytest.raises(ProtocolError, match=message) as info:
+            decode(WORK_KEY, SECRET, JOB, resign(good, edit, key=WORK_KEY))
+        assert info.value.reason == "invalid"
+    arrays = spec.classifier
+    missing = {k: v for k, v in arrays.items() if k != "std"}
+    array_cases = [
+        (missing, "missing \\['std'\\]"),
+        ({**arrays, "w9": arrays["w0"]}, "extra \\['w9'\\]"),
+        ({**arrays, "w1": arrays["w1"][:-1]}, "layer 1 has shapes"),
+        ({**arrays, "mean": arrays["mean"][:-1]}, "mean and std are not two vectors"),
+        ({**arrays, "w0": arrays["w0"].astype(np.int64)}, "'w0' is not finite floats"),
+        ({**arrays, "b0": np.full_like(arrays["b0"], np.inf)}, "'b0' is not finite floats"),
+        ({**arrays, "std": np.zeros_like(arrays["std"])}, "std is not positive"),
+        ({**arrays, **spec_of(value_supervisor(), "FetchReach-v4").guide_q}, "not an MLP"),
+    ]
+    for bad, message in array_cases:
+        frame = encode(WORK_KEY, SECRET, JOB, assign(dataclasses.replace(spec, classifier=bad)))
+        with pytest.raises(ProtocolError, match=message):
+            decode(WORK_KEY, SECRET, JOB, frame)
 
 
 def test_supervisor_records_of_an_episode_round_trip_bit_for_bit():
