@@ -100,8 +100,10 @@ class ClassifierSettings:
     epochs: int = 100
     batch_size: int = 128
     learning_rate: float = 1e-3
-    weight_decay: float = 1e-4
-    """Adam's L2 penalty: a few thousand states do not pin down a network."""
+    weight_decay: float = 1e-2
+    """Adam's L2 penalty: a few thousand states do not pin down a network. 1e-2 by 5-fold
+    cross-validation on FetchPush's 2000 training states of ``bench/roa_estimators.py``
+    (ROC AUC 0.695 against 0.661 at 1e-4; 0.03 and up underfit)."""
     threshold_share: float = 0.25
     """Share of the states held out of the fit to choose ``p0`` on."""
 
@@ -140,36 +142,35 @@ def probability_threshold(
     return calibration
 
 
-def fit_classifier(
+def threshold_split(n: int, share: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(fit, held)``: indices of the states to fit the network on and of the ``share`` of
+    them held out to choose ``p0`` on, drawn by ``seed``."""
+    order = np.random.default_rng(seed).permutation(n)
+    n_held = round(share * n)
+    if n_held < 1 or n - n_held < 1:
+        raise ValueError(f"{n} states cannot be split into a fit and a threshold split")
+    return order[n_held:], order[:n_held]
+
+
+def fit_network(
     obs: np.ndarray,
     goal: np.ndarray,
     recovered: np.ndarray,
     *,
-    precision: float,
     seed: int,
     settings: ClassifierSettings | None = None,
-) -> tuple[ClassifierEstimate, ClassifierFit]:
-    """Fit the network on a random ``1 - threshold_share`` of the states, and choose ``p0``
-    on the rest. Deterministic given ``seed`` (and torch's thread count). Raises
-    ValueError when no threshold has the asked precision."""
+) -> tuple[LogisticMLP, float]:
+    """The network fitted with BCE on all the states given, and its final mean loss.
+    Deterministic given ``seed`` (and torch's thread count); torch's global generator is
+    left as it was."""
     import torch
 
     s = settings or ClassifierSettings()
-    obs, goal = np.asarray(obs, np.float64), np.asarray(goal, np.float64)
+    x = np.concatenate([np.asarray(obs, np.float64), np.asarray(goal, np.float64)], -1)
     y = np.asarray(recovered, bool)
-    n = len(y)
-    rng = np.random.default_rng(seed)
-    order = rng.permutation(n)
-    n_threshold = round(s.threshold_share * n)
-    if n_threshold < 1 or n - n_threshold < 1:
-        raise ValueError(f"{n} states cannot be split into a fit and a threshold split")
-    held, fit = order[:n_threshold], order[n_threshold:]
-
-    x = np.concatenate([obs, goal], -1)
-    mean = x[fit].mean(0)
-    std = np.maximum(x[fit].std(0), STD_FLOOR)
-    xs = np.clip((x[fit] - mean) / std, -INPUT_CLIP, INPUT_CLIP)
-
+    mean = x.mean(0)
+    std = np.maximum(x.std(0), STD_FLOOR)
+    xs = np.clip((x - mean) / std, -INPUT_CLIP, INPUT_CLIP)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         sizes = [x.shape[1], *s.hidden, 1]
@@ -181,12 +182,12 @@ def fit_classifier(
         net = torch.nn.Sequential(*layers)
         opt = torch.optim.Adam(net.parameters(), lr=s.learning_rate, weight_decay=s.weight_decay)
         xt = torch.from_numpy(xs.astype(np.float32))
-        yt = torch.from_numpy(y[fit].astype(np.float32))
+        yt = torch.from_numpy(y.astype(np.float32))
         loss_fn = torch.nn.BCEWithLogitsLoss()
         batches = np.random.default_rng(seed + 1)
         for _ in range(s.epochs):
-            perm = torch.from_numpy(batches.permutation(len(fit)))
-            for start in range(0, len(fit), s.batch_size):
+            perm = torch.from_numpy(batches.permutation(len(y)))
+            for start in range(0, len(y), s.batch_size):
                 idx = perm[start : start + s.batch_size]
                 loss = loss_fn(net(xt[idx]).squeeze(-1), yt[idx])
                 opt.zero_grad()
@@ -201,6 +202,26 @@ def fit_classifier(
         weights=tuple(m.weight.detach().double().numpy().T.copy() for m in linears),
         biases=tuple(m.bias.detach().double().numpy().copy() for m in linears),
     )
+    return mlp, final_loss
+
+
+def fit_classifier(
+    obs: np.ndarray,
+    goal: np.ndarray,
+    recovered: np.ndarray,
+    *,
+    precision: float,
+    seed: int,
+    settings: ClassifierSettings | None = None,
+) -> tuple[ClassifierEstimate, ClassifierFit]:
+    """Fit the network on a random ``1 - threshold_share`` of the states, and choose ``p0``
+    on the rest. Deterministic given ``seed`` (and torch's thread count). Raises
+    ValueError when no threshold has the asked precision."""
+    s = settings or ClassifierSettings()
+    obs, goal = np.asarray(obs, np.float64), np.asarray(goal, np.float64)
+    y = np.asarray(recovered, bool)
+    fit, held = threshold_split(len(y), s.threshold_share, seed)
+    mlp, final_loss = fit_network(obs[fit], goal[fit], y[fit], seed=seed, settings=s)
     p_fit = mlp.probability(obs[fit], goal[fit])
     calibration = probability_threshold(mlp.probability(obs[held], goal[held]), y[held], precision)
     report = ClassifierFit(

@@ -85,8 +85,9 @@ def test_margin_is_one_at_p_one_zero_on_the_threshold_and_negative_below() -> No
     x = np.array([[0.0], [4.9], [-2.0]])
     p = 1 / (1 + np.exp(-np.array([0.0, 4.9, -2.0])))
     np.testing.assert_allclose(estimate.margin(x, np.zeros((3, 0))), (p - 0.5) / 0.5)
-    np.testing.assert_allclose(net.probability(np.array([[-1e3], [1e3]]), np.zeros((2, 0))),
-                               [1 / (1 + np.exp(5.0)), 1 / (1 + np.exp(-5.0))])  # inputs clipped
+    # Inputs are clipped to 5 standard deviations: no overflow, no extrapolation.
+    far = net.probability(np.array([[-1e3], [1e3]]), np.zeros((2, 0)))
+    np.testing.assert_allclose(far, [1 / (1 + np.exp(5.0)), 1 / (1 + np.exp(-5.0))])
     for bad in (0.0, 1.0):
         with pytest.raises(ValueError, match="not in \\(0, 1\\)"):
             ClassifierEstimate(net, threshold=bad)
