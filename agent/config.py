@@ -228,11 +228,13 @@ class SupervisorConfig(_Frozen):
         "this many uniformly random actions before the guide takes over.",
     )
     classifier_episodes: int = Field(
-        1000,
+        2500,
         ge=20,
         description="'classifier': guide rollouts from perturbed states (one labelled state "
         "each): 60% to fit the network on, 20% to choose its threshold on, 20% held out for "
-        "the report. More than 'value' needs: the network learns the boundary from them.",
+        "the report. More than 'value' needs: the network learns the boundary from them "
+        "(bench/roa_estimators.py: its 1000-state fits fell short of 0.9 precision on "
+        "FetchPickAndPlace held-out states, its 2000-state ones did not).",
     )
     classifier_hidden: tuple[int, ...] = Field(
         (64, 64), min_length=1, description="'classifier': hidden layer widths of its MLP."

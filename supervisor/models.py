@@ -74,6 +74,6 @@ def model_problem(env_id: str) -> ModelProblem:
         raise NoModelError(
             f"task '{env_id}' has no symbolic model for the model-based RoA estimate "
             f"(tasks with one: {', '.join(sorted(MODEL_PROBLEMS))}); to train supervised "
-            "without one, set supervisor.estimator=value"
+            "without one, set supervisor.estimator=classifier (or value)"
         )
     return MODEL_PROBLEMS[env_id]()
