@@ -164,10 +164,13 @@ def test_evaluation_on_workers_is_unsupervised_when_the_run_says_so(level_set_su
     assert all(np.isnan(e.margin).all() for e in evaluation)
 
 
-def test_a_worker_rebuilds_the_value_estimate_from_q_g_arrays(tmp_path):
-    supervisor = value_supervisor()
+@pytest.mark.parametrize(
+    "make_supervisor", [value_supervisor, classifier_supervisor], ids=["value", "classifier"]
+)
+def test_a_worker_rebuilds_a_data_driven_estimate_from_its_arrays(tmp_path, make_supervisor):
+    """The value estimate (Q^G's arrays) and the classifier (its network's arrays)."""
     (train, evaluation), (local_train, local_eval) = collect_both(
-        "FetchReach-v4", supervisor, True, tmp_path, min_steps=100, test_set_size=2
+        "FetchReach-v4", make_supervisor(), True, tmp_path, min_steps=100, test_set_size=2
     )
     assert_same_supervised(train, local_train)
     assert_same_supervised(evaluation, local_eval)
@@ -217,17 +220,6 @@ def test_a_value_spec_travels_as_raw_arrays_and_rebuilds_the_same_margins():
     np.testing.assert_array_equal(
         rebuilt.estimate.margin(obs, goal), supervisor.estimate.margin(obs, goal)
     )
-
-
-def test_a_worker_rebuilds_the_classifier_estimate_from_its_arrays(tmp_path):
-    supervisor = classifier_supervisor()
-    (train, evaluation), (local_train, local_eval) = collect_both(
-        "FetchReach-v4", supervisor, True, tmp_path, min_steps=100, test_set_size=2
-    )
-    assert_same_supervised(train, local_train)
-    assert_same_supervised(evaluation, local_eval)
-    acted = np.concatenate([e.guide_acted for e in train + evaluation])
-    assert acted.any() and not acted.all()
 
 
 def test_a_classifier_spec_travels_as_raw_arrays_and_rebuilds_the_same_margins():
