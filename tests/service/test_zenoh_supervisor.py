@@ -206,11 +206,12 @@ def test_a_level_set_spec_round_trips_and_rebuilds_the_same_supervisor(level_set
     assert round_trip(assign(None, None)).supervisor_digest is None
 
 
-def test_a_value_spec_travels_as_raw_arrays_and_rebuilds_the_same_margins():
-    supervisor = value_supervisor()
+def travelled(supervisor: GuideSupervisor, first_array: np.ndarray) -> GuideSupervisor:
+    """The supervisor rebuilt from its spec after a frame's round trip, checked to carry
+    ``first_array`` as raw bytes and to give the original's margins."""
     spec = spec_of(supervisor, "FetchReach-v4")
     frame = encode(WORK_KEY, SECRET, JOB, assign(spec, spec.digest()))
-    assert spec.guide_q["w0"].tobytes() in frame
+    assert first_array.tobytes() in frame
     got = decode(WORK_KEY, SECRET, JOB, frame)
     assert isinstance(got, Assign) and got.supervisor is not None
     assert got.supervisor.digest() == spec.digest()
@@ -220,24 +221,20 @@ def test_a_value_spec_travels_as_raw_arrays_and_rebuilds_the_same_margins():
     np.testing.assert_array_equal(
         rebuilt.estimate.margin(obs, goal), supervisor.estimate.margin(obs, goal)
     )
+    return rebuilt
+
+
+def test_a_value_spec_travels_as_raw_arrays_and_rebuilds_the_same_margins():
+    supervisor = value_supervisor()
+    travelled(supervisor, spec_of(supervisor, "FetchReach-v4").guide_q["w0"])
 
 
 def test_a_classifier_spec_travels_as_raw_arrays_and_rebuilds_the_same_margins():
     supervisor = classifier_supervisor()
     spec = spec_of(supervisor, "FetchReach-v4")
     assert spec.estimator == "classifier" and spec.header()["threshold"] == spec.threshold
-    frame = encode(WORK_KEY, SECRET, JOB, assign(spec, spec.digest()))
-    assert spec.classifier["w0"].tobytes() in frame
-    got = decode(WORK_KEY, SECRET, JOB, frame)
-    assert isinstance(got, Assign) and got.supervisor is not None
-    assert got.supervisor.digest() == spec.digest()
-    rebuilt = build_supervisor(got.supervisor, "FetchReach-v4")
+    rebuilt = travelled(supervisor, spec.classifier["w0"])
     assert isinstance(rebuilt.estimate, ClassifierEstimate) and rebuilt.rule == supervisor.rule
-    rng = np.random.default_rng(1)
-    obs, goal = rng.standard_normal((64, 10)), rng.standard_normal((64, 3))
-    np.testing.assert_array_equal(
-        rebuilt.estimate.margin(obs, goal), supervisor.estimate.margin(obs, goal)
-    )
     # Another threshold is another supervisor: workers must not reuse the one they built.
     other = dataclasses.replace(spec, threshold=spec.threshold / 2)  # type: ignore[operator]
     assert other.digest() != spec.digest()
