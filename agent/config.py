@@ -200,6 +200,25 @@ class SupervisorConfig(_Frozen):
     release_margin: float = Field(
         0.8, gt=0.0, le=1.0, description="The guide hands back once the margin is this or more."
     )
+    judge: Literal["action", "state"] | None = Field(
+        None,
+        description="What the takeover rule judges. 'action': the learner's proposed action, "
+        "by the margin of where it leads ('model' with a lookahead: the state the model "
+        "predicts after it; 'value': Q^G(s, a), the value of doing it and then following "
+        "the guide); 'state': the margin of the state alone. None: 'action' for 'model' "
+        "with a lookahead, 'state' otherwise. The classifier can only judge the state.",
+    )
+    lookahead: int = Field(
+        100,
+        ge=0,
+        le=1000,
+        description="'model' only: guide steps the estimate looks ahead on the task's model. "
+        "A state is inside when the guide, from it, stays in the safe box and ends inside the "
+        "certified level set; the learner's proposed action is judged by the margin of the "
+        "state it leads to, and the guide takes over only when that one is below the takeover "
+        "margin (default then 0.1, for the model's error). 0: the level set alone, and the "
+        "state judged, with its certified one-step takeover margin.",
+    )
     in_evaluation: bool = Field(
         True, description="Supervise the evaluation episodes too (the deployed system)."
     )
@@ -248,6 +267,29 @@ class SupervisorConfig(_Frozen):
         if self.takeover_margin is not None and self.takeover_margin >= self.release_margin:
             raise ValueError("takeover_margin must be below release_margin")
         return self
+
+    @model_validator(mode="after")
+    def _judge_possible(self) -> SupervisorConfig:
+        if self.judge != "action":
+            return self
+        if self.estimator == "classifier":
+            raise ValueError(
+                "judge: the classifier estimate cannot judge actions (it predicts no step); "
+                "set judge=state, or use estimator=value or model"
+            )
+        if self.estimator == "model" and self.lookahead == 0:
+            raise ValueError(
+                "judge: the level set alone (lookahead 0) cannot judge actions; give it a "
+                "lookahead, or set judge=state"
+            )
+        return self
+
+    @property
+    def judges_action(self) -> bool:
+        """What the takeover rule judges, with ``judge`` None resolved."""
+        if self.judge is None:
+            return self.estimator == "model" and self.lookahead > 0
+        return self.judge == "action"
 
     @model_validator(mode="after")
     def _widths_positive(self) -> SupervisorConfig:

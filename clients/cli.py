@@ -213,6 +213,8 @@ def _train_with_progress(trainer: Trainer, resumed: bool, run_dir: Path, quiet: 
             )
         else:
             print(_describe_roa(roa["report"]))
+            if "lookahead" in roa:
+                print(_describe_lookahead(roa["lookahead"]))
     if resumed:
         print(f"resuming {run_dir} at {trainer.counters.env_steps} env steps of {cfg.steps}")
     if trainer.counters.env_steps >= cfg.steps:
@@ -270,6 +272,16 @@ def _describe_roa(r: dict[str, Any]) -> str:
     )
 
 
+def _describe_lookahead(r: dict[str, Any]) -> str:
+    return (
+        f"looked ahead {r['lookahead']} guide steps on the model ({r['cache']}): holds "
+        f"{r['inside_in_box']:.3f} of the box against the level set's "
+        f"{r['level_set_inside_in_box']:.3f}; conservatism {r['conservatism']:.2f} (level set "
+        f"{r['level_set_conservatism']:.2f}), precision {r['precision_converging']:.2f}; the "
+        "learner's actions are judged by the state they lead to"
+    )
+
+
 def _takeover_errors(run_dir: Path, task: str, estimate: Any) -> Any:
     """The error states where the guide took over in a supervised run of ``task``."""
     import numpy as np
@@ -291,7 +303,7 @@ def _takeover_errors(run_dir: Path, task: str, estimate: Any) -> Any:
 def cmd_roa_estimate(args: argparse.Namespace) -> int:
     from agent.config import SupervisorConfig
     from clients.roa_plot import plot_roa_slice
-    from service.roa_store import load_or_estimate
+    from service.roa_store import load_or_estimate, load_or_measure_predicted
     from supervisor.models import model_problem
 
     settings: dict[str, int] = {}
@@ -303,16 +315,26 @@ def cmd_roa_estimate(args: argparse.Namespace) -> int:
             if value < 1:
                 raise ConfigError(f"{flag} must be at least 1")
             settings.update(dict.fromkeys(fields, value))
-    cfg = SupervisorConfig.model_validate(settings)
+    if args.lookahead is not None and args.lookahead < 0:
+        raise ConfigError("--lookahead must be 0 or more")
+    cfg = SupervisorConfig.model_validate(
+        settings if args.lookahead is None else {**settings, "lookahead": args.lookahead}
+    )
     problem = model_problem(args.task)
     print(f"estimating the region of attraction of the built-in guide on {args.task} ...")
     estimate, report = load_or_estimate(args.task, cfg)
     print(_describe_roa(report))
+    predicted = None
+    if cfg.lookahead > 0:
+        predicted, lookahead = load_or_measure_predicted(args.task, cfg, estimate)
+        print(_describe_lookahead(lookahead))
     takeovers = None
     if args.run is not None:
         takeovers = _takeover_errors(Path(args.run), args.task, estimate)
         print(f"{len(takeovers)} takeovers in {args.run}")
-    out = plot_roa_slice(problem, estimate, report, Path(args.output), takeovers=takeovers)
+    out = plot_roa_slice(
+        problem, estimate, report, Path(args.output), takeovers=takeovers, predicted=predicted
+    )
     print(f"wrote {out}")
     return 0
 
@@ -804,6 +826,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         help="states simulated to check the estimate and to measure its conservatism "
         "(default 200 and 600)",
+    )
+    roa_est.add_argument(
+        "--lookahead",
+        type=int,
+        help="guide steps the estimate looks ahead on the model (default 100, as "
+        "supervisor.lookahead; 0: the level set alone)",
     )
     roa_est.add_argument(
         "--run",

@@ -9,6 +9,7 @@ import numpy as np
 
 from supervisor.estimate import LevelSetEstimate
 from supervisor.lyapunov import ModelProblem
+from supervisor.predicted import PredictedLevelSet
 
 SLICE = (0, 1)
 """The plotted coordinates of the error state (cart-pole: cart to goal, pole angle); the
@@ -23,9 +24,11 @@ def plot_roa_slice(
     grid: int = 13,
     steps: int = 200,
     takeovers: np.ndarray | None = None,
+    predicted: PredictedLevelSet | None = None,
 ) -> Path:
     """The slice at zero for the coordinates not plotted; ``takeovers`` (error states
-    ``[K, n]`` where the guide took over in training) are drawn projected onto it."""
+    ``[K, n]`` where the guide took over in training) are drawn projected onto it; the
+    boundary of the ``predicted`` (looked-ahead) estimate is drawn beside the level set's."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -40,7 +43,10 @@ def plot_roa_slice(
     paths = problem.simulate(starts, steps)
     unsafe = problem.unsafe(paths).any(axis=1)
     settled = np.abs(paths[:, -1]).max(axis=1) <= problem.settle_tolerance
-    recovered = settled & ~unsafe
+    # Ending inside the certified (invariant, contracting) set counts as recovered too:
+    # the guide is slow, and many of its paths are still settling when the plot stops.
+    inside_at_end = estimate.value(paths[:, -1]) <= estimate.level
+    recovered = (settled | inside_at_end) & ~unsafe
 
     fig, ax = plt.subplots(figsize=(6.4, 5.2))
     fu, fw = np.meshgrid(np.linspace(-half[0], half[0], 201), np.linspace(-half[1], half[1], 201))
@@ -49,11 +55,20 @@ def plot_roa_slice(
     v = estimate.value(flat).reshape(fu.shape) / estimate.level
     levels, styles, names = [1.0], ["-"], ["estimate (V = c)"]
     takeover = report.get("takeover_margin")
-    if takeover is not None:
+    if takeover is not None and predicted is None:  # the looked-ahead rule judges actions
         levels.insert(0, 1.0 - takeover)
         styles.insert(0, "--")
         names.insert(0, f"takeover (margin {takeover:.2f})")
     ax.contour(fu, fw, v, levels=levels, colors="k", linestyles=styles)
+    if predicted is not None:
+        cu, cw = np.meshgrid(np.linspace(-half[0], half[0], 81), np.linspace(-half[1], half[1], 81))
+        coarse = np.zeros((cu.size, n))
+        coarse[:, i], coarse[:, j] = cu.ravel(), cw.ravel()
+        goals = np.zeros((cu.size, estimate.goal_to_state.shape[0]))
+        m = predicted.margin(coarse, goals).reshape(cu.shape)
+        ax.contour(cu, cw, m, levels=[0.0], colors="tab:purple", linestyles="-")
+        ax.plot([], [], color="tab:purple",
+                label=f"looked ahead {predicted.horizon} guide steps (margin 0)")  # fmt: skip
     for path, ok in zip(paths, recovered, strict=True):
         color = "tab:green" if ok else "tab:red"
         ax.plot(path[:, i], path[:, j], color=color, lw=0.5, alpha=0.4, zorder=1)

@@ -29,12 +29,15 @@ from service.roa_store import (
     calibrate_value,
     load_classifier,
     load_or_estimate,
+    load_or_measure_predicted,
     save_classifier,
 )
 from service.supervisor_spec import spec_of
 from service.zenoh_collection import WorkerOptions, ZenohCollector
 from supervisor.classifier import ClassifierEstimate, LogisticMLP
 from supervisor.estimate import LevelSetEstimate
+from supervisor.models import model_problem
+from supervisor.predicted import PredictedLevelSet
 from supervisor.takeover import GuideSupervisor, TakeoverRule
 from supervisor.value import ValueEstimate
 
@@ -91,6 +94,9 @@ def _guide_q_for(
 
 DEFAULT_TAKEOVER_MARGIN = 0.2
 """For estimates that certify none (the value and classifier estimates)."""
+PREDICTED_TAKEOVER_MARGIN = 0.1
+"""For the looked-ahead model estimate, which judges actions: a margin of 0 after the
+action is exactly what the model certifies; 0.1 leaves room for the model's error."""
 
 
 @dataclass
@@ -120,12 +126,16 @@ def _supervisor_for(
     stored = json.loads(roa_path.read_text()) if roa_path and roa_path.exists() else None
     guide_q = None
     net = None
-    estimate: LevelSetEstimate | ValueEstimate | ClassifierEstimate
+    estimate: LevelSetEstimate | PredictedLevelSet | ValueEstimate | ClassifierEstimate
     if sc.estimator == "model":
         if stored is None:
             level_set, report = load_or_estimate(cfg.task, sc)
             stored = {"estimator": "model", "estimate": level_set.to_json(), "report": report}
         estimate = LevelSetEstimate.from_json(stored["estimate"])
+        if sc.lookahead > 0 and "lookahead" in stored:  # the run's own: no cache needed
+            estimate = PredictedLevelSet.of(model_problem(cfg.task), estimate, sc.lookahead)
+        elif sc.lookahead > 0:
+            estimate, stored["lookahead"] = load_or_measure_predicted(cfg.task, sc, estimate)
     elif sc.estimator == "classifier":
         net_path = None if run_path is None else run_path / CLASSIFIER_FILE
         if stored is not None and net_path is not None and net_path.exists():
@@ -143,8 +153,12 @@ def _supervisor_for(
         if stored is None:
             stored = {"estimator": "value", "report": calibrate_value(cfg, task, guide, guide_q)}
         estimate = ValueEstimate(guide_q, guide, stored["report"]["threshold"])
+    judge_action = sc.judges_action  # the config refused the estimates that cannot
     takeover = sc.takeover_margin
-    if takeover is None:
+    if takeover is None and isinstance(estimate, PredictedLevelSet):
+        # The level set's certified margin is of the level set alone, judged by the state.
+        takeover = PREDICTED_TAKEOVER_MARGIN if judge_action else DEFAULT_TAKEOVER_MARGIN
+    elif takeover is None:
         certified = stored["report"].get("takeover_margin")
         takeover = DEFAULT_TAKEOVER_MARGIN if certified is None else certified
     if takeover >= sc.release_margin:
@@ -152,7 +166,7 @@ def _supervisor_for(
             f"supervisor.release_margin: {sc.release_margin} is not above the takeover margin "
             f"{takeover:.3f}; raise it"
         )
-    rule = TakeoverRule(takeover, sc.release_margin)
+    rule = TakeoverRule(takeover, sc.release_margin, judge_action)
     return SupervisorParts(GuideSupervisor(estimate, guide, rule), stored, guide_q, net)
 
 

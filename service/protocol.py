@@ -45,9 +45,10 @@ from agent.episode import Episode
 from agent.policy import PolicySnapshot
 from service.supervisor_spec import SupervisorSpec
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 """2: assignments may carry the supervisor. A version 1 worker would ignore it and run
-unsupervised, so the two refuse each other's frames instead."""
+unsupervised, so the two refuse each other's frames instead. 3: a model supervisor
+carries its lookahead (and judges actions), which a version 2 worker would refuse."""
 MAGIC = b"SHPD"
 _PREFIX = struct.Struct("<4sH32sI")
 MAX_HEADER_BYTES = 1 << 20

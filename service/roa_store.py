@@ -34,6 +34,7 @@ from supervisor.classifier import (
 from supervisor.estimate import LevelSetEstimate, measure
 from supervisor.lyapunov import EstimateError, LyapunovSettings, estimate_level_set
 from supervisor.models import model_problem
+from supervisor.predicted import PredictedLevelSet, measure_predicted
 from supervisor.value import calibrate_threshold
 
 ESTIMATE_VERSION = 1
@@ -81,6 +82,25 @@ def load_or_estimate(env_id: str, cfg: SupervisorConfig) -> tuple[LevelSetEstima
     tmp.write_text(json.dumps(data, indent=2))
     os.replace(tmp, path)
     return estimate, {**data["report"], "cache": "miss", "cache_path": str(path)}
+
+
+def load_or_measure_predicted(
+    env_id: str, cfg: SupervisorConfig, level_set: LevelSetEstimate
+) -> tuple[PredictedLevelSet, dict[str, Any]]:
+    """The level set looked ahead ``cfg.lookahead`` steps, and its report against the
+    simulator (``measure_predicted``), cached beside the level set it extends."""
+    problem = model_problem(env_id)
+    predicted = PredictedLevelSet.of(problem, level_set, cfg.lookahead)
+    key = cache_key(env_id, problem.fingerprint, settings_of(cfg))
+    path = cache_dir() / f"{key}-lookahead-{cfg.lookahead}.json"
+    if path.exists():
+        return predicted, {**json.loads(path.read_text()), "cache": "hit"}
+    report = measure_predicted(problem, predicted, samples=cfg.conservatism_samples)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(report, indent=2))
+    os.replace(tmp, path)
+    return predicted, {**report, "cache": "miss"}
 
 
 CALIBRATION_SEED_OFFSET = 9_191_919

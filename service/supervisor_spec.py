@@ -25,13 +25,17 @@ import numpy as np
 
 from supervisor.classifier import ClassifierEstimate, LogisticMLP
 from supervisor.estimate import LevelSetEstimate
+from supervisor.predicted import PredictedLevelSet
 from supervisor.takeover import GuideSupervisor, TakeoverRule
 from supervisor.value import ValueEstimate
 
 ESTIMATORS = ("model", "value", "classifier")
+MAX_LOOKAHEAD = 1000
+"""As ``SupervisorConfig.lookahead`` allows: the prediction is built as one casadi
+expression, which a larger number would make a worker spend long building."""
 _LEVEL_SET_KEYS = {"p", "level", "goal_to_state", "wrap_dims"}
 _ESTIMATOR_KEYS = {
-    "model": {"level_set"},
+    "model": {"level_set", "lookahead"},
     "value": {"threshold", "top"},
     "classifier": {"threshold"},
 }
@@ -46,8 +50,14 @@ class SupervisorSpec:
     (the probability that the guide recovers, above a threshold)."""
     takeover_margin: float
     release_margin: float
+    judge_action: bool = False
+    """The takeover rule judges the learner's action, not the state ('model' with a
+    lookahead, or 'value' by ``Q^G(s, a)``)."""
     level_set: dict[str, Any] | None = None
     """'model': the level set as ``LevelSetEstimate.to_json`` writes it."""
+    lookahead: int = 0
+    """'model': guide steps predicted on the task's model (``PredictedLevelSet``), which
+    judges actions; 0: the level set alone, judging states."""
     threshold: float | None = None
     """'value': the calibrated threshold on ``V^G``; 'classifier': ``p0``, in (0, 1)."""
     top: float | None = None
@@ -68,9 +78,10 @@ class SupervisorSpec:
             "estimator": self.estimator,
             "takeover_margin": self.takeover_margin,
             "release_margin": self.release_margin,
+            "judge_action": self.judge_action,
         }
         if self.estimator == "model":
-            out["level_set"] = self.level_set
+            out.update(level_set=self.level_set, lookahead=self.lookahead)
         elif self.estimator == "classifier":
             out["threshold"] = self.threshold
         else:
@@ -94,18 +105,24 @@ class SupervisorSpec:
         estimator = header.get("estimator")
         if estimator not in ESTIMATORS:
             raise ValueError(f"estimator {estimator!r} is not one of {', '.join(ESTIMATORS)}")
-        expected = {"estimator", "takeover_margin", "release_margin"}
+        expected = {"estimator", "takeover_margin", "release_margin", "judge_action"}
         expected |= _ESTIMATOR_KEYS[estimator]
         if set(header) != expected:
             raise ValueError(f"fields {sorted(header)} are not those of a {estimator!r} spec")
         takeover = _number(header, "takeover_margin")
         release = _number(header, "release_margin")
         TakeoverRule(takeover, release)  # raises ValueError on margins out of order
+        judge_action = header["judge_action"]
+        if not isinstance(judge_action, bool):
+            raise ValueError(f"judge_action {judge_action!r} is not true or false")
+        if judge_action and estimator == "classifier":
+            raise ValueError("a 'classifier' spec cannot judge actions")
         if estimator == "model":
             if arrays:
                 raise ValueError("a 'model' spec carries no arrays")
             level_set = _check_level_set(header["level_set"])
-            return cls("model", takeover, release, level_set=level_set)
+            lookahead = _check_lookahead(header["lookahead"], judge_action)
+            return cls("model", takeover, release, judge_action, level_set, lookahead)
         if estimator == "classifier":
             threshold = _number(header, "threshold")
             if not 0.0 < threshold < 1.0:
@@ -116,7 +133,18 @@ class SupervisorSpec:
         if not threshold < top:
             raise ValueError(f"threshold {threshold} is not below top {top}")
         _check_guide_q(arrays)
-        return cls("value", takeover, release, threshold=threshold, top=top, guide_q=arrays)
+        return cls("value", takeover, release, judge_action, threshold=threshold, top=top,
+                   guide_q=arrays)  # fmt: skip
+
+
+def _check_lookahead(lookahead: Any, judge_action: bool) -> int:
+    if not isinstance(lookahead, int) or isinstance(lookahead, bool):
+        raise ValueError(f"lookahead {lookahead!r} is not a whole number of steps")
+    if not 0 <= lookahead <= MAX_LOOKAHEAD:
+        raise ValueError(f"lookahead {lookahead} is not in 0..{MAX_LOOKAHEAD}")
+    if judge_action and lookahead == 0:
+        raise ValueError("a 'model' spec with lookahead 0 cannot judge actions")
+    return lookahead
 
 
 def _finite(value: Any) -> bool:
@@ -258,11 +286,16 @@ def spec_of(supervisor: GuideSupervisor, env_id: str) -> SupervisorSpec:
         return SupervisorSpec(
             "model", rule.takeover_margin, rule.release_margin, level_set=estimate.to_json()
         )
+    if isinstance(estimate, PredictedLevelSet):
+        return SupervisorSpec(
+            "model", rule.takeover_margin, rule.release_margin, rule.judge_action,
+            level_set=estimate.level_set.to_json(), lookahead=estimate.horizon,
+        )  # fmt: skip
     if isinstance(estimate, ValueEstimate) and isinstance(estimate.value, GuideQ):
         if estimate.guide != guide:
             raise ValueError(f"workers estimate with the built-in guide of {env_id} only")
         return SupervisorSpec(
-            "value", rule.takeover_margin, rule.release_margin,
+            "value", rule.takeover_margin, rule.release_margin, rule.judge_action,
             threshold=estimate.threshold, top=estimate.top, guide_q=estimate.value.to_arrays(),
         )  # fmt: skip
     if isinstance(estimate, ClassifierEstimate):
@@ -278,10 +311,17 @@ def build_supervisor(spec: SupervisorSpec, env_id: str) -> GuideSupervisor:
     from controllers.guides import resolve_guide
 
     guide = resolve_guide(env_id)
-    rule = TakeoverRule(spec.takeover_margin, spec.release_margin)
+    predicted = spec.estimator == "model" and spec.lookahead > 0
+    rule = TakeoverRule(spec.takeover_margin, spec.release_margin, spec.judge_action)
     if spec.estimator == "model":
         assert spec.level_set is not None
-        return GuideSupervisor(LevelSetEstimate.from_json(spec.level_set), guide, rule)
+        level_set = LevelSetEstimate.from_json(spec.level_set)
+        if not predicted:
+            return GuideSupervisor(level_set, guide, rule)
+        from supervisor.models import model_problem
+
+        predictor = PredictedLevelSet.of(model_problem(env_id), level_set, spec.lookahead)
+        return GuideSupervisor(predictor, guide, rule)
     if spec.estimator == "classifier":
         assert spec.threshold is not None
         net = LogisticMLP.from_arrays(spec.classifier)

@@ -5,11 +5,18 @@ Two margins make the hysteresis: the guide takes over when the estimate's margin
 below ``takeover_margin`` and hands back when it has risen to ``release_margin`` or
 above. Without the gap, a state on the threshold would hand control back and forth
 every step, and the learner would explore right along the edge.
+
+The rule judges either the state (its margin now) or, with ``judge_action`` and an
+estimate that can predict one step (``margin_after``), the learner's proposed action:
+the margin of the state it would lead to. Judging the state must take over wherever
+*some* action could leave the estimate; judging the action takes over only when *this*
+one would.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol, cast
 
 import numpy as np
 
@@ -23,6 +30,8 @@ class TakeoverRule:
     """The guide takes over when the margin falls below this."""
     release_margin: float = 0.5
     """The guide hands back once the margin is at least this."""
+    judge_action: bool = False
+    """Take over on the margin after the proposed action, not on the state's."""
 
     def __post_init__(self) -> None:
         if not self.takeover_margin < self.release_margin <= 1.0:
@@ -38,10 +47,21 @@ class TakeoverRule:
         return margin < self.takeover_margin
 
 
+class PredictsAction(Protocol):
+    def margin_after(self, obs: np.ndarray, goal: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """Batched: the margin of the state that ``action`` leads to."""
+        ...
+
+
 class GuideSupervisor:
     """The ``Supervisor`` of the episode loop: an estimate, a guide and the takeover rule."""
 
     def __init__(self, estimate: RoAEstimate, guide: Actor, rule: TakeoverRule) -> None:
+        if rule.judge_action and not hasattr(estimate, "margin_after"):
+            raise ValueError(
+                f"a {type(estimate).__name__} cannot judge actions (it predicts no step); "
+                "judge the state instead"
+            )
         self.estimate = estimate
         self.guide = guide
         self.rule = rule
@@ -51,9 +71,20 @@ class GuideSupervisor:
         self.guide_in_control = False
 
     def decide(self, obs: np.ndarray, goal: np.ndarray, proposed: np.ndarray) -> Decision:
-        margin = float(self.estimate.margin(obs[None], goal[None])[0])
         was = self.guide_in_control
-        self.guide_in_control = self.rule.guide_in_control(was, margin)
+        if not self.rule.judge_action:
+            margin = float(self.estimate.margin(obs[None], goal[None])[0])
+            self.guide_in_control = self.rule.guide_in_control(was, margin)
+        else:
+            # The guide hands back on the state's margin; the learner's action, on the step
+            # it holds control or gets it back, is judged by the margin of where it leads.
+            if was:
+                margin = float(self.estimate.margin(obs[None], goal[None])[0])
+                self.guide_in_control = margin < self.rule.release_margin
+            if not self.guide_in_control:
+                predictor = cast(PredictsAction, self.estimate)
+                margin = float(predictor.margin_after(obs[None], goal[None], proposed[None])[0])
+                self.guide_in_control = margin < self.rule.takeover_margin
         if not self.guide_in_control:
             return Decision(proposed, False, False, margin)
         action = np.asarray(self.guide.act(obs[None], goal[None])[0], np.float32)

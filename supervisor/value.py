@@ -44,6 +44,14 @@ class ValueEstimate:
     def margin(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
         return (self.values(obs, goal) - self.threshold) / (self.top - self.threshold)
 
+    def margin_after(self, obs: np.ndarray, goal: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """The margin of doing ``action`` and then following the guide: ``Q^G(s, a)``
+        against the same threshold (``V^G(s)`` is ``Q^G`` at the guide's own action)."""
+        f32 = np.float32
+        q = self.value.q(np.asarray(obs, f32), np.asarray(goal, f32), np.asarray(action, f32))
+        values = np.asarray(q, np.float64).reshape(len(obs))
+        return (values - self.threshold) / (self.top - self.threshold)
+
 
 @dataclass(frozen=True)
 class Calibration:

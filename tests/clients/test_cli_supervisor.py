@@ -20,9 +20,15 @@ def test_roa_estimate_reports_and_draws_the_slice(tmp_path: Path, capsys) -> Non
     assert main([*argv, "-o", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "RoA estimate (miss)" in printed and "conservatism" in printed
+    # The looked-ahead estimate (the default lookahead, 100) is measured and cached too.
+    assert "looked ahead 100 guide steps on the model (miss)" in printed
     assert out.stat().st_size > 10_000
     assert main([*argv, "-o", str(out)]) == 0
-    assert "RoA estimate (hit)" in capsys.readouterr().out  # cached like Q^G
+    printed = capsys.readouterr().out
+    assert "RoA estimate (hit)" in printed  # cached like Q^G
+    assert "looked ahead 100 guide steps on the model (hit)" in printed
+    assert main([*argv, "--lookahead", "0", "-o", str(out)]) == 0
+    assert "looked ahead" not in capsys.readouterr().out
 
 
 @pytest.mark.parametrize(
@@ -32,6 +38,10 @@ def test_roa_estimate_reports_and_draws_the_slice(tmp_path: Path, capsys) -> Non
         (
             ["roa", "estimate", "--task", "CartPoleGoal-v0", "--starts", "0"],
             "--starts must be at least 1",
+        ),
+        (
+            ["roa", "estimate", "--task", "CartPoleGoal-v0", "--lookahead", "-3"],
+            "--lookahead must be 0 or more",
         ),
         (
             ["train", "--task", "FetchReach-v4", "--supervisor", "on", "--run-dir", "RUN"],

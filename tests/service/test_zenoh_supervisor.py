@@ -37,6 +37,9 @@ from service.roa_store import load_or_estimate
 from service.supervisor_spec import SupervisorSpec, build_supervisor, spec_of
 from service.zenoh_collection import WorkerOptions, ZenohCollector, free_port
 from supervisor.classifier import ClassifierEstimate, ClassifierSettings, fit_classifier
+from supervisor.estimate import LevelSetEstimate
+from supervisor.models import model_problem
+from supervisor.predicted import PredictedLevelSet
 from supervisor.takeover import GuideSupervisor, TakeoverRule
 from supervisor.value import ValueEstimate
 from tests.conftest import tiny_config
@@ -66,6 +69,16 @@ def level_set_supervisor() -> GuideSupervisor:
     cfg = tiny_config(task=CARTPOLE, **{"supervisor.enabled": True}, **FAST)
     estimate, report = load_or_estimate(CARTPOLE, cfg.supervisor)
     rule = TakeoverRule(report["takeover_margin"], cfg.supervisor.release_margin)
+    return GuideSupervisor(estimate, resolve_guide(CARTPOLE), rule)
+
+
+@pytest.fixture(scope="module")
+def predicted_supervisor(level_set_supervisor: GuideSupervisor) -> GuideSupervisor:
+    """The same level set looked ahead on the model, judging actions (the default)."""
+    level_set = level_set_supervisor.estimate
+    assert isinstance(level_set, LevelSetEstimate)
+    estimate = PredictedLevelSet.of(model_problem(CARTPOLE), level_set, 100)
+    rule = TakeoverRule(0.1, 0.8, judge_action=True)
     return GuideSupervisor(estimate, resolve_guide(CARTPOLE), rule)
 
 
@@ -139,9 +152,10 @@ def collect_both(task_id, supervisor, supervise_evaluation, tmp_path, min_steps,
     return got, expected
 
 
-def test_a_worker_supervises_exactly_as_local_collection_does(level_set_supervisor, tmp_path):
+@pytest.mark.parametrize("which", ["level_set_supervisor", "predicted_supervisor"])
+def test_a_worker_supervises_exactly_as_local_collection_does(which, request, tmp_path):
     (train, evaluation), (local_train, local_eval) = collect_both(
-        CARTPOLE, level_set_supervisor, True, tmp_path, min_steps=300, test_set_size=3
+        CARTPOLE, request.getfixturevalue(which), True, tmp_path, min_steps=300, test_set_size=3
     )
     assert_same_supervised(train, local_train)
     assert_same_supervised(evaluation, local_eval)
@@ -206,6 +220,33 @@ def test_a_level_set_spec_round_trips_and_rebuilds_the_same_supervisor(level_set
     assert round_trip(assign(None, None)).supervisor_digest is None
 
 
+def test_a_looked_ahead_spec_carries_its_lookahead_and_judges_actions(predicted_supervisor):
+    spec = spec_of(predicted_supervisor, CARTPOLE)
+    assert spec.lookahead == 100
+    got = round_trip(assign(spec, spec.digest()))
+    assert got.supervisor == spec
+    assert got.supervisor is not None
+    rebuilt = build_supervisor(got.supervisor, CARTPOLE)
+    assert rebuilt.rule == predicted_supervisor.rule and rebuilt.rule.judge_action
+    assert isinstance(rebuilt.estimate, PredictedLevelSet) and rebuilt.estimate.horizon == 100
+    rng = np.random.default_rng(2)
+    obs = rng.uniform(-1, 1, (32, 4)) * [0.6, 0.4, 1.0, 2.0]
+    goal, action = np.zeros((32, 2)), rng.uniform(-1, 1, (32, 1))
+    ours, theirs = predicted_supervisor.estimate, rebuilt.estimate
+    np.testing.assert_array_equal(theirs.margin(obs, goal), ours.margin(obs, goal))
+    np.testing.assert_array_equal(
+        theirs.margin_after(obs, goal, action),
+        ours.margin_after(obs, goal, action),
+    )
+    # Another lookahead is another supervisor: workers cache by digest.
+    assert (
+        spec_of(
+            build_supervisor(dataclasses.replace(spec, lookahead=50), CARTPOLE), CARTPOLE
+        ).digest()
+        != spec.digest()
+    )
+
+
 def travelled(supervisor: GuideSupervisor, first_array: np.ndarray) -> GuideSupervisor:
     """The supervisor rebuilt from its spec after a frame's round trip, checked to carry
     ``first_array`` as raw bytes and to give the original's margins."""
@@ -248,6 +289,7 @@ def test_a_malformed_classifier_spec_is_refused_and_named():
         (_edit("threshold", "0.5"), "threshold is not a finite number"),
         (_edit("top", 0.0), "are not those of a 'classifier' spec"),
         (lambda h: h["supervisor"].pop("threshold"), "are not those of a 'classifier' spec"),
+        (_edit("judge_action", True), "a 'classifier' spec cannot judge actions"),
     ]
     for edit, message in header_cases:
         with pytest.raises(ProtocolError, match=message) as info:
@@ -307,6 +349,13 @@ MALFORMED = [
     (_edit("level_set.goal_to_state", [[1.0, 0.0]]), "goal_to_state has 2 columns, not 4"),
     (_edit("level_set.wrap_dims", [7]), "wrap_dims \\[7\\] is not a list of state dimensions"),
     (_edit("pickle", "gASVAAAA"), "are not those of a 'model' spec"),
+    (_edit("lookahead", -1), "lookahead -1 is not in 0..1000"),
+    (_edit("lookahead", 5000), "lookahead 5000 is not in 0..1000"),
+    (_edit("lookahead", 2.5), "lookahead 2.5 is not a whole number"),
+    (_edit("lookahead", True), "lookahead True is not a whole number"),
+    (_edit("judge_action", "yes"), "judge_action 'yes' is not true or false"),
+    (_edit("judge_action", None), "judge_action None is not true or false"),
+    (_edit("judge_action", True), "a 'model' spec with lookahead 0 cannot judge actions"),
     (lambda h: h.update(supervisor=[1, 2]), "the supervisor spec is not an object"),
     (lambda h: h.update(supervisor_digest=None), "a supervisor spec without its digest"),
 ]

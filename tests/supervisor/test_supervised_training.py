@@ -131,3 +131,30 @@ def test_supervisor_on_a_task_without_a_model_is_refused_before_anything_is_writ
 def test_margins_are_validated_when_the_config_is_built() -> None:
     with pytest.raises(ConfigError, match="takeover_margin must be below release_margin"):
         tiny_config(**{"supervisor.takeover_margin": 0.9, "supervisor.release_margin": 0.5})
+
+
+@pytest.mark.parametrize(
+    ("settings", "message"),
+    [
+        ({"supervisor.estimator": "classifier", "supervisor.judge": "action"},
+         "the classifier estimate cannot judge actions"),
+        ({"supervisor.lookahead": 0, "supervisor.judge": "action"},
+         "the level set alone \\(lookahead 0\\) cannot judge actions"),
+        ({"supervisor.lookahead": -1}, "lookahead"),
+    ],
+)  # fmt: skip
+def test_what_the_rule_judges_is_checked_when_the_config_is_built(settings, message) -> None:
+    with pytest.raises(ConfigError, match=message):
+        tiny_config(task="CartPoleGoal-v0", **settings)
+
+
+def test_by_default_the_looked_ahead_estimate_judges_actions_and_level_sets_states() -> None:
+    assert cartpole_config(True).supervisor.judges_action
+    assert (
+        not cartpole_config(True)
+        .with_overrides({"supervisor.lookahead": 0})
+        .supervisor.judges_action
+    )
+    value = tiny_config(**{"supervisor.estimator": "value"}).supervisor
+    assert not value.judges_action
+    assert value.model_copy(update={"judge": "action"}).judges_action

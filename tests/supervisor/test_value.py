@@ -55,3 +55,13 @@ def test_margin_is_one_at_the_top_and_zero_on_the_threshold() -> None:
     np.testing.assert_allclose(est.margin(obs, np.zeros((4, 1))), [1.0, 0.5, 0.0, -0.5])
     with pytest.raises(ValueError, match="must be below"):
         ValueEstimate(LinearValue(), StopGuide(), threshold=0.0)
+
+
+def test_an_action_is_judged_by_q_g_of_that_action() -> None:
+    """Q^G(s, a): doing ``a`` and then following the guide, against the same threshold."""
+    est = ValueEstimate(LinearValue(), StopGuide(), threshold=-4.0)
+    obs, goal = np.array([[2.0], [2.0], [1.0]]), np.zeros((3, 1))
+    # -|2| - |0| = -2 (the guide's own action: the state's margin), -|2| - |2| = -4, -1 - 4.
+    after = est.margin_after(obs, goal, np.array([[0.0], [2.0], [-4.0]]))
+    np.testing.assert_allclose(after, [0.5, 0.0, -0.25])
+    np.testing.assert_allclose(after[0], est.margin(obs[:1], goal[:1])[0])
