@@ -324,7 +324,7 @@ def cmd_roa_estimate(args: argparse.Namespace) -> int:
     print(f"estimating the region of attraction of the built-in guide on {args.task} ...")
     estimate, report = load_or_estimate(args.task, cfg)
     print(_describe_roa(report))
-    predicted = None
+    predicted, lookahead = None, None
     if cfg.lookahead > 0:
         predicted, lookahead = load_or_measure_predicted(args.task, cfg, estimate)
         print(_describe_lookahead(lookahead))
@@ -333,8 +333,9 @@ def cmd_roa_estimate(args: argparse.Namespace) -> int:
         takeovers = _takeover_errors(Path(args.run), args.task, estimate)
         print(f"{len(takeovers)} takeovers in {args.run}")
     out = plot_roa_slice(
-        problem, estimate, report, Path(args.output), takeovers=takeovers, predicted=predicted
-    )
+        problem, estimate, report, Path(args.output),
+        takeovers=takeovers, predicted=predicted, predicted_report=lookahead,
+    )  # fmt: skip
     print(f"wrote {out}")
     return 0
 

@@ -25,6 +25,7 @@ def plot_roa_slice(
     steps: int = 200,
     takeovers: np.ndarray | None = None,
     predicted: PredictedLevelSet | None = None,
+    predicted_report: dict[str, Any] | None = None,
 ) -> Path:
     """The slice at zero for the coordinates not plotted; ``takeovers`` (error states
     ``[K, n]`` where the guide took over in training) are drawn projected onto it; the
@@ -86,10 +87,10 @@ def plot_roa_slice(
     ax.set_ylim(-half[1], half[1])
     ax.set_xlabel("cart to goal (m)")
     ax.set_ylabel("pole angle (rad)")
-    ax.set_title(
-        f"RoA estimate, slice at zero rates; conservatism {report['conservatism']:.2f}",
-        fontsize=10,
-    )
+    title = f"RoA estimate, slice at zero rates; conservatism {report['conservatism']:.2f}"
+    if predicted_report is not None:
+        title += f" (level set), {predicted_report['conservatism']:.2f} (looked ahead)"
+    ax.set_title(title, fontsize=10)
     ax.legend(loc="upper right", fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()

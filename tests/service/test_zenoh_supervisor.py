@@ -267,7 +267,21 @@ def travelled(supervisor: GuideSupervisor, first_array: np.ndarray) -> GuideSupe
 
 def test_a_value_spec_travels_as_raw_arrays_and_rebuilds_the_same_margins():
     supervisor = value_supervisor()
-    travelled(supervisor, spec_of(supervisor, "FetchReach-v4").guide_q["w0"])
+    rebuilt = travelled(supervisor, spec_of(supervisor, "FetchReach-v4").guide_q["w0"])
+    assert not rebuilt.rule.judge_action
+    # Judging actions by Q^G(s, a) travels too, and gives the same margins after actions.
+    judging = GuideSupervisor(
+        supervisor.estimate, supervisor.guide, TakeoverRule(0.2, 0.5, judge_action=True)
+    )
+    rebuilt = travelled(judging, spec_of(judging, "FetchReach-v4").guide_q["w0"])
+    assert rebuilt.rule.judge_action
+    rng = np.random.default_rng(3)
+    obs, goal = rng.standard_normal((16, 10)), rng.standard_normal((16, 3))
+    action = rng.uniform(-1, 1, (16, 4))
+    np.testing.assert_array_equal(
+        rebuilt.estimate.margin_after(obs, goal, action),  # type: ignore[attr-defined]
+        judging.estimate.margin_after(obs, goal, action),  # type: ignore[attr-defined]
+    )
 
 
 def test_a_classifier_spec_travels_as_raw_arrays_and_rebuilds_the_same_margins():

@@ -11,7 +11,7 @@ import torch
 
 from agent.guide_q import GuideQ
 from controllers.guides import resolve_guide
-from service.jobs import start_run
+from service.jobs import DEFAULT_TAKEOVER_MARGIN, start_run
 from supervisor.value import ValueEstimate
 from tests.conftest import tiny_config
 
@@ -30,9 +30,10 @@ def own_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("SHEPHERD_CACHE", str(tmp_path / "cache"))
 
 
-def test_value_supervised_run_on_fetch_reach(tmp_path: Path) -> None:
+@pytest.mark.parametrize("judge", ["state", "action"])
+def test_value_supervised_run_on_fetch_reach(tmp_path: Path, judge: str) -> None:
     run = tmp_path / "run"
-    cfg = tiny_config(**SETTINGS)
+    cfg = tiny_config(**SETTINGS, **{"supervisor.judge": judge})
     trainer, _ = start_run(run, cfg)
     try:
         trainer.train()
@@ -50,7 +51,16 @@ def test_value_supervised_run_on_fetch_reach(tmp_path: Path) -> None:
         torch.load(run / "supervisor_guide_q.pt", weights_only=False), cfg, shape
     )
     estimate = ValueEstimate(qg, resolve_guide(cfg.task), report["threshold"])
-    recomputed = estimate.margin(episode.obs[:-1], episode.desired_goal)
-    np.testing.assert_allclose(episode.margin, recomputed, rtol=1e-4, atol=1e-5)
+    obs, goal = episode.obs[:-1], episode.desired_goal
+    if judge == "state":
+        recomputed = estimate.margin(obs, goal)
+        np.testing.assert_allclose(episode.margin, recomputed, rtol=1e-4, atol=1e-5)
+    else:
+        # Where the learner acted, the margin recorded is Q^G's of the action it applied.
+        mine = ~episode.guide_acted
+        assert mine.any()
+        recomputed = estimate.margin_after(obs[mine], goal[mine], episode.actions[mine])
+        np.testing.assert_allclose(episode.margin[mine], recomputed, rtol=1e-4, atol=1e-5)
+        assert (episode.margin[mine] >= DEFAULT_TAKEOVER_MARGIN).all()  # or it took over
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert all("takeover_fraction" in r and "safety_violations" in r for r in rows)
