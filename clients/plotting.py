@@ -98,10 +98,13 @@ def plot_safety(run_dirs: list[Path], out: Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 3, figsize=(14, 3.6))
-    for path in run_dirs:
-        run = RunDirectory.open(path)
+    runs = [RunDirectory.open(path) for path in run_dirs]
+    several_seeds = len({run.load_config().seed for run in runs}) > 1
+    for run in runs:
         cfg = run.load_config()
         label = f"{cfg.method}, supervisor {'on' if cfg.supervisor.enabled else 'off'}"
+        if several_seeds:
+            label += f", seed {cfg.seed}"
         metrics = run.read_metrics()
         evals = [
             r for r in metrics if r.get("kind") == "eval" and r.get("success_rate") is not None
