@@ -38,8 +38,9 @@ class Episode:
     takeover: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     """``[T]``: True on the steps where control passed from the learner to the guide."""
     margin: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
-    """``[T]``: the supervisor's estimate margin of the state each action was taken in;
-    NaN without a supervisor."""
+    """``[T]``: the margin the supervisor decided on: of the state each action was taken
+    in, or, where its rule judges actions, of where the learner's proposed action leads
+    (on the steps the guide held control, the state's); NaN without a supervisor."""
     unsafe: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     """``[T]``: the task's own unsafe predicate after each step (never the estimate's)."""
 

@@ -48,8 +48,9 @@ class Decision(NamedTuple):
     takeover: bool
     """True on the step where control passed from the learner to the guide."""
     margin: float
-    """The estimator's margin of the state: 1 deep inside the estimated region of
-    attraction, 0 on its boundary, negative outside."""
+    """The margin decided on: 1 deep inside the estimated region of attraction, 0 on its
+    boundary, negative outside; of the state, or, for a rule that judges actions, of the
+    state the proposed action leads to (unless the guide held control)."""
 
 
 class Supervisor(Protocol):
