@@ -71,20 +71,17 @@ class PredictedLevelSet:
         predict = ca.Function("predicted_margin", [e], [margin])
         return cls(level_set, horizon, predict, problem.open_loop)
 
-    def _errors(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        return self.level_set.error(obs, goal)
-
     def _predicted(self, errors: np.ndarray) -> np.ndarray:
         if len(errors) == 1:  # the supervisor's call, every step: no map to build
             return np.array([float(self.predict(errors[0]))])
         return np.asarray(self.predict.map(len(errors))(errors.T), np.float64).ravel()
 
     def margin(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        return self._predicted(self._errors(obs, goal))
+        return self._predicted(self.level_set.error(obs, goal))
 
     def margin_after(self, obs: np.ndarray, goal: np.ndarray, action: np.ndarray) -> np.ndarray:
         """The margin of the state the model predicts after ``action`` (batched)."""
-        errors = self._errors(obs, goal)
+        errors = self.level_set.error(obs, goal)
         actions = np.asarray(action, np.float64).reshape(len(errors), -1)
         if len(errors) == 1:
             nxt = np.asarray(self.step(errors[0], actions[0]), np.float64).T
@@ -109,13 +106,12 @@ def measure_predicted(
     rng = np.random.default_rng(seed)
     box = rng.uniform(-1.0, 1.0, (samples, len(problem.safe_bounds))) * problem.sample_box
     paths = problem.simulate(box, horizon)
+    safe = ~problem.unsafe(paths).any(axis=1)
     settled = np.abs(paths[:, -1]).max(axis=1) <= problem.settle_tolerance
-    recovered = settled & ~problem.unsafe(paths).any(axis=1)
+    recovered = settled & safe
     # Recovered but slow: still converging at the horizon, never unsafe, inside the level
     # set at its end, which is invariant. The settle tolerance calls these unrecovered.
-    converging = ~problem.unsafe(paths).any(axis=1) & (
-        predicted.level_set.value(paths[:, -1]) <= predicted.level_set.level
-    )
+    converging = safe & (predicted.level_set.value(paths[:, -1]) <= predicted.level_set.level)
     goal = np.zeros((samples, predicted.level_set.goal_to_state.shape[0]))
     inside = predicted.margin(box, goal) >= 0.0
     inside_level_set = predicted.level_set.margin(box, goal) >= 0.0

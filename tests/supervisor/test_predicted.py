@@ -94,8 +94,8 @@ def test_the_rule_judging_actions_lets_through_what_the_guide_can_still_recover(
 
     est = predicted(4)
     sup = GuideSupervisor(est, Guide(), TakeoverRule(0.1, 0.8, judge_action=True))
-    # At 3 (outside the level set, yet recoverable), a push away to 4.6 is still
-    # recoverable within 4 steps? 4.6 -> 4.52 -> 4.42 -> 4.31 -> 4.17: no, outside: taken over.
+    # At 3 (outside the level set, yet recoverable), a push away leads to 4.6, from which
+    # four guide steps reach only 4.52, 4.42, 4.31, 4.17: outside, so the guide takes over.
     d = sup.decide(np.array([3.0]), np.zeros(1), np.array([1.0], np.float32))
     assert d.guide_acted and d.takeover
     assert d.action[0] == pytest.approx(-1.0)
