@@ -177,6 +177,25 @@ def fit_guide_q(
     return qg, losses
 
 
+VALUE_TAIL_TOLERANCE = 0.5
+"""The largest discounted return (in reward units) that a quality rollout may leave out."""
+
+
+def value_horizon(
+    gamma: float, reward_bound: float = 1.0, tol: float = VALUE_TAIL_TOLERANCE
+) -> int:
+    """Steps after which the discounted tail ``gamma^H * r_max / (1 - gamma)`` is below ``tol``.
+
+    The TD targets bootstrap through the task's time limit (a truncation is not an end),
+    so Q^G predicts the return over an unbounded horizon: 228 steps for gamma 0.98. A
+    return cut at the time limit (50 steps for Fetch) would leave out up to
+    ``-gamma^50 / (1 - gamma) = -18.2`` for every pair the guide has not solved by then.
+    """
+    if not 0.0 < gamma < 1.0:
+        raise ValueError(f"gamma must lie in (0, 1), not {gamma}")
+    return max(1, int(np.ceil(np.log(tol * (1.0 - gamma) / reward_bound) / np.log(gamma))))
+
+
 @dataclass(frozen=True)
 class GuideQQuality:
     """Predicted V^G(s0) = Q^G(s0, a_G(s0)) against the guide's Monte-Carlo return."""
@@ -192,6 +211,8 @@ class GuideQQuality:
 def guide_q_quality(
     qg: GuideQ, guide: Actor, test_episodes: list[Episode], gamma: float
 ) -> GuideQQuality:
+    """Compares against each episode's whole discounted return: run the episodes over
+    ``value_horizon(gamma)`` steps, past the task's time limit, for a like-for-like figure."""
     obs0 = np.stack([e.obs[0] for e in test_episodes])
     goal0 = np.stack([e.desired_goal[0] for e in test_episodes])
     predicted = qg.q(obs0, goal0, np.asarray(guide.act(obs0, goal0), np.float32)).numpy()

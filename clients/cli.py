@@ -190,10 +190,12 @@ def _train_with_progress(trainer: Trainer, resumed: bool, run_dir: Path, quiet: 
     report_path = run_dir / "guide_q.json"
     if report_path.exists():
         r = json.loads(report_path.read_text())
+        seconds = r["gather_seconds"] + r["fit_seconds"] + r.get("quality_seconds", 0.0)
+        over = f" over {r['v0_horizon']} steps" if r.get("v0_horizon") else ""
         print(f"Q^G ({r['cache']}): fitted on {r['env_steps']} guide env steps in "
-              f"{r['gather_seconds'] + r['fit_seconds']:.0f} s (not counted in the run's env "
-              f"steps); V^G(s0) error {r['v0_mean_error']:+.2f}, correlation "
-              f"{r['v0_correlation']:.2f} with the guide's returns")  # fmt: skip
+              f"{seconds:.0f} s (not counted in the run's env steps); V^G(s0) error "
+              f"{r['v0_mean_error']:+.2f}, correlation {r['v0_correlation']:.2f} with the "
+              f"guide's discounted returns{over}")  # fmt: skip
     roa_path = run_dir / "roa.json"
     if cfg.supervisor.enabled and roa_path.exists():
         roa = json.loads(roa_path.read_text())

@@ -63,9 +63,9 @@ class GymTask:
     Actions arrive in ``[-1, 1]`` and are scaled to the environment's action box.
     """
 
-    def __init__(self, env_id: str) -> None:
+    def __init__(self, env_id: str, max_episode_steps: int | None = None) -> None:
         self.env_id = env_id
-        self.env = make_env(env_id)
+        self.env = make_env(env_id, max_episode_steps)
         space = self.env.observation_space
         self.goal_conditioned = isinstance(space, gym.spaces.Dict)
         action_space = self.env.action_space
@@ -140,8 +140,11 @@ def _sparse_reward(task: GymTask) -> bool:
     return bool(np.all(np.isin(rewards, (-1.0, 0.0))))
 
 
-def make_env(env_id: str) -> gym.Env:
-    """``gym.make(env_id)`` with Shepherd's checks: a clear error for unknown ids."""
+def make_env(env_id: str, max_episode_steps: int | None = None) -> gym.Env:
+    """``gym.make(env_id)`` with Shepherd's checks: a clear error for unknown ids.
+
+    ``max_episode_steps`` replaces the task's own time limit (None keeps it).
+    """
     cartpole.register()  # Shepherd's own tasks
     if env_id not in gym.registry:  # the robotics ids exist once gymnasium_robotics is loaded
         _register_robotics()
@@ -150,7 +153,7 @@ def make_env(env_id: str) -> gym.Env:
         hint = f"; did you mean {', '.join(close)}?" if close else ""
         raise UnknownTaskError(f"unknown task '{env_id}'{hint}")
     try:
-        env = gym.make(env_id, disable_env_checker=True)
+        env = gym.make(env_id, disable_env_checker=True, max_episode_steps=max_episode_steps)
     except Exception as exc:  # a registered id whose dependencies are missing, for example
         raise UnknownTaskError(f"task '{env_id}' could not be created: {exc}") from None
     space = env.observation_space

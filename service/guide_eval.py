@@ -19,7 +19,8 @@ class GuideReport:
     success_rate: float
     mean_return: float
     discounted_return: float
-    """Mean of sum_t gamma^t r_t from the initial states: what V^G(s0) should predict."""
+    """Mean of sum_t gamma^t r_t from the initial states, over the task's time limit. V^G(s0)
+    predicts the return past the limit; Q^G's quality report runs the guide that far."""
 
 
 def evaluate_guide(

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from agent.config import ExplorationConfig, TrainConfig
-from agent.guide_q import GuideQ, fit_guide_q, guide_q_quality
+from agent.guide_q import GuideQ, fit_guide_q, guide_q_quality, value_horizon
 from agent.rollout import episode_seeds, run_episode
 from controllers.guides import Guide
 from controllers.protocols import TaskShape
@@ -65,6 +65,40 @@ def _gather(task: GymTask, guide: Guide, cfg: TrainConfig) -> list:
     return episodes
 
 
+def _quality(task: GymTask, shape: TaskShape, guide: Guide, qg: GuideQ, cfg: TrainConfig) -> dict:
+    """The guide's test success, and V^G(s0) against its return over the horizon Q^G predicts.
+
+    The success rate is over the task's own time limit, as every other test figure. The
+    returns come from the same test pairs run past that limit (``value_horizon``): the TD
+    targets bootstrap through the limit, and a return cut there reads as a bias of up to
+    -18 per unsolved pair (gamma 0.98, Fetch's 50 steps) that Q^G does not have.
+    """
+    seeds = fixed_test_seeds(cfg.schedule.test_set_size)
+    test = [run_episode(task, guide, episode_id=-1 - i, reset_seed=s) for i, s in enumerate(seeds)]
+    limit = task.env.spec.max_episode_steps if task.env.spec is not None else None
+    bound = max(map(abs, shape.reward_range)) if shape.reward_range else 1.0
+    horizon = value_horizon(cfg.td3.gamma, bound or 1.0)
+    long = test  # no time limit, or one past the horizon: the test episodes are long enough
+    if limit is not None and limit < horizon:
+        long_task = GymTask(cfg.task, max_episode_steps=horizon)
+        long = [run_episode(long_task, guide, episode_id=-1 - i, reset_seed=s)
+                for i, s in enumerate(seeds)]  # fmt: skip
+        long_task.env.close()
+    quality = guide_q_quality(qg, guide, long, cfg.td3.gamma)
+    return {
+        "guide_test_success": float(np.mean([e.success for e in test])),
+        "v0_horizon": horizon if long is not test else limit,
+        **{f"v0_{k}": v for k, v in asdict(quality).items()},
+    }
+
+
+def _store(path: Path, qg: GuideQ, report: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    torch.save({"guide_q": qg.state_dict(), "report": report}, tmp)
+    os.replace(tmp, path)
+
+
 def load_or_fit(
     cfg: TrainConfig, task: GymTask, shape: TaskShape, guide: Guide
 ) -> tuple[GuideQ, dict[str, Any]]:
@@ -73,27 +107,24 @@ def load_or_fit(
     if path.exists():
         stored = torch.load(path, weights_only=False)
         qg = GuideQ.from_state_dict(stored["guide_q"], cfg, shape)
-        return qg, {**stored["report"], "cache": "hit", "cache_path": str(path)}
+        report = stored["report"]
+        if "v0_horizon" not in report:  # stored before the returns ran past the time limit
+            report = {**report, **_quality(task, shape, guide, qg, cfg)}
+            _store(path, qg, report)
+        return qg, {**report, "cache": "hit", "cache_path": str(path)}
     started = time.perf_counter()
     episodes = _gather(task, guide, cfg)
     gathered = time.perf_counter()
     qg, losses = fit_guide_q(cfg, shape, guide, episodes, cfg.guidance.qg_gradient_steps, cfg.seed)
     fitted = time.perf_counter()
-    test = [
-        run_episode(task, guide, episode_id=-1 - i, reset_seed=s)
-        for i, s in enumerate(fixed_test_seeds(cfg.schedule.test_set_size))
-    ]
-    quality = guide_q_quality(qg, guide, test, cfg.td3.gamma)
+    quality = _quality(task, shape, guide, qg, cfg)
     report = {
         "env_steps": int(sum(len(e) for e in episodes)),
         "gather_seconds": round(gathered - started, 1),
         "fit_seconds": round(fitted - gathered, 1),
+        "quality_seconds": round(time.perf_counter() - fitted, 1),
         "final_loss": float(np.mean(losses[-10:])) if losses else None,
-        "guide_test_success": float(np.mean([e.success for e in test])),
-        **{f"v0_{k}": v for k, v in asdict(quality).items()},
+        **quality,
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    torch.save({"guide_q": qg.state_dict(), "report": report}, tmp)
-    os.replace(tmp, path)
+    _store(path, qg, report)
     return qg, {**report, "cache": "miss", "cache_path": str(path)}

@@ -78,7 +78,7 @@ def load_or_estimate(env_id: str, cfg: SupervisorConfig) -> tuple[LevelSetEstima
     estimate, report = estimate_level_set(problem, settings)
     data = {"estimate": estimate.to_json(), "report": asdict(report)}
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
     tmp.write_text(json.dumps(data, indent=2))
     os.replace(tmp, path)
     return estimate, {**data["report"], "cache": "miss", "cache_path": str(path)}
@@ -97,7 +97,7 @@ def load_or_measure_predicted(
         return predicted, {**json.loads(path.read_text()), "cache": "hit"}
     report = measure_predicted(problem, predicted, samples=cfg.conservatism_samples)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
     tmp.write_text(json.dumps(report, indent=2))
     os.replace(tmp, path)
     return predicted, {**report, "cache": "miss"}
@@ -177,7 +177,7 @@ def calibrate_value(
         "seconds": round(time.perf_counter() - started, 1),
     }
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
     tmp.write_text(json.dumps(report, indent=2))
     os.replace(tmp, path)
     return {**report, "cache": "miss", "cache_path": str(path)}
@@ -208,7 +208,7 @@ def classifier_key(cfg: TrainConfig, guide: Guide) -> str:
 
 
 def save_classifier(path: Path, net: LogisticMLP) -> None:
-    tmp = path.with_suffix(".tmp.npz")
+    tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
     arrays: dict[str, Any] = net.to_arrays()  # Any: savez's keywords include a bool
     np.savez(tmp, **arrays)
     os.replace(tmp, path)
@@ -261,7 +261,7 @@ def calibrate_classifier(
     }
     cache_dir().mkdir(parents=True, exist_ok=True)
     save_classifier(weights_path, estimate.net)
-    tmp = report_path.with_suffix(".tmp")
+    tmp = report_path.with_suffix(f".{os.getpid()}.tmp")
     tmp.write_text(json.dumps(report, indent=2))
     os.replace(tmp, report_path)
     return estimate, {**report, "cache": "miss", "cache_path": str(report_path)}

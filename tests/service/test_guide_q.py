@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 import torch
 
+from agent.guide_q import value_horizon
 from agent.learner import Learner
-from controllers.guides import resolve_guide
+from controllers.guides import Guide, resolve_guide
 from controllers.tasks import GymTask
 from service.guide_q_store import cache_key, load_or_fit
 from service.jobs import start_run
@@ -31,6 +32,14 @@ def test_guide_q_is_cached_by_what_it_depends_on(cache):
     assert report2["cache"] == "hit"
     for a, b in zip(first.critic.parameters(), again.critic.parameters(), strict=True):
         assert torch.equal(a, b)
+    # a report stored before the returns ran past the time limit is brought up to date
+    (stored_path,) = (cache / "guide_q").glob("*.pt")
+    stored = torch.load(stored_path, weights_only=False)
+    stored["report"] = {k: v for k, v in stored["report"].items() if k != "v0_horizon"}
+    torch.save(stored, stored_path)
+    _, report3 = load_or_fit(cfg, task, shape, guide)
+    assert report3["cache"] == "hit" and report3["v0_horizon"] == 228
+    assert torch.load(stored_path, weights_only=False)["report"]["v0_horizon"] == 228
     other_seed = cfg.with_overrides({"seed": 1})
     assert cache_key(other_seed, guide) != cache_key(cfg, guide)
     assert len(list((cache / "guide_q").glob("*.pt"))) == 1
@@ -45,6 +54,30 @@ def test_guide_q_predicts_the_guides_returns_on_reach(cache):
     assert report["guide_test_success"] == 1.0
     assert abs(report["v0_mean_error"]) < 2.0
     assert -10.0 < report["v0_predicted_mean"] < 0.0
+    assert report["v0_horizon"] == 228 and report["quality_seconds"] >= 0
+
+
+def test_value_horizon_leaves_out_less_than_the_tolerance():
+    # 0.98^228 / 0.02 = 0.499 <= 0.5 < 0.98^227 / 0.02 = 0.510
+    assert value_horizon(0.98) == 228
+    assert value_horizon(0.5, reward_bound=1.0, tol=0.5) == 2  # 0.5^2 / 0.5 = 0.5
+    assert value_horizon(0.98, reward_bound=2.0) == 263  # twice the reward, twice the tail
+    with pytest.raises(ValueError, match="gamma"):
+        value_horizon(1.0)
+
+
+def test_the_guides_returns_run_past_the_time_limit(cache):
+    """Q^G's TD targets bootstrap through FetchReach's 50-step limit, so V^G(s0) of a guide
+    that never reaches the goal is -1/(1-gamma) = -50, not the -31.8 of 50 steps. The
+    report's returns must cover the horizon Q^G predicts, or it shows a bias Q^G lacks."""
+    cfg = tiny_config(method="qfilter", **{**QG_TINY, "schedule.test_set_size": 5})
+    task = GymTask(cfg.task)
+    still = Guide("still", lambda obs, goal: np.zeros((len(obs), 4), np.float32))
+    _, report = load_or_fit(cfg, task, task.info().shape, still)
+    assert report["guide_test_success"] == 0.0
+    # every pair unsolved for 228 steps: -(1 - 0.98^228) / 0.02 = -49.5
+    assert report["v0_actual_mean"] == pytest.approx(-(1 - 0.98**228) / 0.02, abs=1e-3)
+    assert GymTask(cfg.task).env.spec.max_episode_steps == 50  # the task itself is unchanged
 
 
 def test_qfilter_learner_starts_from_q_g_and_filters_with_it(cache):
