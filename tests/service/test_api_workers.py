@@ -123,7 +123,9 @@ def test_a_remote_worker_joins_a_job_through_the_services_router(tmp_path, monke
             wait_for("the router's restart", lambda: router.restarts == 1)
             # Its token went with the router, through no fault of its own: it gets work again
             # (status.json may lag the kill by half a second: the margin of 3).
-            before = remote_worked(0)["episodes"] if remote_worked(0) else joined["episodes"]
+            # Read once: the worker may show as not live for a moment while the router restarts.
+            listed = {w["worker_id"]: w for w in simulators(http, job["id"])}.get("remote1")
+            before = max(joined["episodes"], listed["episodes"] if listed else 0)
             wait_for("the remote worker after the restart", lambda: remote_worked(before + 3))
 
             assert http.post(f"/jobs/{job['id']}/stop").status_code == 200
