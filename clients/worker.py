@@ -27,6 +27,7 @@ from agent.config import ExplorationConfig
 from agent.policy import PolicySnapshot
 from agent.rollout import episode_seeds, run_episode
 from service.protocol import (
+    LEARNER_GRACE_LEASES,
     POLICY_CACHE_SIZE,
     SUPERVISOR_CACHE_SIZE,
     Assign,
@@ -188,6 +189,47 @@ class Worker:
         return supervisor
 
 
+class LearnerWatch:
+    """Whether the job's learner is still there, from its liveliness token. A Stop can be
+    lost (the learner killed, or its message dropped while a router restarts); without
+    this a remote worker would then serve a finished job for ever."""
+
+    def __init__(self, grace_s: float) -> None:
+        self.grace_s = grace_s
+        self.seen = False
+        self._gone_since: float | None = None
+        self._lock = threading.Lock()
+
+    def on_sample(self, sample: Any) -> None:
+        import zenoh
+
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                if self._gone_since is not None:
+                    log.info("the learner is back")
+                self.seen, self._gone_since = True, None
+            elif self._gone_since is None:
+                log.info("the learner's token went away; ending in %.0f s unless it returns",
+                         self.grace_s)  # fmt: skip
+                self._gone_since = time.monotonic()
+
+    def heard(self) -> None:
+        """A message from the learner: it is there, whatever its token last said."""
+        with self._lock:
+            if self._gone_since is not None:
+                self._gone_since = time.monotonic()
+
+    def gone_for(self) -> float:
+        """Seconds the learner has been gone after it was seen; 0 while it is there."""
+        with self._lock:
+            if not self.seen or self._gone_since is None:
+                return 0.0
+            return time.monotonic() - self._gone_since
+
+    def gone(self) -> bool:
+        return self.gone_for() > self.grace_s
+
+
 def _beat(worker: Worker, stop: threading.Event) -> None:
     """Heartbeats from their own thread, so that a long episode does not look like a
     dead worker; a stopped process (SIGSTOP) stops these too, and its lease runs out."""
@@ -248,6 +290,10 @@ def serve(
             session.declare_subscriber(keys.control, worker.on_sample),
         ]
         alive = session.liveliness().declare_token(keys.alive(worker_id))
+        learner = LearnerWatch(LEARNER_GRACE_LEASES * lease_s)
+        subscriptions.append(
+            session.liveliness().declare_subscriber(keys.learner, learner.on_sample, history=True)
+        )
         worker.heartbeat()
         beats = threading.Thread(target=_beat, args=(worker, stop), daemon=True, name="heartbeat")
         beats.start()
@@ -257,11 +303,16 @@ def serve(
                 if _orphaned(parent_pid):
                     log.info("the learner that spawned this worker is gone")
                     break
+                if learner.gone():
+                    log.info("the learner has been gone for %.0f s; ending", learner.gone_for())
+                    break
                 try:
                     key, data = worker.inbox.get(timeout=0.5)
                 except queue.Empty:
                     continue
                 message = worker.receive(key, data)
+                if message is not None:
+                    learner.heard()
                 if isinstance(message, Stop):
                     log.info("the learner ended the job")
                     break

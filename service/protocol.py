@@ -19,7 +19,9 @@ Key expressions, under one job's namespace ``shepherd/<job>``:
 - ``worker/<id>``: each worker's liveliness token;
 - ``worker/<id>/work``: the learner's ``Assign`` messages to that worker;
 - ``from/<id>``: a worker's ``EpisodeResult``, ``Heartbeat`` and ``Failure`` messages;
-- ``control``: the learner's ``Stop`` to every worker when the job ends.
+- ``control``: the learner's ``Stop`` to every worker when the job ends;
+- ``learner``: the learner's liveliness token: a worker whose learner has been gone for
+  ``LEARNER_GRACE_LEASES`` leases ends by itself, in case the ``Stop`` never came.
 """
 
 from __future__ import annotations
@@ -61,6 +63,10 @@ ALLOWED_DTYPES = frozenset(
 """Plain numeric dtypes only: an object dtype in a frame could not be read without pickle."""
 POLICY_CACHE_SIZE = 4
 """Policies a worker keeps by digest; the learner resends one a worker may have dropped."""
+
+LEARNER_GRACE_LEASES = 4
+"""Leases a worker waits for a learner whose liveliness token went away (killed, or its
+``Stop`` lost) before it ends: long enough for a restarted router to bring the token back."""
 SUPERVISOR_CACHE_SIZE = 2
 """Supervisors a worker keeps built, by digest (a job has one)."""
 
@@ -118,6 +124,10 @@ class JobKeys:
     @property
     def control(self) -> str:
         return f"{self.root}/control"
+
+    @property
+    def learner(self) -> str:
+        return f"{self.root}/learner"
 
     def worker_of(self, key: str, prefix: str) -> str | None:
         """The worker id in ``<root>/<prefix>/<id>``, or None for any other key."""

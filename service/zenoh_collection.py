@@ -235,6 +235,7 @@ class ZenohCollector:
                     self.keys.alive_all, self._on_alive, history=True
                 ),
             ]
+            self._learner_token = self._session.liveliness().declare_token(self.keys.learner)
             self._thread = threading.Thread(target=self._loop, daemon=True, name="dispatcher")
             self._thread.start()
             with self._lock:

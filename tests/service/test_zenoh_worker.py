@@ -234,3 +234,38 @@ def test_an_episode_sent_twice_is_stored_once(tmp_path):
     assert [e.episode_id for e in episodes] == list(range(6))
     assert report["episodes_by_worker"] == {"twice": 6}
     assert sum(report["discarded"].values()) == 6  # duplicates, or copies after the round
+
+
+def test_a_worker_whose_learner_vanishes_without_a_stop_ends_by_itself(tmp_path):
+    """A learner killed before its Stop (or a Stop lost in a router's restart) must not
+    leave a remote worker serving a finished job for ever: the learner's liveliness token
+    goes, and the worker ends LEARNER_GRACE_LEASES leases later (2 s at a 0.5 s lease)."""
+    import zenoh
+
+    from service.protocol import JobKeys, zenoh_config
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    token = JobToken.new()
+    token_file = token.write(tmp_path / "job.token")
+    keys = JobKeys(token.job)
+    learner = zenoh.open(zenoh_config("peer", listen=[endpoint], lease_s=0.5))
+    try:
+        present = learner.liveliness().declare_token(keys.learner)
+        worker = subprocess.Popen(
+            [sys.executable, "-m", "clients.worker", "--connect", endpoint, "--token-file",
+             str(token_file), "--worker-id", "w1", "--lease", "0.5"], env=ENV,
+        )  # fmt: skip
+        try:
+            deadline = time.monotonic() + 60
+            while not list(learner.liveliness().get(keys.alive("w1"), timeout=1.0)):
+                assert time.monotonic() < deadline, "the worker never came up"
+                time.sleep(0.2)
+            time.sleep(3.0)  # past the grace: while the learner's token is there, it stays
+            assert worker.poll() is None
+            present.undeclare()  # the learner goes without a word
+            assert worker.wait(timeout=30) == 0
+        finally:
+            worker.kill()
+            worker.wait(timeout=10)
+    finally:
+        learner.close()
