@@ -10,7 +10,9 @@ import argparse
 import json
 import os
 import re
+import signal
 import sys
+import threading
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -88,6 +90,11 @@ def _read_config(source: str) -> dict[str, Any]:
 def cmd_train(args: argparse.Namespace) -> int:
     from service.jobs import DEFAULT_JOB, start_run
 
+    if threading.current_thread() is threading.main_thread():
+        # SIGINT is how the service and `shepherd experiment` stop a run, the checkpoint
+        # kept. A process started in the background of a non-interactive shell inherits
+        # SIGINT ignored, and Python then raises no KeyboardInterrupt: take it back.
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     overrides = _train_overrides(args)
     if args.resume is not None:
         if args.run_dir is not None:

@@ -162,6 +162,34 @@ def test_sigkilled_run_resumes_to_the_same_metrics(tmp_path):
     assert learning(killed) == learning(tmp_path / "full")
 
 
+def test_sigint_stops_a_run_started_with_sigint_ignored(tmp_path):
+    """`cmd &` in a script starts the process with SIGINT ignored; the service and the
+    grid still stop its runs with SIGINT, and the run must end with its checkpoint."""
+    import signal
+    import time
+
+    run = tmp_path / "bg"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "clients.cli", "train", "--task", "FetchReach-v4",
+         "--steps", "100000", *TINY[4:], "--set", "schedule.checkpoint_every=200",
+         "--run-dir", str(run)],
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+        stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 300
+        while not (run / "checkpoint.pt").exists():
+            assert time.monotonic() < deadline and proc.poll() is None, "no checkpoint"
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted; continue with 'shepherd train --resume RUN_DIR'" in err
+    assert 0 < RunDirectory.open(run).load_checkpoint()["counters"]["env_steps"] < 100000
+
+
 def test_guide_eval_prints_the_success_rate(capsys):
     assert main(["guide", "eval", "--task", "FetchPickAndPlace-v4", "--episodes", "5"]) == 0
     out = capsys.readouterr().out
