@@ -63,12 +63,12 @@ ALLOWED_DTYPES = frozenset(
 """Plain numeric dtypes only: an object dtype in a frame could not be read without pickle."""
 POLICY_CACHE_SIZE = 4
 """Policies a worker keeps by digest; the learner resends one a worker may have dropped."""
+SUPERVISOR_CACHE_SIZE = 2
+"""Supervisors a worker keeps built, by digest (a job has one)."""
 
 LEARNER_GRACE_LEASES = 4
 """Leases a worker waits for a learner whose liveliness token went away (killed, or its
 ``Stop`` lost) before it ends: long enough for a restarted router to bring the token back."""
-SUPERVISOR_CACHE_SIZE = 2
-"""Supervisors a worker keeps built, by digest (a job has one)."""
 
 log = logging.getLogger(__name__)
 
