@@ -10,7 +10,16 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+from agent import guidance
 
 
 class ConfigError(ValueError):
@@ -298,17 +307,20 @@ class SupervisorConfig(_Frozen):
         return self
 
 
+def _method_help() -> str:
+    return f"Guidance, a BC filter of agent.guidance: {guidance.describe_methods()}."
+
+
+def _method_schema(schema: dict[str, Any]) -> None:
+    """The methods registered when the schema is generated: an enum, and their help."""
+    schema.update(enum=list(guidance.method_names()), description=_method_help())
+
+
 class TrainConfig(_Frozen):
     """One training run: task, method, budget, seed and every component's settings."""
 
     task: str = Field("FetchReach-v4", min_length=1, description="Gymnasium environment id.")
-    method: Literal["none", "linear", "naive", "qfilter"] = Field(
-        "none",
-        description="Guidance: 'none' is plain TD3 + HER; 'linear' always imitates the guide "
-        "with a linearly decaying weight; 'naive' imitates where the learner's Q1 prefers "
-        "the guide's action (Nair et al. 2018); 'qfilter' (the paper) imitates where the "
-        "guide's own fitted Q^G prefers it.",
-    )
+    method: str = Field("none", description=_method_help(), json_schema_extra=_method_schema)
     steps: int = Field(10_000, ge=1, description="Total environment steps of the run.")
     seed: int = Field(0, ge=0, description="Seeds networks, replay sampling and training episodes.")
     torch_threads: int = Field(
@@ -325,15 +337,21 @@ class TrainConfig(_Frozen):
     guidance: GuidanceConfig = Field(default_factory=GuidanceConfig)
     supervisor: SupervisorConfig = Field(default_factory=SupervisorConfig)
 
+    @field_validator("method")
+    @classmethod
+    def _registered_method(cls, method: str) -> str:
+        guidance.filter_of(method)  # an unknown one raises, listing the registered ones
+        return method
+
     @property
     def uses_guide_q(self) -> bool:
         """Whether the run needs Q^G: for the filter, or to initialise its critics."""
-        return self.method == "qfilter" or self.init_critic_from_qg
+        return guidance.filter_of(self.method).needs_guide_q or self.init_critic_from_qg
 
     @property
     def init_critic_from_qg(self) -> bool:
         flag = self.guidance.init_critic_from_qg
-        return self.method == "qfilter" if flag is None else flag
+        return guidance.filter_of(self.method).init_critic_from_qg if flag is None else flag
 
     @classmethod
     def build(cls, data: dict[str, Any]) -> TrainConfig:

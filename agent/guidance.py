@@ -1,41 +1,192 @@
-"""The behaviour-cloning term of Bøhn et al. (Sec. III-B) and its filters, as pure functions.
+"""The behaviour-cloning filters of Bøhn et al. (Sec. III-B): one registry, method name -> filter.
 
-    L_BC = sum_i ||a_G(s_i) - pi(s_i)||_2 * 1[filter_i]        (summed over the batch)
+    L_BC = sum_i ||a_G(s_i) - pi(s_i)||_2 * 1[reference_i > Q1(s_i, pi(s_i))]
 
-added to the actor loss with weight ``bc_weight`` (paper: 2). Filters:
+added to the actor loss with a weight (paper: 2). A filter says what the indicator
+compares against (its reference; none means the indicator is 1), how the weight
+changes over a run, and what else the run needs (a guide, Q^G). The methods:
 
-- ``always`` (method ``linear``): the indicator is 1; the weight decays linearly to 0.
-- ``naive`` (Nair et al. 2018): ``Q1(s, a_G) > Q1(s, pi(s))`` with the learner's critic.
-- ``qfilter`` (the paper): ``Q^G(s, a_G) > Q1(s, pi(s))`` with the guide's own Q-function.
+- ``none``: plain TD3 + HER; no guide, no BC term.
+- ``linear``: no reference (always imitate); the weight decays linearly to 0.
+- ``naive`` (Nair et al. 2018): the learner's own ``Q1(s, a_G)``.
+- ``qfilter`` (the paper): the guide's own fitted ``Q^G(s, a_G)``.
 
-Ties count as false: the guide must be strictly better to be imitated.
+Everything else (config validation, the learner, the experiment grid, the figures)
+asks this registry; a new filter is one ``register_filter`` call. The tensor formulas
+(the indicator, the BC loss) are in ``agent.td3``: this module imports no torch, so
+a config can be validated where torch is not loaded (the service, simulator workers).
 """
 
 from __future__ import annotations
 
-from typing import Literal
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
-import torch
+if TYPE_CHECKING:
+    import torch
 
-Filter = Literal["always", "naive", "qfilter"]
+    from agent.config import GuidanceConfig
+    from agent.td3 import BCInputs
 
-FILTER_OF_METHOD: dict[str, Filter] = {"linear": "always", "naive": "naive", "qfilter": "qfilter"}
+Reference = Callable[["BCInputs"], "torch.Tensor | None"]
+"""A batch's reference values ``[B]``, or None for an indicator of 1 everywhere."""
 
-
-def bc_indicator(filter_: Filter, q_guide: torch.Tensor, q_actor: torch.Tensor) -> torch.Tensor:
-    """``1[Q_guide(s, a_G) > Q1(s, pi(s))]`` as floats (all ones for ``always``)."""
-    if filter_ == "always":
-        return torch.ones_like(q_actor)
-    return (q_guide > q_actor).to(q_actor.dtype)
+WeightSchedule = Callable[["GuidanceConfig", int], float]
+"""The BC weight at an env step, from the run's guidance settings."""
 
 
-def bc_loss(
-    pi_action: torch.Tensor, guide_action: torch.Tensor, mask: torch.Tensor
-) -> torch.Tensor:
-    """Sum over the batch of the L2 norm (not its square) of the action difference, masked."""
-    return (torch.linalg.vector_norm(guide_action - pi_action, dim=-1) * mask).sum()
+def no_reference(_inputs: BCInputs) -> None:
+    """Always imitate: the indicator is 1."""
+    return None
+
+
+def learner_q1_reference(inputs: BCInputs) -> torch.Tensor:
+    """``Q1(s, a_G)`` with the learner's own critic (Nair et al. 2018)."""
+    return inputs.learner_q1(inputs.guide_action)
+
+
+def guide_q_reference(inputs: BCInputs) -> torch.Tensor:
+    """``Q^G(s, a_G)``, which the learner puts in the batch for a filter that needs Q^G."""
+    if inputs.q_guide is None:
+        raise ValueError("this filter needs the guide's Q-values")
+    return inputs.q_guide
 
 
 def linear_bc_weight(base: float, env_steps: int, decay_steps: int) -> float:
     """``base`` at step 0, falling linearly to 0 at ``decay_steps`` (paper: 500k), then 0."""
     return base * max(0.0, 1.0 - env_steps / decay_steps)
+
+
+def constant_weight(g: GuidanceConfig, _env_steps: int) -> float:
+    return g.bc_weight
+
+
+def linear_weight(g: GuidanceConfig, env_steps: int) -> float:
+    return linear_bc_weight(g.bc_weight, env_steps, g.linear_decay_steps)
+
+
+def zero_weight(_g: GuidanceConfig, _env_steps: int) -> float:
+    return 0.0
+
+
+@dataclass(frozen=True)
+class Ablation:
+    """A variant of a method for the experiment grid: the method with some settings set."""
+
+    name: str
+    settings: Mapping[str, Any]
+    """Dotted settings (``guidance.bc_term``) and their values."""
+    color: str
+    """Matplotlib colour of its curves."""
+
+
+@dataclass(frozen=True)
+class BCFilter:
+    """Everything the rest of the code asks about one guidance method."""
+
+    name: str
+    description: str
+    """One line, for help strings: what the method imitates and when."""
+    color: str
+    """Matplotlib colour of its curves."""
+    reference: Reference = no_reference
+    weight: WeightSchedule = constant_weight
+    needs_guide: bool = True
+    needs_guide_q: bool = False
+    """The reference reads ``Q^G(s, a_G)``: the run fits Q^G and batches carry its values."""
+    init_critic_from_qg: bool = False
+    """Default of ``guidance.init_critic_from_qg``: start the critics as copies of Q^G."""
+    ablations: tuple[Ablation, ...] = field(default=())
+    """The paper's ablations of this method, for the experiment grid."""
+
+    def bc_weight(self, g: GuidanceConfig, env_steps: int) -> float:
+        """The BC term's weight after ``env_steps``; 0 where ``guidance.bc_term`` is off."""
+        if not g.bc_term:
+            return 0.0
+        return self.weight(g, env_steps)
+
+
+_FILTERS: dict[str, BCFilter] = {}
+
+
+def register_filter(bc_filter: BCFilter) -> BCFilter:
+    """Add a method; its name must be new (and unlike any ablation's). Returns it."""
+    taken = {a.name for f in _FILTERS.values() for a in f.ablations} | set(_FILTERS)
+    clash = {bc_filter.name, *(a.name for a in bc_filter.ablations)} & taken
+    if clash:
+        raise ValueError(f"BC filter names already registered: {', '.join(sorted(clash))}")
+    _FILTERS[bc_filter.name] = bc_filter
+    return bc_filter
+
+
+def unregister_filter(name: str) -> None:
+    """Remove a method (a test's toy entry); unknown names raise KeyError."""
+    del _FILTERS[name]
+
+
+def filters() -> tuple[BCFilter, ...]:
+    """Every registered method, in registration order."""
+    return tuple(_FILTERS.values())
+
+
+def method_names() -> tuple[str, ...]:
+    return tuple(_FILTERS)
+
+
+def filter_of(method: str) -> BCFilter:
+    """The method's filter; an unknown name raises ValueError listing the known ones."""
+    try:
+        return _FILTERS[method]
+    except KeyError:
+        raise ValueError(unknown_method(method)) from None
+
+
+def unknown_method(method: str) -> str:
+    known = [f"'{name}'" for name in _FILTERS]
+    choices = known[0] if len(known) == 1 else f"{', '.join(known[:-1])} or {known[-1]}"
+    return f"Input should be {choices} (the registered BC filters), not '{method}'"
+
+
+def describe_methods() -> str:
+    """The methods and what each imitates, for help strings."""
+    return "; ".join(f"'{f.name}': {f.description}" for f in _FILTERS.values())
+
+
+register_filter(
+    BCFilter(
+        "none",
+        "plain TD3 + HER, no guide",
+        "tab:gray",
+        weight=zero_weight,
+        needs_guide=False,
+    )
+)
+register_filter(
+    BCFilter(
+        "linear",
+        "always imitates the guide, with a weight decaying linearly to 0",
+        "tab:green",
+        weight=linear_weight,
+    )
+)
+register_filter(
+    BCFilter(
+        "naive",
+        "imitates where the learner's Q1 prefers the guide's action (Nair et al. 2018)",
+        "tab:orange",
+        reference=learner_q1_reference,
+        ablations=(Ablation("naive-qginit", {"guidance.init_critic_from_qg": True}, "tab:red"),),
+    )
+)
+register_filter(
+    BCFilter(
+        "qfilter",
+        "imitates where the guide's own fitted Q^G prefers its action (the paper)",
+        "tab:blue",
+        reference=guide_q_reference,
+        needs_guide_q=True,
+        init_critic_from_qg=True,
+        ablations=(Ablation("qfilter-nobc", {"guidance.bc_term": False}, "tab:purple"),),
+    )
+)

@@ -2,7 +2,7 @@
 
 Fitted before training on rollouts of the guide with exploration noise, so that it
 means something off the guide's action too: TD targets use the guide's action at the
-next state, ``y = r + gamma * min_j Q'_j(s', a_G(s', g))``, with HER relabelling, and
+next state (``agent.td3.guide_q_target``), with HER relabelling, and
 the guide's action is recomputed for the relabelled goal. The result is kept static:
 ``qfilter`` compares against it, and the learner's critics may start as copies of it.
 """
@@ -21,7 +21,7 @@ from agent.episode import Episode
 from agent.networks import TwinCritic
 from agent.normalizer import Normalizer
 from agent.replay import HerReplayBuffer
-from agent.td3 import TensorBatch, critic_loss, return_bounds
+from agent.td3 import TensorBatch, critic_loss, guide_q_target, polyak_update, return_bounds
 from controllers.protocols import Actor, TaskShape
 
 
@@ -157,21 +157,16 @@ def fit_guide_q(
         )
         reward = torch.from_numpy(b.reward)
         terminated = torch.from_numpy(b.terminated)
-        notdone = 1.0 - terminated
         for k in range(n):
-            # Policy evaluation: the target bootstraps at the guide's next action, with no
-            # target policy smoothing; the loss is TD3's critic loss.
-            with torch.no_grad():
-                y = reward[k] + gamma * notdone[k] * target(nx[k]).min(dim=0).values
-                if bounds is not None:
-                    y = y.clamp(*bounds)
+            # Policy evaluation: the target bootstraps at the guide's next action; the loss
+            # is TD3's critic loss.
+            y = guide_q_target(target, nx[k], reward[k], terminated[k], gamma=gamma, bounds=bounds)
             batch = TensorBatch(x[k], action[k], reward[k], nx[k, :, : x.shape[-1]], terminated[k])
             loss, _ = critic_loss(qg.critic, batch, y)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            with torch.no_grad():
-                torch._foreach_lerp_(targets, online, cfg.td3.tau)
+            polyak_update(targets, online, cfg.td3.tau)
             if k % 100 == 0:
                 losses.append(float(loss.detach()))
     return qg, losses

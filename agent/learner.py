@@ -7,7 +7,7 @@ import torch
 
 from agent.config import TrainConfig
 from agent.episode import Episode
-from agent.guidance import FILTER_OF_METHOD, linear_bc_weight
+from agent.guidance import filter_of
 from agent.guide_q import GuideQ
 from agent.normalizer import Normalizer
 from agent.policy import PolicySnapshot
@@ -26,14 +26,16 @@ class Learner:
         guide: Actor | None = None,
         guide_q: GuideQ | None = None,
     ) -> None:
-        if cfg.method != "none" and guide is None:
+        self.bc_filter = filter_of(cfg.method)
+        if self.bc_filter.needs_guide and guide is None:
             raise ValueError(f"method '{cfg.method}' needs a guide")
         if cfg.uses_guide_q and guide_q is None:
             raise ValueError(f"method '{cfg.method}' with these settings needs Q^G")
-        self.guide_q = guide_q if cfg.method == "qfilter" else None
+        # Batches carry Q^G's values only for a filter that compares against them.
+        self.guide_q = guide_q if self.bc_filter.needs_guide_q else None
         self.cfg = cfg
         self.task = task
-        self.guide = guide if cfg.method != "none" else None
+        self.guide = guide if self.bc_filter.needs_guide else None
         torch.set_flush_denormal(True)  # denormal Adam state slows CPU matmuls severalfold
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 0x5EED]))
@@ -87,20 +89,11 @@ class Learner:
             q_guide=q_guide,
         )
 
-    def bc_weight(self, env_steps: int) -> float:
-        g = self.cfg.guidance
-        if self.cfg.method == "none" or not g.bc_term:
-            return 0.0
-        if self.cfg.method == "linear":
-            return linear_bc_weight(g.bc_weight, env_steps, g.linear_decay_steps)
-        return g.bc_weight
-
     def train(self, gradient_steps: int, env_steps: int = 0) -> dict[str, float]:
         """Run ``gradient_steps`` TD3 updates; return the round's mean of each metric."""
         if gradient_steps == 0:
             return {}
-        weight = self.bc_weight(env_steps)
-        bc_filter = FILTER_OF_METHOD.get(self.cfg.method, "always")
+        weight = self.bc_filter.bc_weight(self.cfg.guidance, env_steps)
         stacked = self.to_tensors(
             self.buffer.sample(self.cfg.td3.batch_size, self.rng, n_batches=gradient_steps)
         )
@@ -115,7 +108,7 @@ class Learner:
                 guide_action=None if stacked.guide_action is None else stacked.guide_action[k],
                 q_guide=None if stacked.q_guide is None else stacked.q_guide[k],
             )
-            for name, value in self.td3.update(batch, weight, bc_filter).items():
+            for name, value in self.td3.update(batch, weight, self.bc_filter).items():
                 sums.setdefault(name, []).append(value)
         self.version += 1
         metrics = {name: float(torch.stack(values).mean()) for name, values in sums.items()}

@@ -1,8 +1,10 @@
-"""TD3 (Fujimoto et al. 2018): the loss terms as pure functions, and the update that applies them.
+"""TD3 (Fujimoto et al. 2018) and the paper's BC term: the formulas as pure functions, and
+the update that applies them.
 
-Each loss takes networks and tensors and returns ``(loss, metrics)``; a unit test can
-feed it hand-built numbers. ``TD3Learner.update`` is the whole update in one place:
-critic step, then every ``policy_delay`` steps the actor step and the polyak update.
+Each target, loss and update takes networks and tensors; a unit test can feed it
+hand-built numbers. ``TD3Learner.update`` is the whole update in one place: critic
+step, then every ``policy_delay`` steps the actor step and the polyak update. The
+filter that decides where the actor imitates the guide comes from ``agent.guidance``.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ from dataclasses import dataclass
 import torch
 
 from agent.config import TD3Config
-from agent.guidance import Filter, bc_indicator, bc_loss
+from agent.guidance import BCFilter
 from agent.networks import Actor, TwinCritic
 
 
@@ -74,6 +76,34 @@ def td3_target(
     return y
 
 
+def guide_q_target(
+    critic_target: TwinCritic,
+    next_input: torch.Tensor,
+    reward: torch.Tensor,
+    terminated: torch.Tensor,
+    *,
+    gamma: float,
+    bounds: tuple[float, float] | None,
+) -> torch.Tensor:
+    """The policy-evaluation target of Q^G, the guide's own Q-function.
+
+    ``y = r + gamma * (1 - terminated) * min_j Q'_j(s', a_G(s', g))``, clipped to
+    ``bounds``: ``next_input`` is ``[s', g, a_G(s', g)]``, the guide's action at the next
+    state, with no target policy smoothing (it evaluates the guide, it does not improve it).
+    """
+    with torch.no_grad():
+        y = reward + gamma * (1.0 - terminated) * critic_target(next_input).min(dim=0).values
+        if bounds is not None:
+            y = y.clamp(*bounds)
+    return y
+
+
+def polyak_update(targets: list[torch.Tensor], online: list[torch.Tensor], tau: float) -> None:
+    """``target <- target + tau * (online - target)`` for every pair, in place."""
+    with torch.no_grad():
+        torch._foreach_lerp_(targets, online, tau)
+
+
 def critic_loss(
     critic: TwinCritic, batch: TensorBatch, target: torch.Tensor
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -81,6 +111,38 @@ def critic_loss(
     q = critic(torch.cat([batch.x, batch.action], dim=-1))
     loss = (q - target.unsqueeze(0)).pow(2).mean(dim=1).sum()
     return loss, {"critic_loss": loss.detach(), "q_mean": q[0].detach().mean()}
+
+
+@dataclass(frozen=True)
+class BCInputs:
+    """What a BC filter's reference may read (see ``agent.guidance.Reference``)."""
+
+    critic: TwinCritic
+    """The learner's critics."""
+    x: torch.Tensor
+    guide_action: torch.Tensor
+    q_guide: torch.Tensor | None
+    """``Q^G(s, a_G)`` where the filter needs Q^G, else None."""
+
+    def learner_q1(self, action: torch.Tensor) -> torch.Tensor:
+        """``Q1(s, action)`` with the learner's first critic."""
+        return self.critic.q1(torch.cat([self.x, action], dim=-1))
+
+
+def bc_indicator(reference: torch.Tensor | None, q_actor: torch.Tensor) -> torch.Tensor:
+    """``1[reference > Q1(s, pi(s))]`` as floats; all ones without a reference.
+
+    Ties count as false: the guide must be strictly better to be imitated."""
+    if reference is None:
+        return torch.ones_like(q_actor)
+    return (reference > q_actor).to(q_actor.dtype)
+
+
+def bc_loss(
+    pi_action: torch.Tensor, guide_action: torch.Tensor, mask: torch.Tensor
+) -> torch.Tensor:
+    """Sum over the batch of the L2 norm (not its square) of the action difference, masked."""
+    return (torch.linalg.vector_norm(guide_action - pi_action, dim=-1) * mask).sum()
 
 
 def actor_loss(
@@ -91,15 +153,16 @@ def actor_loss(
     *,
     guide_action: torch.Tensor | None = None,
     bc_weight: float = 0.0,
-    bc_filter: Filter = "always",
+    bc_filter: BCFilter | None = None,
     q_guide: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``-mean Q1(s, pi(s)) + action_l2 * mean(pre_activation^2) + bc_weight * L_BC``.
 
     Only the first critic is maximised (TD3). Gradients flow into the actor through
     the critic's input; the critic's weights get none. With ``bc_weight == 0`` (or no
-    guide action) the loss is exactly TD3's. For ``qfilter``, ``q_guide`` is
-    ``Q^G(s, a_G)``; for ``naive`` it is computed here with the learner's ``Q1``.
+    guide action) the loss is exactly TD3's. ``bc_filter`` gives the reference the
+    indicator compares ``Q1(s, pi(s))`` against; ``q_guide`` is ``Q^G(s, a_G)`` for a
+    filter that needs it.
     """
     pre = actor.pre_activation(x)
     pi = torch.tanh(pre)
@@ -107,17 +170,16 @@ def actor_loss(
     loss = -q1.mean() + action_l2 * pre.pow(2).mean()
     metrics = {"q_pi_mean": q1.detach().mean()}
     if guide_action is not None and bc_weight > 0.0:
+        if bc_filter is None:
+            raise ValueError("a BC weight needs a BC filter")
         with torch.no_grad():
-            if bc_filter == "naive":
-                q_guide = critic.q1(torch.cat([x, guide_action], dim=-1))
-            if q_guide is None and bc_filter != "always":
-                raise ValueError(f"filter '{bc_filter}' needs the guide's Q-values")
-            mask = bc_indicator(bc_filter, q_guide if q_guide is not None else q1, q1.detach())
+            reference = bc_filter.reference(BCInputs(critic, x, guide_action, q_guide))
+            mask = bc_indicator(reference, q1.detach())
         bc = bc_loss(pi, guide_action, mask)
         loss = loss + bc_weight * bc
         metrics.update(bc_loss=bc.detach(), qfilter_fraction=mask.mean())
-        if q_guide is not None:
-            metrics["q_guide_mean"] = q_guide.mean()
+        if reference is not None:
+            metrics["q_guide_mean"] = reference.mean()
     metrics["actor_loss"] = loss.detach()
     return loss, metrics
 
@@ -151,7 +213,7 @@ class TD3Learner:
         ]
 
     def update(
-        self, batch: TensorBatch, bc_weight: float = 0.0, bc_filter: Filter = "always"
+        self, batch: TensorBatch, bc_weight: float = 0.0, bc_filter: BCFilter | None = None
     ) -> dict[str, torch.Tensor]:
         """One gradient step of the critics; every ``policy_delay`` steps, one of the actor
         (with the BC term when ``bc_weight > 0``) and a polyak step of both targets.
@@ -186,8 +248,7 @@ class TD3Learner:
             a_loss.backward()
             self.actor_opt.step()
             metrics.update(a_metrics)
-            with torch.no_grad():
-                torch._foreach_lerp_(self._targets, self._online, cfg.tau)
+            polyak_update(self._targets, self._online, cfg.tau)
         return metrics
 
     def state_dict(self) -> dict:

@@ -20,22 +20,24 @@ from typing import Any
 import numpy as np
 
 from agent.run_dir import RunDirectory
-from service.experiment import ABLATION_OF, Cell, GridSpec, guide_success_by_point
+from service.experiment import Cell, GridSpec, ablation_of, guide_success_by_point, variants
 
 METRICS = {
     "success_rate": "test success rate",
     "bc_loss": "BC loss (sum over the batch)",
     "qfilter_fraction": "filter fraction",
 }
-MAIN_VARIANTS = ("none", "linear", "naive", "qfilter")
-COLORS = {
-    "none": "tab:gray",
-    "linear": "tab:green",
-    "naive": "tab:orange",
-    "qfilter": "tab:blue",
-    "qfilter-nobc": "tab:purple",
-    "naive-qginit": "tab:red",
-}
+
+
+def main_variants() -> tuple[str, ...]:
+    """The variants of figure 1: every registered method, without its ablations."""
+    return tuple(v.name for v in variants().values() if v.ablation_of is None)
+
+
+def color_of(variant: str) -> str | None:
+    """The variant's colour from the filter registry; None (matplotlib's cycle) if unknown."""
+    known = variants().get(variant)
+    return None if known is None else known.color
 
 
 @dataclass(frozen=True)
@@ -164,7 +166,7 @@ def _steps_axis(ax: Any) -> None:
 
 
 def _draw(ax: Any, s: Series, label: str | None = None, dashed: bool = False) -> None:
-    color = COLORS.get(s.variant)
+    color = color_of(s.variant)
     n = len(s.seeds)
     (line,) = ax.plot(
         s.env_steps,
@@ -180,7 +182,8 @@ def _draw(ax: Any, s: Series, label: str | None = None, dashed: bool = False) ->
 
 def figure1(series: list[Series], out: Path) -> Path | None:
     """Rows: tasks; columns: success rate, BC loss, filter fraction."""
-    chosen = [s for s in series if s.variant in MAIN_VARIANTS and not s.sweep]
+    main = main_variants()
+    chosen = [s for s in series if s.variant in main and not s.sweep]
     tasks = sorted({s.task for s in chosen})
     if not tasks:
         return None
@@ -188,7 +191,7 @@ def figure1(series: list[Series], out: Path) -> Path | None:
     fig, axes = plt.subplots(len(tasks), 3, figsize=(14, 3.4 * len(tasks)), squeeze=False)
     for row, task in zip(axes, tasks, strict=True):
         for ax, metric in zip(row, METRICS, strict=True):
-            for variant in MAIN_VARIANTS:
+            for variant in main:
                 for s in chosen:
                     if s.task == task and s.metric == metric and s.variant == variant:
                         _draw(ax, s)
@@ -204,7 +207,8 @@ def figure1(series: list[Series], out: Path) -> Path | None:
 
 def figure2(series: list[Series], out: Path) -> Path | None:
     """Rows: tasks; one success-rate panel per ablation present, beside its counterpart."""
-    present = sorted({s.variant for s in series if s.variant in ABLATION_OF and not s.sweep})
+    counterpart = ablation_of()
+    present = sorted({s.variant for s in series if s.variant in counterpart and not s.sweep})
     tasks = sorted({s.task for s in series if s.variant in present})
     if not present:
         return None
@@ -214,7 +218,7 @@ def figure2(series: list[Series], out: Path) -> Path | None:
     )
     for row, task in zip(axes, tasks, strict=True):
         for ax, ablation in zip(row, present, strict=True):
-            for variant, dashed in ((ABLATION_OF[ablation], False), (ablation, True)):
+            for variant, dashed in ((counterpart[ablation], False), (ablation, True)):
                 for s in series:
                     if (s.task, s.variant, s.metric, s.sweep) == (
                         task,
@@ -223,7 +227,7 @@ def figure2(series: list[Series], out: Path) -> Path | None:
                         "",
                     ):
                         _draw(ax, s, dashed=dashed)
-            ax.set_title(f"{task}: {ablation} vs {ABLATION_OF[ablation]}", fontsize=10)
+            ax.set_title(f"{task}: {ablation} vs {counterpart[ablation]}", fontsize=10)
             _steps_axis(ax)
             ax.set_ylabel("test success rate")
             ax.set_ylim(-0.02, 1.02)
@@ -336,7 +340,7 @@ def write_sweep(
         for variant in variants:
             mine = [p for p in points if p.task == task and p.variant == variant]
             xs = [float(p.value) for p in mine]
-            color = COLORS.get(variant)
+            color = color_of(variant)
             ax_s.errorbar(
                 xs,
                 [p.final_success for p in mine],
@@ -386,16 +390,17 @@ def render(spec: GridSpec, cells: list[Cell], out: Path) -> list[str]:
     lines = []
     series = collect_series(cells)
     figures = out / "figures"
-    main = [s for s in series if s.variant in MAIN_VARIANTS and not s.sweep]
+    main = [s for s in series if s.variant in main_variants() and not s.sweep]
     if (png := figure1(series, figures / "figure1.png")) is not None:
         csv_path = write_csv(main, figures / "figure1.csv", "1")
         lines.append(f"figure 1: {png} ({csv_path})")
+    counterpart = ablation_of()
     ablations = [
         s
         for s in series
         if not s.sweep
         and s.metric == "success_rate"
-        and (s.variant in ABLATION_OF or s.variant in ABLATION_OF.values())
+        and (s.variant in counterpart or s.variant in counterpart.values())
     ]
     if (png := figure2(series, figures / "figure2.png")) is not None:
         csv_path = write_csv(ablations, figures / "figure2.csv", "2")

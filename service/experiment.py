@@ -15,30 +15,45 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 from agent.config import ConfigError, TrainConfig
+from agent.guidance import filter_of, filters
 from agent.run_dir import RunDirectory
 from controllers.guides import Proficiency, resolve_guide
 from controllers.tasks import GymTask
 from service.guide_eval import evaluate_guide
 from service.jobs import flatten, resolve_resume
 
-VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
-    "none": ("none", {}),
-    "linear": ("linear", {}),
-    "naive": ("naive", {}),
-    "qfilter": ("qfilter", {}),
-    # The paper's ablations (Fig. 2), each against its counterpart above.
-    "qfilter-nobc": ("qfilter", {"guidance.bc_term": False}),
-    "naive-qginit": ("naive", {"guidance.init_critic_from_qg": True}),
-}
-"""Variant name -> (method, the settings that make it)."""
 
-ABLATION_OF = {"qfilter-nobc": "qfilter", "naive-qginit": "naive"}
+@dataclass(frozen=True)
+class Variant:
+    """A column of the grid: a method with the settings that make the variant."""
+
+    name: str
+    method: str
+    settings: Mapping[str, Any]
+    color: str
+    """Matplotlib colour of its curves."""
+    ablation_of: str | None = None
+    """The variant it is an ablation of (the paper's Fig. 2 sets them side by side)."""
+
+
+def variants() -> dict[str, Variant]:
+    """Every registered method as it is, then the ablations each method declares."""
+    table = {f.name: Variant(f.name, f.name, {}, f.color) for f in filters()}
+    for f in filters():
+        for a in f.ablations:
+            table[a.name] = Variant(a.name, f.name, a.settings, a.color, ablation_of=f.name)
+    return table
+
+
+def ablation_of() -> dict[str, str]:
+    """Ablation variant -> the variant it is compared against."""
+    return {v.name: v.ablation_of for v in variants().values() if v.ablation_of is not None}
 
 
 @dataclass(frozen=True)
@@ -110,10 +125,11 @@ def parse_sweep(text: str) -> tuple[str, tuple[Any, ...]]:
 
 def build_cells(spec: GridSpec, out: Path) -> list[Cell]:
     """Every cell's validated config and run directory; raises ConfigError naming a bad one."""
-    unknown = [v for v in spec.variants if v not in VARIANTS]
+    table = variants()
+    unknown = [v for v in spec.variants if v not in table]
     if unknown:
         raise ConfigError(
-            f"unknown variant(s) {', '.join(unknown)}; choose from {', '.join(VARIANTS)}"
+            f"unknown variant(s) {', '.join(unknown)}; choose from {', '.join(table)}"
         )
     if any(s < 0 for s in spec.seeds):
         raise ConfigError("--seeds must be non-negative integers")
@@ -124,7 +140,7 @@ def build_cells(spec: GridSpec, out: Path) -> list[Cell]:
     cells = []
     for task in spec.tasks:
         for variant in spec.variants:
-            method, variant_settings = VARIANTS[variant]
+            method, variant_settings = table[variant].method, table[variant].settings
             for point in sweep_points:
                 for seed in spec.seeds:
                     overrides: dict[str, Any] = {
@@ -287,7 +303,7 @@ def validate_cells(cells: list[Cell]) -> dict[Path, str]:
     for task in sorted({c.task for c in cells}):
         GymTask(task).env.close()  # an unknown id fails here, naming close matches
     for c in cells:
-        if c.cfg.method != "none":
+        if filter_of(c.cfg.method).needs_guide:
             g = c.cfg.guidance
             resolve_guide(c.task, g.guide, Proficiency(g.gain_scale, g.noise_std, g.random_prob))
     return {c.run_dir: cell_state(c) for c in cells}
@@ -302,7 +318,9 @@ def guide_success_by_point(
     stored: dict[str, float] = json.loads(path.read_text()) if path.exists() else {}
     result: dict[tuple[str, Any], float] = {}
     for c in cells:
-        if c.sweep is None or c.cfg.method == "none" or (c.task, c.sweep[1]) in result:
+        if c.sweep is None or not filter_of(c.cfg.method).needs_guide:
+            continue
+        if (c.task, c.sweep[1]) in result:
             continue
         g = c.cfg.guidance
         proficiency = Proficiency(g.gain_scale, g.noise_std, g.random_prob)

@@ -4,22 +4,29 @@ import numpy as np
 import pytest
 import torch
 
-from agent.guidance import bc_indicator, bc_loss, linear_bc_weight
+from agent.guidance import filter_of, linear_bc_weight
 from agent.learner import Learner
 from agent.networks import Actor, TwinCritic
-from agent.td3 import actor_loss
+from agent.td3 import BCInputs, actor_loss, bc_indicator, bc_loss
 from controllers.guides import resolve_guide
 from controllers.tasks import GymTask
 from tests.agent.test_replay import make_episode
 from tests.conftest import tiny_config
 
+NAIVE = filter_of("naive")
+
 
 def test_indicator_is_strict_so_ties_do_not_imitate():
     q_guide = torch.tensor([1.0, 2.0, 3.0, -1.0])
     q_actor = torch.tensor([0.5, 2.0, 4.0, -1.5])
-    assert bc_indicator("naive", q_guide, q_actor).tolist() == [1.0, 0.0, 0.0, 1.0]
-    assert bc_indicator("qfilter", q_guide, q_actor).tolist() == [1.0, 0.0, 0.0, 1.0]
-    assert bc_indicator("always", q_guide, q_actor).tolist() == [1.0, 1.0, 1.0, 1.0]
+    # The references as the registered filters give them: Q^G's values for qfilter,
+    # none (imitate everywhere) for linear; naive's is the learner's Q1, as q_guide here.
+    inputs = BCInputs(TwinCritic(3, (4,)), torch.zeros(4, 1), torch.zeros(4, 2), q_guide)
+    qfilter = filter_of("qfilter").reference(inputs)
+    always = filter_of("linear").reference(inputs)
+    assert bc_indicator(q_guide, q_actor).tolist() == [1.0, 0.0, 0.0, 1.0]
+    assert bc_indicator(qfilter, q_actor).tolist() == [1.0, 0.0, 0.0, 1.0]
+    assert bc_indicator(always, q_actor).tolist() == [1.0, 1.0, 1.0, 1.0]
 
 
 def test_bc_loss_is_the_l2_norm_not_its_square_summed_over_the_batch():
@@ -45,7 +52,7 @@ def test_bc_weight_zero_is_exactly_the_td3_actor_loss():
     actor, critic, x, guide_action = nets()
     plain, _ = actor_loss(actor, critic, x, 0.01)
     zero, metrics = actor_loss(
-        actor, critic, x, 0.01, guide_action=guide_action, bc_weight=0.0, bc_filter="naive"
+        actor, critic, x, 0.01, guide_action=guide_action, bc_weight=0.0, bc_filter=NAIVE
     )
     assert torch.equal(plain, zero)
     assert "bc_loss" not in metrics
@@ -55,7 +62,7 @@ def test_actor_loss_adds_weighted_bc_where_the_filter_holds():
     actor, critic, x, guide_action = nets()
     plain, _ = actor_loss(actor, critic, x, 0.01)
     loss, metrics = actor_loss(
-        actor, critic, x, 0.01, guide_action=guide_action, bc_weight=2.0, bc_filter="naive"
+        actor, critic, x, 0.01, guide_action=guide_action, bc_weight=2.0, bc_filter=NAIVE
     )
     with torch.no_grad():
         pi = actor(x)
@@ -73,11 +80,11 @@ def test_qfilter_compares_against_the_given_guide_q_values():
     actor, critic, x, guide_action = nets()
     high = torch.full((6,), 100.0)
     _, metrics = actor_loss(actor, critic, x, 0.0, guide_action=guide_action, bc_weight=2.0,
-                            bc_filter="qfilter", q_guide=high)  # fmt: skip
+                            bc_filter=filter_of("qfilter"), q_guide=high)  # fmt: skip
     assert metrics["qfilter_fraction"].item() == 1.0
     with pytest.raises(ValueError, match="needs the guide's Q-values"):
         actor_loss(actor, critic, x, 0.0, guide_action=guide_action, bc_weight=2.0,
-                   bc_filter="qfilter")  # fmt: skip
+                   bc_filter=filter_of("qfilter"))  # fmt: skip
 
 
 def test_guide_action_is_recomputed_under_the_relabelled_goal():

@@ -8,7 +8,15 @@ from torch import nn
 
 from agent.config import TD3Config
 from agent.networks import Actor, TwinCritic
-from agent.td3 import TD3Learner, TensorBatch, actor_loss, critic_loss, td3_target
+from agent.td3 import (
+    TD3Learner,
+    TensorBatch,
+    actor_loss,
+    critic_loss,
+    guide_q_target,
+    polyak_update,
+    td3_target,
+)
 
 
 class ConstantActor(Actor):
@@ -213,3 +221,37 @@ def test_one_update_moves_critics_by_adam_first_step_and_delays_the_actor():
         strict=True,
     ):
         torch.testing.assert_close(t, 0.9 * t0 + 0.1 * p.detach())
+
+
+def test_guide_q_target_bootstraps_at_the_given_next_input_with_the_smaller_critic():
+    # The next input's last column is the guide's action a_G(s', g): 0.4 and 0.0.
+    next_input = torch.tensor([[0.0, 0.4], [0.0, 0.0]])
+    y = guide_q_target(
+        ActionCritic(),
+        next_input,
+        reward=torch.tensor([-1.0, 0.0]),
+        terminated=torch.tensor([0.0, 1.0]),
+        gamma=0.5,
+        bounds=None,
+    )
+    # min(Q1, Q2) = 10 * 0.4 - 3 = 1 and -3; y = r + 0.5 * (1 - d) * min Q: -0.5, 0 (terminal).
+    torch.testing.assert_close(y, torch.tensor([-0.5, 0.0]))
+    clipped = guide_q_target(
+        ActionCritic(),
+        torch.tensor([[0.0, 1.0], [0.0, -1.0]]),
+        reward=torch.tensor([-1.0, -1.0]),
+        terminated=torch.zeros(2),
+        gamma=0.98,
+        bounds=(-5.0, 0.0),
+    )
+    # Q = 7 -> y = -1 + 6.86 = 5.86 -> 0; Q = -13 -> y = -13.74 -> -5.
+    torch.testing.assert_close(clipped, torch.tensor([0.0, -5.0]))
+
+
+def test_polyak_update_moves_each_target_tau_of_the_way_to_its_online_tensor():
+    targets = [torch.tensor([0.0, 10.0]), torch.tensor([[4.0]])]
+    online = [torch.tensor([1.0, 0.0]), torch.tensor([[8.0]])]
+    polyak_update(targets, online, 0.25)
+    torch.testing.assert_close(targets[0], torch.tensor([0.25, 7.5]))
+    torch.testing.assert_close(targets[1], torch.tensor([[5.0]]))
+    torch.testing.assert_close(online[0], torch.tensor([1.0, 0.0]))  # the online side stays
