@@ -20,7 +20,7 @@ a config can be validated where torch is not loaded (the service, simulator work
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
@@ -97,7 +97,7 @@ class BCFilter:
     """The reference reads ``Q^G(s, a_G)``: the run fits Q^G and batches carry its values."""
     init_critic_from_qg: bool = False
     """Default of ``guidance.init_critic_from_qg``: start the critics as copies of Q^G."""
-    ablations: tuple[Ablation, ...] = field(default=())
+    ablations: tuple[Ablation, ...] = ()
     """The paper's ablations of this method, for the experiment grid."""
 
     def bc_weight(self, g: GuidanceConfig, env_steps: int) -> float:
@@ -139,10 +139,10 @@ def filter_of(method: str) -> BCFilter:
     try:
         return _FILTERS[method]
     except KeyError:
-        raise ValueError(unknown_method(method)) from None
+        raise ValueError(_unknown_method(method)) from None
 
 
-def unknown_method(method: str) -> str:
+def _unknown_method(method: str) -> str:
     known = [f"'{name}'" for name in _FILTERS]
     choices = known[0] if len(known) == 1 else f"{', '.join(known[:-1])} or {known[-1]}"
     return f"Input should be {choices} (the registered BC filters), not '{method}'"
