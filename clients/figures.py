@@ -34,12 +34,6 @@ def main_variants() -> tuple[str, ...]:
     return tuple(v.name for v in variants().values() if v.ablation_of is None)
 
 
-def color_of(variant: str) -> str | None:
-    """The variant's colour from the filter registry; None (matplotlib's cycle) if unknown."""
-    known = variants().get(variant)
-    return None if known is None else known.color
-
-
 @dataclass(frozen=True)
 class Series:
     task: str
@@ -166,7 +160,7 @@ def _steps_axis(ax: Any) -> None:
 
 
 def _draw(ax: Any, s: Series, label: str | None = None, dashed: bool = False) -> None:
-    color = color_of(s.variant)
+    color = variants()[s.variant].color
     n = len(s.seeds)
     (line,) = ax.plot(
         s.env_steps,
@@ -294,14 +288,13 @@ def sweep_points(cells: list[Cell]) -> list[SweepPoint]:
     return sorted(points, key=lambda p: (p.task, p.variant, float(p.value)))
 
 
-def write_sweep(
+def _write_sweep_csv(
     points: list[SweepPoint],
     guide_success: dict[tuple[str, Any], float],
     key: str,
-    out_png: Path,
     out_csv: Path,
-) -> tuple[Path, Path]:
-    """Final success and filter fraction against the swept setting, one panel per task."""
+) -> None:
+    """The numbers behind the sweep figure, one row per task, variant and swept value."""
     out_csv.parent.mkdir(parents=True, exist_ok=True)
     with open(out_csv, "w", newline="") as f:
         w = csv.writer(f)
@@ -332,15 +325,26 @@ def write_sweep(
                     guide_success.get((p.task, p.value), ""),
                 ]
             )
+
+
+def write_sweep(
+    points: list[SweepPoint],
+    guide_success: dict[tuple[str, Any], float],
+    key: str,
+    out_png: Path,
+    out_csv: Path,
+) -> tuple[Path, Path]:
+    """Final success and filter fraction against the swept setting, one panel per task."""
+    _write_sweep_csv(points, guide_success, key, out_csv)
     plt = _plt()
     tasks = sorted({p.task for p in points})
     fig, axes = plt.subplots(len(tasks), 2, figsize=(11, 3.6 * len(tasks)), squeeze=False)
     for (ax_s, ax_f), task in zip(axes, tasks, strict=True):
-        variants = sorted({p.variant for p in points if p.task == task})
-        for variant in variants:
+        task_variants = sorted({p.variant for p in points if p.task == task})
+        for variant in task_variants:
             mine = [p for p in points if p.task == task and p.variant == variant]
             xs = [float(p.value) for p in mine]
-            color = color_of(variant)
+            color = variants()[variant].color
             ax_s.errorbar(
                 xs,
                 [p.final_success for p in mine],

@@ -21,10 +21,10 @@ from agent.guidance import (
 )
 from agent.learner import Learner
 from agent.td3 import BCInputs
-from clients.figures import color_of, main_variants
+from clients.figures import main_variants
 from controllers.guides import resolve_guide
 from controllers.tasks import GymTask
-from service.experiment import Cell, GridSpec, ablation_of, build_cells
+from service.experiment import Cell, GridSpec, ablation_of, build_cells, variants
 from service.jobs import start_run
 from tests.conftest import tiny_config
 
@@ -94,7 +94,8 @@ def test_a_registered_toy_filter_is_a_method_the_config_and_the_grid_know(toy):
     assert not grid["toy-half-nobc"].cfg.guidance.bc_term
     assert ablation_of()["toy-half-nobc"] == "toy-half"
     assert "toy-half" in main_variants() and "toy-half-nobc" not in main_variants()
-    assert (color_of("toy-half"), color_of("toy-half-nobc")) == ("tab:brown", "tab:olive")
+    colors = {v: variants()[v].color for v in ("toy-half", "toy-half-nobc")}
+    assert colors == {"toy-half": "tab:brown", "toy-half-nobc": "tab:olive"}
 
 
 def test_a_learner_imitates_exactly_where_the_toy_filter_says(toy):
