@@ -143,11 +143,3 @@ def slide(obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
     forward[:, 2] = puck[:, 2] - grip[:, 2]
     move = np.where(in_contact[:, None], forward, approach)
     return _action(move, -np.ones(len(obs)))
-
-
-FETCH_GUIDES = {
-    "FetchReach": reach,
-    "FetchPush": push,
-    "FetchSlide": slide,
-    "FetchPickAndPlace": pick_and_place,
-}

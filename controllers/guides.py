@@ -2,9 +2,10 @@
 
 A guide is a pure, batched function ``(obs [B, o], goal [B, g]) -> actions [B, a]`` in
 ``[-1, 1]``: the same inputs always give the same actions, so its action can be
-recomputed for any stored state under any relabelled goal. Built-in guides cover the
-Fetch tasks and CartPoleGoal; any other is named by import path, ``package.module:name``, where
-``name`` is such a function (or an object with an ``act`` method of that signature).
+recomputed for any stored state under any relabelled goal. A task's built-in guide is
+the one its entry in ``controllers.registry`` names; any other is named by import path,
+``package.module:name``, where ``name`` is such a function (or an object with an ``act``
+method of that signature).
 """
 
 from __future__ import annotations
@@ -12,19 +13,13 @@ from __future__ import annotations
 import importlib
 import os
 import sys
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from controllers.cartpole import lqr_guide
-from controllers.fetch_guides import FETCH_GUIDES
-
-GuideFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
-
-BUILTIN_GUIDES: dict[str, GuideFn] = {**FETCH_GUIDES, "CartPoleGoal": lqr_guide}
-"""Built-in guides by task family."""
+from controllers.protocols import GuideFn
+from controllers.registry import family_of, task_families, task_family
 
 
 class GuideError(ValueError):
@@ -120,7 +115,7 @@ def load_by_path(path: str) -> GuideFn:
 
 def builtin_guide_name(env_id: str) -> str:
     """``FetchPush-v4`` to ``FetchPush``: built-in guides are per task family."""
-    return env_id.rsplit("-v", 1)[0]
+    return family_of(env_id)
 
 
 def resolve_guide(
@@ -130,11 +125,11 @@ def resolve_guide(
     proficiency = proficiency or Proficiency()
     if spec:
         return Guide(spec, load_by_path(spec), proficiency)
-    family = builtin_guide_name(env_id)
-    if family not in BUILTIN_GUIDES:
-        known = ", ".join(sorted(BUILTIN_GUIDES))
+    entry = task_family(env_id)
+    if entry is None or entry.guide is None:
+        known = ", ".join(t.family for t in task_families() if t.guide is not None)
         raise GuideError(
             f"no built-in guide for '{env_id}' (built-in: {known}); "
             "name one with --guide package.module:name"
         )
-    return Guide(family, BUILTIN_GUIDES[family], proficiency)
+    return Guide(entry.family, entry.guide, proficiency)

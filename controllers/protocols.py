@@ -15,6 +15,9 @@ import numpy as np
 RewardFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """Vectorised reward of reaching ``achieved_goal [N, g]`` when the goal is ``goal [N, g]``."""
 
+GuideFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+"""A guide: a pure, batched ``(obs [B, o], goal [B, g]) -> actions [B, a]`` in ``[-1, 1]``."""
+
 
 class Actor(Protocol):
     """Anything that acts: the learned policy or a guide, so that control can pass

@@ -1,7 +1,8 @@
 """Unsafe predicates for tasks whose environments report none (the Fetch tasks).
 
-A task that defines its own (``info["unsafe"]``, as CartPoleGoal does) is left alone.
-These count safety violations only; the supervisor never reads them.
+A task's registry entry (``controllers.registry``) names its predicates; a task that
+reports its own (``info["unsafe"]``, as CartPoleGoal does) needs none. These count
+safety violations only; the supervisor never reads them.
 """
 
 from __future__ import annotations
@@ -23,15 +24,3 @@ UnsafeFn = Callable[[np.ndarray, np.ndarray], bool]
 
 def object_off_table(obs: np.ndarray, first_obs: np.ndarray) -> bool:
     return bool(obs[OBJECT_Z][0] < first_obs[OBJECT_Z][0] - OFF_TABLE_DROP)
-
-
-UNSAFE_PREDICATES: dict[str, UnsafeFn] = {
-    "FetchPush": object_off_table,
-    "FetchSlide": object_off_table,
-    "FetchPickAndPlace": object_off_table,
-}
-"""By task family; FetchReach moves no object and has none."""
-
-
-def unsafe_predicate(env_id: str) -> UnsafeFn | None:
-    return UNSAFE_PREDICATES.get(env_id.rsplit("-v", 1)[0])

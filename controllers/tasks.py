@@ -2,25 +2,22 @@
 
 Any goal-conditioned gymnasium task (a Dict observation with ``observation``,
 ``achieved_goal`` and ``desired_goal``, and ``compute_reward``) trains with HER; a
-plain Box-observation task trains without it (its goal arrays have width 0).
+plain Box-observation task trains without it (its goal arrays have width 0). What
+Shepherd knows of a task beyond its id (its guide, unsafe predicates, model) is in
+``controllers.registry``.
 """
 
 from __future__ import annotations
 
-import contextlib
 import difflib
-import io
-import warnings
 from dataclasses import dataclass
-from functools import cache
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-from controllers import cartpole
 from controllers.protocols import StepResult, TaskShape
-from controllers.safety import unsafe_predicate
+from controllers.registry import make_known, unsafe_predicates
 
 TEST_SET_SIZE = 100
 TEST_SET_BASE_SEED = 2_000_000_000
@@ -32,17 +29,6 @@ GOAL_KEYS = ("observation", "achieved_goal", "desired_goal")
 
 class UnknownTaskError(ValueError):
     """The task id names no registered gymnasium environment, or one Shepherd cannot train."""
-
-
-@cache
-def _register_robotics() -> None:
-    # gymnasium_robotics prints a notice about Adroit environments to stderr on import;
-    # keep the terminal for what matters.
-    with contextlib.redirect_stderr(io.StringIO()), warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        import gymnasium_robotics
-
-        gym.register_envs(gymnasium_robotics)
 
 
 def fixed_test_seeds(size: int = TEST_SET_SIZE) -> list[int]:
@@ -79,7 +65,7 @@ class GymTask:
         if not (np.all(np.isfinite(self._low)) and np.all(np.isfinite(self._high))):
             raise UnknownTaskError(f"task '{env_id}' has an unbounded action space")
         self.act_dim = int(np.prod(action_space.shape))
-        self._unsafe = unsafe_predicate(env_id)
+        self._unsafe = tuple(unsafe_predicates(env_id).values())
         self._first_obs = np.zeros(0, np.float32)
 
     def _split(self, obs: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -103,9 +89,10 @@ class GymTask:
         obs, reward, terminated, truncated, info = self.env.step(scaled.astype(np.float32))
         o, ag, dg = self._split(obs)
         success = float(info.get("is_success", np.nan))
-        unsafe = bool(info.get("unsafe", False))
-        if self._unsafe is not None and "unsafe" not in info:
-            unsafe = self._unsafe(o, self._first_obs)
+        # The task's own report, or any of its registered predicates.
+        unsafe = bool(info.get("unsafe", False)) or any(
+            is_unsafe(o, self._first_obs) for is_unsafe in self._unsafe
+        )
         return StepResult(
             o, ag, dg, float(reward), bool(terminated), bool(truncated), success, unsafe
         )
@@ -145,9 +132,7 @@ def make_env(env_id: str, max_episode_steps: int | None = None) -> gym.Env:
 
     ``max_episode_steps`` replaces the task's own time limit (None keeps it).
     """
-    cartpole.register()  # Shepherd's own tasks
-    if env_id not in gym.registry:  # the robotics ids exist once gymnasium_robotics is loaded
-        _register_robotics()
+    make_known(env_id)
     if env_id not in gym.registry:
         close = difflib.get_close_matches(env_id, list(gym.registry), n=3)
         hint = f"; did you mean {', '.join(close)}?" if close else ""

@@ -1,11 +1,18 @@
-"""The tasks with a symbolic model, as problems for the model-based estimator."""
+"""The symbolic models, by name, as problems for the model-based estimator.
+
+A task names its model in its ``controllers.registry`` entry (``TaskFamily.model``);
+``model_problem`` looks the name up here.
+"""
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import mujoco
 import numpy as np
 
 from controllers import cartpole
+from controllers.registry import task_families, task_family
 from supervisor.lyapunov import ModelProblem, NoModelError
 
 __all__ = ["MODEL_PROBLEMS", "NoModelError", "cartpole_problem", "model_problem"]
@@ -66,14 +73,24 @@ def cartpole_problem(p: cartpole.CartPoleParams = cartpole.PARAMS) -> ModelProbl
     )
 
 
-MODEL_PROBLEMS = {cartpole.ENV_ID: cartpole_problem}
+MODEL_PROBLEMS: dict[str, Callable[[], ModelProblem]] = {"cartpole": cartpole_problem}
+"""Model problems by model name, the name a task's registry entry gives."""
 
 
 def model_problem(env_id: str) -> ModelProblem:
-    if env_id not in MODEL_PROBLEMS:
+    """The model problem of the model that ``env_id``'s registry entry names."""
+    entry = task_family(env_id)
+    name = None if entry is None else entry.model
+    if name is None:
+        with_one = [i for t in task_families() if t.model in MODEL_PROBLEMS for i in t.env_ids]
         raise NoModelError(
             f"task '{env_id}' has no symbolic model for the model-based RoA estimate "
-            f"(tasks with one: {', '.join(sorted(MODEL_PROBLEMS))}); to train supervised "
+            f"(tasks with one: {', '.join(sorted(with_one))}); to train supervised "
             "without one, set supervisor.estimator=classifier (or value)"
         )
-    return MODEL_PROBLEMS[env_id]()
+    if name not in MODEL_PROBLEMS:
+        raise NoModelError(
+            f"task '{env_id}' names the model '{name}', which supervisor.models does not "
+            f"define (models: {', '.join(sorted(MODEL_PROBLEMS))})"
+        )
+    return MODEL_PROBLEMS[name]()

@@ -1,0 +1,159 @@
+"""The task registry: what Shepherd knows of a task beyond its gymnasium id.
+
+A task family is the env id without its ``-vN`` version suffix (``FetchPush-v4`` is
+``FetchPush``), the one key every lookup here uses. Each family has one ``TaskFamily``:
+how its ids become known to gymnasium, its built-in guide, its unsafe predicates, and
+the name of its symbolic model (a name only: the models live in ``supervisor.models``,
+and nothing in ``controllers`` imports ``supervisor``). Adding a task is one entry in
+``BUILTIN_TASKS``, or one ``register_task`` call from outside. A gymnasium id with no
+entry still trains: with no built-in guide, no unsafe predicate beyond what its
+environment reports, and no model.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import warnings
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from functools import cache
+from types import MappingProxyType
+
+import gymnasium as gym
+
+from controllers import cartpole, fetch_guides
+from controllers.protocols import GuideFn
+from controllers.safety import UnsafeFn, object_off_table
+
+
+def family_of(env_id: str) -> str:
+    """``FetchPush-v4`` to ``FetchPush``: the key of every task lookup."""
+    return env_id.rsplit("-v", 1)[0]
+
+
+@dataclass(frozen=True)
+class TaskFamily:
+    """Everything the rest of Shepherd asks about one task family."""
+
+    family: str
+    env_ids: tuple[str, ...]
+    """The family's ids to name in messages and help; its registration may make more
+    known (older versions), and every id of the family gets this entry."""
+    register_envs: Callable[[], None]
+    """Makes the family's ids known to gymnasium; run once, before the first is made."""
+    guide: GuideFn | None = None
+    """The built-in guide, used unless a run names its own."""
+    unsafe: Mapping[str, UnsafeFn] = field(default_factory=dict)
+    """Unsafe predicates by name, beside what the environment reports itself in
+    ``info["unsafe"]`` (CartPoleGoal does): a step is unsafe when either says so."""
+    model: str | None = None
+    """The name of the task's symbolic model in ``supervisor.models``, if it has one."""
+
+    def __post_init__(self) -> None:
+        strays = [i for i in self.env_ids if family_of(i) != self.family]
+        if not self.env_ids or strays:
+            raise ValueError(
+                f"task family '{self.family}' needs env ids of its own family "
+                f"(name-vN), got {', '.join(self.env_ids) or 'none'}"
+            )
+        object.__setattr__(self, "unsafe", MappingProxyType(dict(self.unsafe)))
+
+
+@cache
+def register_robotics() -> None:
+    """Make the gymnasium-robotics ids (the Fetch tasks) known to gymnasium."""
+    # gymnasium_robotics prints a notice about Adroit environments to stderr on import;
+    # keep the terminal for what matters.
+    with contextlib.redirect_stderr(io.StringIO()), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        import gymnasium_robotics
+
+        gym.register_envs(gymnasium_robotics)
+
+
+_OFF_TABLE = {"object off the table": object_off_table}
+
+BUILTIN_TASKS = (
+    TaskFamily("FetchReach", ("FetchReach-v4",), register_robotics, guide=fetch_guides.reach),
+    TaskFamily(
+        "FetchPush",
+        ("FetchPush-v4",),
+        register_robotics,
+        guide=fetch_guides.push,
+        unsafe=_OFF_TABLE,
+    ),
+    TaskFamily(
+        "FetchSlide",
+        ("FetchSlide-v4",),
+        register_robotics,
+        guide=fetch_guides.slide,
+        unsafe=_OFF_TABLE,
+    ),
+    TaskFamily(
+        "FetchPickAndPlace",
+        ("FetchPickAndPlace-v4",),
+        register_robotics,
+        guide=fetch_guides.pick_and_place,
+        unsafe=_OFF_TABLE,
+    ),
+    # Its environment reports its own unsafe set (the pole down, the cart at the rail's end).
+    TaskFamily(
+        "CartPoleGoal",
+        (cartpole.ENV_ID,),
+        cartpole.register,
+        guide=cartpole.lqr_guide,
+        model="cartpole",
+    ),
+)
+"""Shepherd's own tasks; FetchReach moves no object and has no unsafe predicate."""
+
+_TASKS: dict[str, TaskFamily] = {t.family: t for t in BUILTIN_TASKS}
+_REGISTERED: set[str] = set()
+"""Families whose ``register_envs`` has run in this process."""
+
+
+def register_task(entry: TaskFamily) -> None:
+    """Add a task family; one that is already registered is refused."""
+    if entry.family in _TASKS:
+        raise ValueError(f"task family '{entry.family}' is already registered")
+    _TASKS[entry.family] = entry
+
+
+def unregister_task(family: str) -> None:
+    """Remove a family added by ``register_task`` (its gymnasium ids stay registered)."""
+    _TASKS.pop(family, None)
+    _REGISTERED.discard(family)
+
+
+def task_family(env_id: str) -> TaskFamily | None:
+    """The registry entry of ``env_id``'s family; None for a task Shepherd has none for."""
+    return _TASKS.get(family_of(env_id))
+
+
+def task_families() -> tuple[TaskFamily, ...]:
+    """Every registered family, by name."""
+    return tuple(_TASKS[name] for name in sorted(_TASKS))
+
+
+def _register_once(entry: TaskFamily) -> None:
+    if entry.family not in _REGISTERED:
+        entry.register_envs()
+        _REGISTERED.add(entry.family)
+
+
+def make_known(env_id: str) -> None:
+    """Run the registration of ``env_id``'s family; of every family when the id is still
+    unknown after that, so that close matches can name every task."""
+    entry = task_family(env_id)
+    if entry is not None:
+        _register_once(entry)
+    if env_id not in gym.registry:
+        for other in task_families():
+            _register_once(other)
+
+
+def unsafe_predicates(env_id: str) -> Mapping[str, UnsafeFn]:
+    """The task's unsafe predicates by name; empty for a task with none registered."""
+    entry = task_family(env_id)
+    return MappingProxyType({}) if entry is None else entry.unsafe
