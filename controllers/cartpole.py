@@ -185,7 +185,8 @@ class CartPoleGoalEnv(gym.Env):
 
 @cache
 def register() -> None:
-    """Make ``CartPoleGoal-v0`` known to gymnasium (called by ``controllers.tasks``)."""
+    """Make ``CartPoleGoal-v0`` known to gymnasium (its ``controllers.registry`` entry's
+    registration)."""
     if ENV_ID not in gym.registry:
         gym.register(
             id=ENV_ID,

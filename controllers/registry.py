@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import threading
 import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -111,6 +112,8 @@ BUILTIN_TASKS = (
 _TASKS: dict[str, TaskFamily] = {t.family: t for t in BUILTIN_TASKS}
 _REGISTERED: set[str] = set()
 """Families whose ``register_envs`` has run in this process."""
+_REGISTERING = threading.Lock()
+"""The REST service checks tasks from several threads; each registration runs once."""
 
 
 def register_task(entry: TaskFamily) -> None:
@@ -122,8 +125,9 @@ def register_task(entry: TaskFamily) -> None:
 
 def unregister_task(family: str) -> None:
     """Remove a family added by ``register_task`` (its gymnasium ids stay registered)."""
-    _TASKS.pop(family, None)
-    _REGISTERED.discard(family)
+    with _REGISTERING:
+        _TASKS.pop(family, None)
+        _REGISTERED.discard(family)
 
 
 def task_family(env_id: str) -> TaskFamily | None:
@@ -137,9 +141,10 @@ def task_families() -> tuple[TaskFamily, ...]:
 
 
 def _register_once(entry: TaskFamily) -> None:
-    if entry.family not in _REGISTERED:
-        entry.register_envs()
-        _REGISTERED.add(entry.family)
+    with _REGISTERING:
+        if entry.family not in _REGISTERED:
+            entry.register_envs()
+            _REGISTERED.add(entry.family)
 
 
 def make_known(env_id: str) -> None:

@@ -15,7 +15,13 @@ from controllers import cartpole
 from controllers.registry import task_families, task_family
 from supervisor.lyapunov import ModelProblem, NoModelError
 
-__all__ = ["MODEL_PROBLEMS", "NoModelError", "cartpole_problem", "model_problem"]
+__all__ = [
+    "MODEL_PROBLEMS",
+    "NoModelError",
+    "cartpole_problem",
+    "model_problem",
+    "tasks_with_model",
+]
 
 
 def cartpole_problem(p: cartpole.CartPoleParams = cartpole.PARAMS) -> ModelProblem:
@@ -77,15 +83,19 @@ MODEL_PROBLEMS: dict[str, Callable[[], ModelProblem]] = {"cartpole": cartpole_pr
 """Model problems by model name, the name a task's registry entry gives."""
 
 
+def tasks_with_model() -> list[str]:
+    """The env ids, for messages and help, of the tasks whose model is defined here."""
+    return sorted(i for t in task_families() if t.model in MODEL_PROBLEMS for i in t.env_ids)
+
+
 def model_problem(env_id: str) -> ModelProblem:
     """The model problem of the model that ``env_id``'s registry entry names."""
     entry = task_family(env_id)
     name = None if entry is None else entry.model
     if name is None:
-        with_one = [i for t in task_families() if t.model in MODEL_PROBLEMS for i in t.env_ids]
         raise NoModelError(
             f"task '{env_id}' has no symbolic model for the model-based RoA estimate "
-            f"(tasks with one: {', '.join(sorted(with_one))}); to train supervised "
+            f"(tasks with one: {', '.join(tasks_with_model())}); to train supervised "
             "without one, set supervisor.estimator=classifier (or value)"
         )
     if name not in MODEL_PROBLEMS:

@@ -3,7 +3,13 @@
 import pytest
 
 from controllers.registry import TaskFamily, register_task, unregister_task
-from supervisor.models import MODEL_PROBLEMS, NoModelError, cartpole_problem, model_problem
+from supervisor.models import (
+    MODEL_PROBLEMS,
+    NoModelError,
+    cartpole_problem,
+    model_problem,
+    tasks_with_model,
+)
 
 
 def nothing_to_register() -> None:
@@ -31,6 +37,8 @@ def test_a_task_without_a_model_names_those_with_one():
 def test_a_task_finds_its_model_by_name(toy_with_model, monkeypatch):
     with pytest.raises(NoModelError, match="names the model 'toy'"):
         model_problem(toy_with_model)
+    assert tasks_with_model() == ["CartPoleGoal-v0"]
     problem = cartpole_problem()
     monkeypatch.setitem(MODEL_PROBLEMS, "toy", lambda: problem)
     assert model_problem(toy_with_model) is problem
+    assert tasks_with_model() == ["CartPoleGoal-v0", "ToyModelled-v0"]
