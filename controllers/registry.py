@@ -118,9 +118,10 @@ _REGISTERING = threading.Lock()
 
 def register_task(entry: TaskFamily) -> None:
     """Add a task family; one that is already registered is refused."""
-    if entry.family in _TASKS:
-        raise ValueError(f"task family '{entry.family}' is already registered")
-    _TASKS[entry.family] = entry
+    with _REGISTERING:
+        if entry.family in _TASKS:
+            raise ValueError(f"task family '{entry.family}' is already registered")
+        _TASKS[entry.family] = entry
 
 
 def unregister_task(family: str) -> None:
