@@ -15,6 +15,7 @@ import logging
 import os
 import threading
 import time
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -22,8 +23,97 @@ log = logging.getLogger("shepherd.workers")
 STATUS_FILE = Path("workers") / "status.json"
 
 
+@dataclass(frozen=True)
+class WorkerSummary:
+    """What a collector knows of its workers: who is live, who was lost and why, who
+    delivered what, and the frames it refused or did not need."""
+
+    live_workers: list[str] = field(default_factory=list)
+    lost_workers: dict[str, str] = field(default_factory=dict)
+    """Every worker lost so far, with why."""
+    untrusted_workers: list[str] = field(default_factory=list)
+    """Workers lost by silence or exit: refused whatever they send."""
+    episodes_by_worker: dict[str, int] = field(default_factory=dict)
+    rejected: dict[str, int] = field(default_factory=dict)
+    """Frames refused, by reason."""
+    discarded: dict[str, int] = field(default_factory=dict)
+    """Valid episodes not needed (a duplicate, or after their round ended), by why."""
+
+    def describe(self) -> str:
+        """The line ``shepherd train`` prints when a run on workers ends."""
+        lost = "; ".join(f"{w} ({why})" for w, why in self.lost_workers.items()) or "none"
+        rejected = sum(self.rejected.values())
+        reasons = ", ".join(f"{k} {v}" for k, v in sorted(self.rejected.items()))
+        return (
+            f"workers: episodes {self.episodes_by_worker or 'none'}; lost: {lost}; "
+            f"rejected frames: {rejected}" + (f" ({reasons})" if reasons else "")
+        )
+
+    def rows(self, pids: dict[str, int], *, ended: bool = False) -> list[WorkerRow]:
+        """One row per worker heard of: live, lost, or done (``ended``)."""
+        live = set(self.live_workers)
+        lost, episodes = self.lost_workers, self.episodes_by_worker
+        return [
+            WorkerRow(
+                worker_id=wid,
+                live=wid in live and not ended,
+                episodes=int(episodes.get(wid, 0)),
+                pid=pids.get(wid),
+                lost=None if wid in live else lost.get(wid, "the job ended" if ended else None),
+            )
+            for wid in sorted(live | set(lost) | set(episodes))
+        ]
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def __getitem__(self, name: str) -> Any:
+        """The field ``name``, for the callers that still read the summary as the dict it
+        was (clients/cli.py, two tests); to go once they read its attributes."""
+        if name not in self.__dataclass_fields__:
+            raise KeyError(name)
+        return getattr(self, name)
+
+    @classmethod
+    def from_json(cls, body: dict[str, Any]) -> WorkerSummary:
+        return cls(
+            live_workers=list(body.get("live_workers", [])),
+            lost_workers=dict(body.get("lost_workers", {})),
+            untrusted_workers=list(body.get("untrusted_workers", [])),
+            episodes_by_worker={k: int(v) for k, v in body.get("episodes_by_worker", {}).items()},
+            rejected={k: int(v) for k, v in body.get("rejected", {}).items()},
+            discarded={k: int(v) for k, v in body.get("discarded", {}).items()},
+        )
+
+
+@dataclass(frozen=True)
+class WorkerRow:
+    """One worker as ``status.json`` lists it (and the service shows it)."""
+
+    worker_id: str
+    live: bool
+    episodes: int
+    pid: int | None
+    """Its process, for a worker the job process started on this machine."""
+    lost: str | None
+    """Why it was lost, or None while live."""
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, body: dict[str, Any]) -> WorkerRow:
+        return cls(
+            worker_id=str(body["worker_id"]),
+            live=bool(body["live"]),
+            episodes=int(body["episodes"]),
+            pid=None if body.get("pid") is None else int(body["pid"]),
+            lost=None if body.get("lost") is None else str(body["lost"]),
+        )
+
+
 class ReportsWorkers(Protocol):
-    def report(self) -> dict[str, Any]: ...
+    def report(self) -> WorkerSummary: ...
 
     def worker_pids(self) -> dict[str, int]: ...
 
@@ -32,34 +122,22 @@ def status_path(run_dir: Path) -> Path:
     return run_dir / STATUS_FILE
 
 
-def workers_of(collector: ReportsWorkers, *, ended: bool = False) -> list[dict[str, Any]]:
+def workers_of(collector: ReportsWorkers, *, ended: bool = False) -> list[WorkerRow]:
     """Every worker the collector has heard of: live, lost, or done (``ended``)."""
-    report = collector.report()
+    summary = collector.report()
     try:
         pids = collector.worker_pids()
     except RuntimeError:
         # Its dispatcher replaced a local worker while we read: those pids next time.
         pids = {}
-    live = set(report["live_workers"])
-    lost: dict[str, str] = report["lost_workers"]
-    episodes: dict[str, int] = report["episodes_by_worker"]
-    ids = sorted(live | set(lost) | set(episodes))
-    return [
-        {
-            "worker_id": wid,
-            "live": wid in live and not ended,
-            "episodes": int(episodes.get(wid, 0)),
-            "pid": pids.get(wid),
-            "lost": None if wid in live else lost.get(wid, "the job ended" if ended else None),
-        }
-        for wid in ids
-    ]
+    return summary.rows(pids, ended=ended)
 
 
-def write_status(path: Path, workers: list[dict[str, Any]]) -> None:
+def write_status(path: Path, workers: list[WorkerRow]) -> None:
     """Replace the file in one rename, so a reader never sees half of it."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    body = {"pid": os.getpid(), "updated_at": time.time(), "workers": workers}
+    rows = [w.to_json() for w in workers]
+    body = {"pid": os.getpid(), "updated_at": time.time(), "workers": rows}
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     tmp.write_text(json.dumps(body))
     os.replace(tmp, path)
@@ -85,7 +163,7 @@ class StatusPublisher:
         self.path = path
         self.every_s = every_s
         self._stop = threading.Event()
-        self._last: list[dict[str, Any]] | None = None
+        self._last: list[WorkerRow] | None = None
         self._thread = threading.Thread(target=self._loop, daemon=True, name="worker-status")
 
     def start(self) -> StatusPublisher:

@@ -46,7 +46,7 @@ def test_workers_return_exactly_what_local_collection_does(shape, policy, tmp_pa
     local = LocalCollector(GymTask(TASK), 3, ExplorationConfig(), test_set_size=4)
     z = collector(shape, tmp_path)
     try:
-        assert len(z.report()["live_workers"]) == 2
+        assert len(z.report().live_workers) == 2
         pending = z.submit(policy, 10, 300)
         evaluation = z.evaluate(policy)  # asked while the round is still running
         episodes = pending.result()
@@ -57,9 +57,9 @@ def test_workers_return_exactly_what_local_collection_does(shape, policy, tmp_pa
     assert [e.episode_id for e in episodes] == list(range(10, 16))
     assert_same(evaluation, local.evaluate(policy))
     # Both workers took a share (a faster one takes more), and each episode came once.
-    shares = report["episodes_by_worker"].values()
+    shares = report.episodes_by_worker.values()
     assert len(shares) == 2 and min(shares) >= 2 and sum(shares) == 6 + 4
-    assert report["rejected"] == {} and report["lost_workers"] == {}
+    assert report.rejected == {} and report.lost_workers == {}
     # Local workers exit when the job ends.
     assert z.worker_pids() == {}
 

@@ -63,7 +63,7 @@ def wait_until(condition, timeout_s=30.0):
 
 
 def delivered(z, worker_id):
-    return z.report()["episodes_by_worker"].get(worker_id, 0)
+    return z.report().episodes_by_worker.get(worker_id, 0)
 
 
 def test_a_worker_killed_mid_round_loses_nothing_and_training_goes_on(
@@ -77,11 +77,11 @@ def test_a_worker_killed_mid_round_loses_nothing_and_training_goes_on(
         os.kill(pid, signal.SIGKILL)
         episodes = pending.result()
         report = z.report()
-        assert victim in report["lost_workers"]
+        assert victim in report.lost_workers
         assert_whole_round(episodes, expected)
         # The next round runs on the survivor and the worker started in the victim's place.
-        wait_until(lambda: len(z.report()["live_workers"]) == 2)
-        assert victim not in z.report()["live_workers"]
+        wait_until(lambda: len(z.report().live_workers) == 2)
+        assert victim not in z.report().live_workers
         assert [e.episode_id for e in z.collect(policy, 20, 200)] == [20, 21, 22, 23]
     finally:
         z.close()
@@ -101,23 +101,23 @@ def test_a_stopped_worker_is_lost_within_its_lease_and_not_trusted_when_it_wakes
     z = collector(shape, tmp_path, local=1, lease_s=lease)
     other = start_worker(z, "sleeper", lease)  # not the collector's child: it survives the loss
     try:
-        wait_until(lambda: "sleeper" in z.report()["live_workers"])
+        wait_until(lambda: "sleeper" in z.report().live_workers)
         pending = z.submit(policy, 0, ROUND)
         wait_until(lambda: delivered(z, "sleeper") >= 2)
         other.send_signal(signal.SIGSTOP)
         stopped = time.monotonic()
-        wait_until(lambda: "sleeper" in z.report()["lost_workers"])
+        wait_until(lambda: "sleeper" in z.report().lost_workers)
         detected = time.monotonic() - stopped
         assert_whole_round(pending.result(), expected)
         assert detected < lease + 1.5, detected
         done_before = delivered(z, "sleeper")
         other.send_signal(signal.SIGCONT)
         # It wakes with stale work and heartbeats: all refused, none stored.
-        wait_until(lambda: z.report()["rejected"].get("lost", 0) >= 1, timeout_s=20)
+        wait_until(lambda: z.report().rejected.get("lost", 0) >= 1, timeout_s=20)
         assert [e.episode_id for e in z.collect(policy, 20, 200)] == [20, 21, 22, 23]
         assert delivered(z, "sleeper") == done_before
-        assert "sleeper" not in z.report()["live_workers"]
-        assert z.report()["untrusted_workers"] == ["sleeper"]
+        assert "sleeper" not in z.report().live_workers
+        assert z.report().untrusted_workers == ["sleeper"]
     finally:
         other.send_signal(signal.SIGCONT)
         other.terminate()
@@ -171,8 +171,8 @@ def test_rogue_publishers_are_counted_and_nothing_of_theirs_is_stored(
         rogue.wait(timeout=10)
         z.close()
     assert_whole_round(episodes, expected)
-    assert report["rejected"].get("malformed", 0) >= 5
-    assert report["rejected"].get("auth", 0) >= 10
-    assert "rogue" not in report["live_workers"]
-    assert "rogue" not in report["episodes_by_worker"]
-    assert sum(report["episodes_by_worker"].values()) == len(expected)
+    assert report.rejected.get("malformed", 0) >= 5
+    assert report.rejected.get("auth", 0) >= 10
+    assert "rogue" not in report.live_workers
+    assert "rogue" not in report.episodes_by_worker
+    assert sum(report.episodes_by_worker.values()) == len(expected)

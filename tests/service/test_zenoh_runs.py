@@ -27,7 +27,7 @@ def test_a_run_on_workers_equals_the_local_run_of_the_same_seed(tmp_path):
     finally:
         remote.close()
     assert learning_rows(tmp_path / "remote") == learning_rows(tmp_path / "local")
-    assert sum(report["episodes_by_worker"].values()) == 6 + 2 * 3  # 6 training + 2 evals of 3
+    assert sum(report.episodes_by_worker.values()) == 6 + 2 * 3  # 6 training + 2 evals of 3
     assert (tmp_path / "remote" / "workers" / "job.token").exists()
 
 

@@ -58,7 +58,7 @@ def test_an_assignment_the_worker_cannot_run_fails_the_request_at_once(tmp_path)
     try:
         with pytest.raises(CollectorError, match="could not run its episodes: UnknownTaskError"):
             z.evaluate(Learner(cfg, shape).snapshot())
-        assert len(z.report()["live_workers"]) == 1  # the worker itself goes on
+        assert len(z.report().live_workers) == 1  # the worker itself goes on
     finally:
         z.close()
 
@@ -92,7 +92,7 @@ def test_a_worker_that_heartbeats_but_never_answers_is_dropped_and_its_work_reas
         beats.start()
         try:
             deadline = time.monotonic() + 30
-            while "mute" not in z.report()["live_workers"]:
+            while "mute" not in z.report().live_workers:
                 assert time.monotonic() < deadline
                 time.sleep(0.05)
             episodes = z.collect(Learner(cfg, shape).snapshot(), 0, 400)
@@ -103,8 +103,8 @@ def test_a_worker_that_heartbeats_but_never_answers_is_dropped_and_its_work_reas
             token.undeclare()
             z.close()
     assert [e.episode_id for e in episodes] == list(range(8))
-    assert "no episode for" in report["lost_workers"]["mute"]
-    assert report["untrusted_workers"] == ["mute"]
+    assert "no episode for" in report.lost_workers["mute"]
+    assert report.untrusted_workers == ["mute"]
 
 
 LEARNER = """
@@ -166,7 +166,7 @@ def test_a_worker_started_with_a_long_lease_heartbeats_at_the_learners_pace(tmp_
         policy = Learner(cfg, shape).snapshot()
         assert [e.episode_id for e in z.collect(policy, 0, 200)] == [0, 1, 2, 3]
         # Idle now: count its frames (heartbeats only) for two seconds.
-        sub = z._session.declare_subscriber(z.keys.from_worker("slowbeat"), beats.append)
+        sub = z.link.session.declare_subscriber(z.keys.from_worker("slowbeat"), beats.append)
         time.sleep(2.0)
         sub.undeclare()
         report = z.report()
@@ -174,7 +174,7 @@ def test_a_worker_started_with_a_long_lease_heartbeats_at_the_learners_pace(tmp_
         z.close()
         worker.wait(timeout=10)
     assert len(beats) >= 5  # every 0.25 s, not every 15 s
-    assert report["lost_workers"] == {}
+    assert report.lost_workers == {}
 
 
 def test_an_episode_sent_twice_is_stored_once(tmp_path):
@@ -232,8 +232,8 @@ def test_an_episode_sent_twice_is_stored_once(tmp_path):
             sub.undeclare()
             z.close()
     assert [e.episode_id for e in episodes] == list(range(6))
-    assert report["episodes_by_worker"] == {"twice": 6}
-    assert sum(report["discarded"].values()) == 6  # duplicates, or copies after the round
+    assert report.episodes_by_worker == {"twice": 6}
+    assert sum(report.discarded.values()) == 6  # duplicates, or copies after the round
 
 
 def test_a_worker_whose_learner_vanishes_without_a_stop_ends_by_itself(tmp_path):
