@@ -16,7 +16,7 @@ from typing import Any
 import httpx
 import uvicorn
 
-from service.api import create_app
+from service.rest import create_app
 from service.settings import ServiceSettings
 from tests.conftest import tiny_config
 

@@ -7,7 +7,7 @@ import torch
 from hypothesis import HealthCheck, settings
 from schemathesis.checks import negative_data_rejection, not_a_server_error
 
-from service.api import create_app
+from service.rest import create_app
 from service.settings import ServiceSettings
 from tests.service.live import ThreadServer, auth
 

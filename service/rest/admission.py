@@ -1,0 +1,50 @@
+"""What a job must pass before it is stored: what ``shepherd train`` would refuse before
+training (an unknown task, a guide that does not resolve), and the service's own rule on
+which modules a guide may be imported from."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from functools import cache
+
+from agent.config import TrainConfig
+from controllers.guides import GuideError, Proficiency, resolve_guide
+from controllers.tasks import GymTask, UnknownTaskError
+from service.rest.errors import Problem
+
+
+@cache
+def _known_task(env_id: str) -> None:
+    # Raises UnknownTaskError naming close matches, or what makes the task untrainable;
+    # cached once good, so a task's environment is built once per service.
+    GymTask(env_id).env.close()
+
+
+def guide_module_allowed(guide: str, allowed: Sequence[str]) -> bool:
+    """Whether the module of ``package.module:name`` is one of ``allowed`` or inside one."""
+    module = guide.partition(":")[0]
+    return any(module == name or module.startswith(name + ".") for name in allowed)
+
+
+def check_runnable(cfg: TrainConfig, guide_modules: Sequence[str] = ()) -> None:
+    """What ``shepherd train`` would refuse before training: an unknown task, a guide that
+    does not resolve. Raised here, the job is never stored. A guide named by import path
+    is imported only from ``guide_modules``: the import runs that module's code in the
+    service, with the service's rights."""
+    try:
+        _known_task(cfg.task)
+    except UnknownTaskError as exc:
+        raise Problem(422, f"task: {exc}") from None
+    if cfg.method != "none":
+        g = cfg.guidance
+        if g.guide and not guide_module_allowed(g.guide, guide_modules):
+            allowed = ", ".join(guide_modules) or "none"
+            raise Problem(
+                422,
+                f"guidance.guide: '{g.guide}' is not in a module this service imports guides "
+                f"from (allowed: {allowed}; start it with shepherd serve --guide-module PACKAGE)",
+            )
+        try:
+            resolve_guide(cfg.task, g.guide, Proficiency(g.gain_scale, g.noise_std, g.random_prob))
+        except GuideError as exc:
+            raise Problem(422, f"guidance.guide: {exc}") from None

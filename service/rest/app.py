@@ -1,0 +1,76 @@
+"""The app factory and its lifespan.
+
+``create_app(settings)`` builds the app and opens nothing. Its lifespan takes the data
+directory for this process alone, opens the job store, and starts the job runner (which
+resumes what an earlier life left running); on the way out it stops the runner, which
+interrupts the job processes (their jobs resume on the next start), then closes the store.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from service.progress import MetricsReader
+from service.rest.errors import add_problem_handlers
+from service.rest.routes import ROUTERS
+from service.runner import JobRunner, RunnerSettings
+from service.settings import ServiceSettings
+from service.store import JobStore, exclusive_data_dir
+from service.worker_router import RouterError
+
+
+def create_app(settings: ServiceSettings) -> FastAPI:
+    """The service for these settings; its store and runner open when it starts."""
+    app = FastAPI(
+        title="Shepherd",
+        summary="Training jobs for reinforcement learning with a guiding controller.",
+        version="0.1.0",
+        lifespan=_lifespan,
+    )
+    app.state.settings = settings
+    add_problem_handlers(app)
+    for router in ROUTERS:
+        app.include_router(router)
+    return app
+
+
+@asynccontextmanager
+async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
+    settings: ServiceSettings = app.state.settings
+    with exclusive_data_dir(settings.data_dir):
+        try:
+            async with _store_and_runner(app, settings):
+                yield
+        except RouterError as exc:
+            app.state.startup_error = exc  # for serve() to report in one line
+            raise
+
+
+@asynccontextmanager
+async def _store_and_runner(app: FastAPI, settings: ServiceSettings) -> AsyncIterator[None]:
+    store = JobStore(settings.store_path)
+    runner = JobRunner(
+        store,
+        RunnerSettings(
+            data_dir=settings.data_dir,
+            max_jobs=settings.max_jobs,
+            poll_seconds=settings.poll_seconds,
+            stop_grace_seconds=settings.stop_grace_seconds,
+            worker_listen=settings.worker_listen,
+        ),
+    )
+    try:
+        runner.start()
+    except BaseException:
+        store.close()
+        raise
+    app.state.store, app.state.runner, app.state.reader = store, runner, MetricsReader()
+    try:
+        yield
+    finally:
+        await asyncio.to_thread(runner.shutdown)
+        store.close()

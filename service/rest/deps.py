@@ -1,0 +1,100 @@
+"""What routes are given: the settings, store and runner the app's lifespan opened, the
+bearer-token checks, and the request checks that every route or the job body shares.
+
+The dependencies do no I/O, so they are coroutines: FastAPI would run plain functions on
+its thread pool, a thread hop each per request.
+
+The token checks return nothing and go in a route's ``dependencies`` (``WRITE``, ``READ``)
+rather than its parameters: FastAPI solves those first, in order, so an unknown query
+parameter is refused, then a caller without the token, before the body is looked at.
+"""
+
+from __future__ import annotations
+
+import secrets
+from typing import Annotated
+
+from fastapi import Depends, Path, Request
+from fastapi.params import Depends as DependsParam
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from pydantic import ValidationError
+
+from service.rest.errors import Problem, field_errors
+from service.rest.models import JobCreate
+from service.runner import JobRunner
+from service.settings import ServiceSettings
+from service.store import JobStore
+
+JobId = Annotated[str, Path(pattern=r"^j[0-9a-f]{12}$", description="A job id, as POST /jobs gave")]
+
+
+async def settings_of(request: Request) -> ServiceSettings:
+    return request.app.state.settings
+
+
+async def store_of(request: Request) -> JobStore:
+    return request.app.state.store
+
+
+async def runner_of(request: Request) -> JobRunner:
+    return request.app.state.runner
+
+
+SettingsDep = Annotated[ServiceSettings, Depends(settings_of)]
+StoreDep = Annotated[JobStore, Depends(store_of)]
+RunnerDep = Annotated[JobRunner, Depends(runner_of)]
+
+_bearer = HTTPBearer(auto_error=False, description="The service's token (shepherd serve)")
+Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
+
+
+def _authorize(settings: ServiceSettings, credentials: HTTPAuthorizationCredentials | None) -> None:
+    if credentials is None:
+        raise Problem(
+            401,
+            "Authorization: a bearer token is required ('Authorization: Bearer TOKEN')",
+            {"WWW-Authenticate": "Bearer"},
+        )
+    token = settings.token.get_secret_value().encode()
+    if not secrets.compare_digest(credentials.credentials.encode(), token):
+        raise Problem(403, "Authorization: the bearer token is wrong")
+
+
+async def require_write(settings: SettingsDep, credentials: Credentials) -> None:
+    _authorize(settings, credentials)
+
+
+async def require_read(settings: SettingsDep, credentials: Credentials) -> None:
+    if not settings.open_reads:
+        _authorize(settings, credentials)
+
+
+WRITE: list[DependsParam] = [Depends(require_write)]
+"""A route that changes a job, or hands out what admits a worker: the token, always."""
+READ: list[DependsParam] = [Depends(require_read)]
+"""A route that reads: the token, unless the service serves reads openly (--open-reads)."""
+
+
+async def strict_spec(request: Request) -> None:
+    """The spec as JSON means it: ``false`` is not a number and ``"5"`` not an integer.
+    (The config's own validation is lax, for ``--set`` on the command line.)"""
+    try:
+        JobCreate.model_validate_json(await request.body(), strict=True)
+    except ValidationError as exc:
+        errors = [{**e, "loc": ("body", *e["loc"])} for e in exc.errors()]
+        raise Problem(422, field_errors(errors)) from None
+
+
+async def reject_unknown_query(request: Request) -> None:
+    """A misspelt query parameter (``?statuss=failed``) is an error, not silently ignored."""
+    route = request.scope.get("route")
+    known = {p.alias for p in getattr(getattr(route, "dependant", None), "query_params", [])}
+    for dep in getattr(getattr(route, "dependant", None), "dependencies", []):
+        known |= {p.alias for p in dep.query_params}
+    unknown = sorted(set(request.query_params) - known)
+    if unknown:
+        raise Problem(422, f"query.{unknown[0]}: unknown query parameter")
+
+
+ROUTE_CHECKS: list[DependsParam] = [Depends(reject_unknown_query)]
+"""Every router's own dependencies, solved before any route's."""
