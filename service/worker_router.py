@@ -21,7 +21,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from agent.config import ConfigError
-from service.zenoh_collection import _loopback
+from service.worker_pool import loopback
 
 log = logging.getLogger("shepherd.router")
 READY = "routing on"
@@ -35,7 +35,7 @@ class RouterError(ConfigError):
 
 def local_endpoint(endpoint: str) -> str:
     """Where a process on this machine reaches a router listening on ``endpoint``."""
-    return _loopback(endpoint)
+    return loopback(endpoint)
 
 
 class SupervisedRouter:

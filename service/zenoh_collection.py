@@ -44,7 +44,6 @@ from service.dispatch import (
 from service.protocol import EpisodeDims, JobToken
 from service.supervisor_spec import SupervisorSpec
 from service.worker_pool import PROJECT_ROOT, WorkerPool
-from service.worker_pool import loopback as _loopback  # noqa: F401  (service/worker_router.py)
 from service.worker_status import WorkerSummary
 from service.zenoh_link import JobTerms, ZenohLink
 

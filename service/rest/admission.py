@@ -8,6 +8,7 @@ from collections.abc import Sequence
 from functools import cache
 
 from agent.config import TrainConfig
+from agent.guidance import filter_of
 from controllers.guides import GuideError, Proficiency, resolve_guide
 from controllers.tasks import GymTask, UnknownTaskError
 from service.rest.errors import Problem
@@ -35,7 +36,7 @@ def check_runnable(cfg: TrainConfig, guide_modules: Sequence[str] = ()) -> None:
         _known_task(cfg.task)
     except UnknownTaskError as exc:
         raise Problem(422, f"task: {exc}") from None
-    if cfg.method != "none":
+    if filter_of(cfg.method).needs_guide:
         g = cfg.guidance
         if g.guide and not guide_module_allowed(g.guide, guide_modules):
             allowed = ", ".join(guide_modules) or "none"

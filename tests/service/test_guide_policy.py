@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 from agent.config import ConfigError
-from service.api import guide_module_allowed
+from service.rest.admission import guide_module_allowed
 from service.settings import ServiceSettings
 from tests.service.live import TOKEN, ThreadServer, tiny_spec
 

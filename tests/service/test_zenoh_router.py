@@ -62,6 +62,6 @@ def test_collection_goes_through_a_router_and_survives_its_restart(router_endpoi
             worker.kill()
             worker.wait(timeout=10)
     # Losing its token to the restart is no fault of the worker's: it stays trusted.
-    assert report["untrusted_workers"] == []
-    assert report["episodes_by_worker"] == {"remote": 8}
+    assert report.untrusted_workers == []
+    assert report.episodes_by_worker == {"remote": 8}
     assert worker.returncode == 0  # ended by the learner's Stop, not killed
