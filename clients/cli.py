@@ -205,25 +205,9 @@ def _train_with_progress(trainer: Trainer, resumed: bool, run_dir: Path, quiet: 
               f"guide's discounted returns{over}")  # fmt: skip
     roa_path = run_dir / "roa.json"
     if cfg.supervisor.enabled and roa_path.exists():
-        roa = json.loads(roa_path.read_text())
-        if roa.get("estimator") == "value":
-            r = roa["report"]
-            print(
-                f"value estimate ({r['cache']}): V^G >= {r['threshold']:.2f}, where the guide "
-                f"recovered {r['precision']:.2f} of {r['episodes']} perturbed rollouts' states; "
-                f"conservatism {r['missed']:.2f}"
-            )
-        elif roa.get("estimator") == "classifier":
-            r, h = roa["report"], roa["report"]["held_out"]
-            print(
-                f"classifier estimate ({r['cache']}): P(guide recovers) >= {r['threshold']:.3f}, "
-                f"fitted on {r['fit_states']} of {r['episodes']} perturbed rollouts' states; "
-                f"held out: precision {h['precision']:.2f}, coverage {h['coverage']:.2f}"
-            )
-        else:
-            print(_describe_roa(roa["report"]))
-            if "lookahead" in roa:
-                print(_describe_lookahead(roa["lookahead"]))
+        from supervisor.kinds import roa_report
+
+        print(roa_report(json.loads(roa_path.read_text())).describe())
     if resumed:
         print(f"resuming {run_dir} at {trainer.counters.env_steps} env steps of {cfg.steps}")
     if trainer.counters.env_steps >= cfg.steps:
@@ -270,27 +254,6 @@ def _train_with_progress(trainer: Trainer, resumed: bool, run_dir: Path, quiet: 
     return 0
 
 
-def _describe_roa(r: dict[str, Any]) -> str:
-    margin = r.get("takeover_margin")
-    return (
-        f"RoA estimate ({r['cache']}): level {r['level']:.3g} (decrease {r['level_decrease']:.3g}, "
-        f"safe box {r['level_safe']:.3g}, {r['shrinks']} shrink(s) after simulation), holds "
-        f"for {r['holds_in_simulation']:.2f} of {r['check_samples']} sampled states; "
-        f"conservatism {r['conservatism']:.2f}"
-        + ("" if margin is None else f"; certified takeover margin {margin:.3f}")
-    )
-
-
-def _describe_lookahead(r: dict[str, Any]) -> str:
-    return (
-        f"looked ahead {r['lookahead']} guide steps on the model ({r['cache']}): holds "
-        f"{r['inside_in_box']:.3f} of the box against the level set's "
-        f"{r['level_set_inside_in_box']:.3f}; conservatism {r['conservatism']:.2f} (level set "
-        f"{r['level_set_conservatism']:.2f}), precision {r['precision_converging']:.2f}; the "
-        "learner's actions are judged by the state they lead to"
-    )
-
-
 def _takeover_errors(run_dir: Path, task: str, estimate: Any) -> Any:
     """The error states where the guide took over in a supervised run of ``task``."""
     import numpy as np
@@ -310,7 +273,7 @@ def _takeover_errors(run_dir: Path, task: str, estimate: Any) -> Any:
 
 
 def cmd_roa_estimate(args: argparse.Namespace) -> int:
-    from agent.config import SupervisorConfig
+    from agent.config import ModelSupervisorConfig
     from clients.roa_plot import plot_roa_slice
     from service.roa_store import load_or_estimate, load_or_measure_predicted
     from supervisor.models import model_problem
@@ -326,24 +289,24 @@ def cmd_roa_estimate(args: argparse.Namespace) -> int:
             settings.update(dict.fromkeys(fields, value))
     if args.lookahead is not None and args.lookahead < 0:
         raise ConfigError("--lookahead must be 0 or more")
-    cfg = SupervisorConfig.model_validate(
+    cfg = ModelSupervisorConfig.model_validate(
         settings if args.lookahead is None else {**settings, "lookahead": args.lookahead}
     )
     problem = model_problem(args.task)
     print(f"estimating the region of attraction of the built-in guide on {args.task} ...")
     estimate, report = load_or_estimate(args.task, cfg)
-    print(_describe_roa(report))
+    print(report.describe())
     predicted, lookahead = None, None
     if cfg.lookahead > 0:
         predicted, lookahead = load_or_measure_predicted(args.task, cfg, estimate)
-        print(_describe_lookahead(lookahead))
+        print(lookahead.describe())
     takeovers = None
     if args.run is not None:
         takeovers = _takeover_errors(Path(args.run), args.task, estimate)
         print(f"{len(takeovers)} takeovers in {args.run}")
     out = plot_roa_slice(
-        problem, estimate, report, Path(args.output),
-        takeovers=takeovers, predicted=predicted, predicted_report=lookahead,
+        problem, estimate, report.to_json(), Path(args.output), takeovers=takeovers,
+        predicted=predicted, predicted_report=None if lookahead is None else lookahead.to_json(),
     )  # fmt: skip
     print(f"wrote {out}")
     return 0

@@ -173,14 +173,10 @@ class Worker:
         if assign.supervisor is not None:
             # Imported here, like the task: the guides pull in the simulators.
             from service.supervisor_spec import build_supervisor
+            from supervisor.kinds import estimator_kind
 
             self.supervisors[digest] = build_supervisor(assign.supervisor, assign.task)
-            if assign.supervisor.estimator == "value":
-                import torch
-
-                # Q^G of one state per step: a thread pool only costs, and local workers
-                # share the learner's cores.
-                torch.set_num_threads(1)
+            estimator_kind(assign.supervisor.estimator).prepare_worker()
             while len(self.supervisors) > SUPERVISOR_CACHE_SIZE:
                 self.supervisors.popitem(last=False)
         supervisor = self.supervisors.get(digest)

@@ -24,22 +24,11 @@ from controllers.tasks import GymTask
 from service.collection import LocalCollector, ProcessCollector
 from service.guide_q_store import load_or_fit
 from service.protocol import EpisodeDims
-from service.roa_store import (
-    calibrate_classifier,
-    calibrate_value,
-    load_classifier,
-    load_or_estimate,
-    load_or_measure_predicted,
-    save_classifier,
-)
+from service.roa_store import JobFitContext
 from service.supervisor_spec import spec_of
 from service.zenoh_collection import WorkerOptions, ZenohCollector
-from supervisor.classifier import ClassifierEstimate, LogisticMLP
-from supervisor.estimate import LevelSetEstimate
-from supervisor.models import model_problem
-from supervisor.predicted import PredictedLevelSet
+from supervisor.kinds import Fitted, estimator_kind
 from supervisor.takeover import GuideSupervisor, TakeoverRule
-from supervisor.value import ValueEstimate
 
 DEFAULT_JOB: dict[str, Any] = {
     "task": "FetchReach-v4",
@@ -71,7 +60,8 @@ def resolve_resume(stored: TrainConfig, requested: dict[str, Any]) -> TrainConfi
     mismatches = [
         f"{key}={after[key]!r} (the run has {before[key]!r})"
         for key in after
-        if key != "steps" and after[key] != before[key]
+        # A setting only one side has is another estimator's: the estimator differs too.
+        if key != "steps" and key in before and after[key] != before[key]
     ]
     if mismatches:
         raise ResumeMismatchError("resume disagrees with the stored run: " + ", ".join(mismatches))
@@ -92,27 +82,13 @@ def _guide_q_for(
     return guide_q
 
 
-DEFAULT_TAKEOVER_MARGIN = 0.2
-"""For estimates that certify none (the value and classifier estimates)."""
-PREDICTED_TAKEOVER_MARGIN = 0.1
-"""For the looked-ahead model estimate, which judges actions: a margin of 0 after the
-action is exactly what the model certifies; 0.1 leaves room for the model's error."""
-
-
 @dataclass
 class SupervisorParts:
     """The run's supervisor and what its run directory keeps of it."""
 
     supervisor: GuideSupervisor
-    roa: dict[str, Any]
-    """``roa.json``: the estimate (or the value threshold) and its report."""
-    guide_q: GuideQ | None = None
-    """The value estimate's Q^G (``supervisor_guide_q.pt``)."""
-    classifier: LogisticMLP | None = None
-    """The classifier estimate's network (``supervisor_classifier.npz``)."""
-
-
-CLASSIFIER_FILE = "supervisor_classifier.npz"
+    fitted: Fitted
+    """The estimate, its report (``roa.json``) and the files the run keeps beside it."""
 
 
 def _supervisor_for(
@@ -122,63 +98,17 @@ def _supervisor_for(
     is of), behind the run's own copy of the estimate or one from the cache."""
     sc = cfg.supervisor
     guide = resolve_guide(cfg.task)
-    roa_path = None if run_path is None else run_path / "roa.json"
-    stored = json.loads(roa_path.read_text()) if roa_path and roa_path.exists() else None
-    guide_q = None
-    net = None
-    estimate: LevelSetEstimate | PredictedLevelSet | ValueEstimate | ClassifierEstimate
-    if sc.estimator == "model":
-        if stored is None:
-            level_set, report = load_or_estimate(cfg.task, sc)
-            stored = {"estimator": "model", "estimate": level_set.to_json(), "report": report}
-        estimate = LevelSetEstimate.from_json(stored["estimate"])
-        if sc.lookahead > 0 and "lookahead" in stored:  # the run's own: no cache needed
-            estimate = PredictedLevelSet.of(model_problem(cfg.task), estimate, sc.lookahead)
-        elif sc.lookahead > 0:
-            estimate, stored["lookahead"] = load_or_measure_predicted(cfg.task, sc, estimate)
-    elif sc.estimator == "classifier":
-        net_path = None if run_path is None else run_path / CLASSIFIER_FILE
-        if stored is not None and net_path is not None and net_path.exists():
-            estimate = ClassifierEstimate(load_classifier(net_path), stored["report"]["threshold"])
-        else:
-            estimate, report = calibrate_classifier(cfg, task, guide)
-            stored = {"estimator": "classifier", "report": report}
-        net = estimate.net
-    else:
-        qg_path = None if run_path is None else run_path / "supervisor_guide_q.pt"
-        if qg_path is not None and qg_path.exists():
-            guide_q = GuideQ.from_state_dict(torch.load(qg_path, weights_only=False), cfg, shape)
-        else:
-            guide_q, _ = load_or_fit(cfg, task, shape, guide)
-        if stored is None:
-            stored = {"estimator": "value", "report": calibrate_value(cfg, task, guide, guide_q)}
-        estimate = ValueEstimate(guide_q, guide, stored["report"]["threshold"])
-    judge_action = sc.judges_action  # the config refused the estimates that cannot
-    takeover = sc.takeover_margin
-    if takeover is None and isinstance(estimate, PredictedLevelSet):
-        # The level set's certified margin is of the level set alone, judged by the state.
-        takeover = PREDICTED_TAKEOVER_MARGIN if judge_action else DEFAULT_TAKEOVER_MARGIN
-    elif takeover is None:
-        certified = stored["report"].get("takeover_margin")
-        takeover = DEFAULT_TAKEOVER_MARGIN if certified is None else certified
+    kind = estimator_kind(sc.estimator)
+    fitted = kind.load_or_fit(JobFitContext(cfg, task, shape, guide), sc, run_path)
+    takeover = fitted.default_takeover_margin if sc.takeover_margin is None else sc.takeover_margin
     if takeover >= sc.release_margin:
         raise ConfigError(
             f"supervisor.release_margin: {sc.release_margin} is not above the takeover margin "
             f"{takeover:.3f}; raise it"
         )
-    rule = TakeoverRule(takeover, sc.release_margin, judge_action)
-    return SupervisorParts(GuideSupervisor(estimate, guide, rule), stored, guide_q, net)
-
-
-def _keep_supervisor(run_path: Path, parts: SupervisorParts) -> None:
-    """The run's own copy of its estimate, written once: a resume reads these."""
-    if not (run_path / "roa.json").exists():
-        (run_path / "roa.json").write_text(json.dumps(parts.roa, indent=2))
-    qg_path = run_path / "supervisor_guide_q.pt"
-    if parts.guide_q is not None and not qg_path.exists():
-        torch.save(parts.guide_q.state_dict(), qg_path)
-    if parts.classifier is not None and not (run_path / CLASSIFIER_FILE).exists():
-        save_classifier(run_path / CLASSIFIER_FILE, parts.classifier)
+    # The config refused the estimates that cannot judge what it asks them to.
+    rule = TakeoverRule(takeover, sc.release_margin, sc.judges_action)
+    return SupervisorParts(GuideSupervisor(fitted.estimate, guide, rule), fitted)
 
 
 def _collector_for(
@@ -260,7 +190,7 @@ def start_run(
     elif cfg != run.load_config():
         run.write_config(cfg)
     if parts is not None:
-        _keep_supervisor(run.path, parts)
+        parts.fitted.keep(run.path)
     supervisor = None if parts is None else parts.supervisor
     guide_q = _guide_q_for(run, cfg, task, info.shape, guide) if cfg.uses_guide_q else None
     # Started last, so that no check above can leave a collector process behind.

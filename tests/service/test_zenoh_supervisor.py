@@ -68,7 +68,7 @@ def level_set_supervisor() -> GuideSupervisor:
     """The supervisor of a supervised CartPoleGoal run, built as ``service.jobs`` does."""
     cfg = tiny_config(task=CARTPOLE, **{"supervisor.enabled": True}, **FAST)
     estimate, report = load_or_estimate(CARTPOLE, cfg.supervisor)
-    rule = TakeoverRule(report["takeover_margin"], cfg.supervisor.release_margin)
+    rule = TakeoverRule(report.takeover_margin, cfg.supervisor.release_margin)
     return GuideSupervisor(estimate, resolve_guide(CARTPOLE), rule)
 
 
@@ -222,7 +222,7 @@ def test_a_level_set_spec_round_trips_and_rebuilds_the_same_supervisor(level_set
 
 def test_a_looked_ahead_spec_carries_its_lookahead_and_judges_actions(predicted_supervisor):
     spec = spec_of(predicted_supervisor, CARTPOLE)
-    assert spec.lookahead == 100
+    assert spec.fields["lookahead"] == 100
     got = round_trip(assign(spec, spec.digest()))
     assert got.supervisor == spec
     assert got.supervisor is not None
@@ -241,7 +241,10 @@ def test_a_looked_ahead_spec_carries_its_lookahead_and_judges_actions(predicted_
     # Another lookahead is another supervisor: workers cache by digest.
     assert (
         spec_of(
-            build_supervisor(dataclasses.replace(spec, lookahead=50), CARTPOLE), CARTPOLE
+            build_supervisor(
+                dataclasses.replace(spec, fields={**spec.fields, "lookahead": 50}), CARTPOLE
+            ),
+            CARTPOLE,
         ).digest()
         != spec.digest()
     )
@@ -267,13 +270,13 @@ def travelled(supervisor: GuideSupervisor, first_array: np.ndarray) -> GuideSupe
 
 def test_a_value_spec_travels_as_raw_arrays_and_rebuilds_the_same_margins():
     supervisor = value_supervisor()
-    rebuilt = travelled(supervisor, spec_of(supervisor, "FetchReach-v4").guide_q["w0"])
+    rebuilt = travelled(supervisor, spec_of(supervisor, "FetchReach-v4").arrays["w0"])
     assert not rebuilt.rule.judge_action
     # Judging actions by Q^G(s, a) travels too, and gives the same margins after actions.
     judging = GuideSupervisor(
         supervisor.estimate, supervisor.guide, TakeoverRule(0.2, 0.5, judge_action=True)
     )
-    rebuilt = travelled(judging, spec_of(judging, "FetchReach-v4").guide_q["w0"])
+    rebuilt = travelled(judging, spec_of(judging, "FetchReach-v4").arrays["w0"])
     assert rebuilt.rule.judge_action
     rng = np.random.default_rng(3)
     obs, goal = rng.standard_normal((16, 10)), rng.standard_normal((16, 3))
@@ -287,11 +290,11 @@ def test_a_value_spec_travels_as_raw_arrays_and_rebuilds_the_same_margins():
 def test_a_classifier_spec_travels_as_raw_arrays_and_rebuilds_the_same_margins():
     supervisor = classifier_supervisor()
     spec = spec_of(supervisor, "FetchReach-v4")
-    assert spec.estimator == "classifier" and spec.header()["threshold"] == spec.threshold
-    rebuilt = travelled(supervisor, spec.classifier["w0"])
+    assert spec.estimator == "classifier" and spec.header()["threshold"] == spec.fields["threshold"]
+    rebuilt = travelled(supervisor, spec.arrays["w0"])
     assert isinstance(rebuilt.estimate, ClassifierEstimate) and rebuilt.rule == supervisor.rule
     # Another threshold is another supervisor: workers must not reuse the one they built.
-    other = dataclasses.replace(spec, threshold=spec.threshold / 2)  # type: ignore[operator]
+    other = dataclasses.replace(spec, fields={"threshold": spec.fields["threshold"] / 2})
     assert other.digest() != spec.digest()
 
 
@@ -309,7 +312,7 @@ def test_a_malformed_classifier_spec_is_refused_and_named():
         with pytest.raises(ProtocolError, match=message) as info:
             decode(WORK_KEY, SECRET, JOB, resign(good, edit, key=WORK_KEY))
         assert info.value.reason == "invalid"
-    arrays = spec.classifier
+    arrays = spec.arrays
     missing = {k: v for k, v in arrays.items() if k != "std"}
     array_cases = [
         (missing, "missing \\['std'\\]"),
@@ -319,10 +322,10 @@ def test_a_malformed_classifier_spec_is_refused_and_named():
         ({**arrays, "w0": arrays["w0"].astype(np.int64)}, "'w0' is not finite floats"),
         ({**arrays, "b0": np.full_like(arrays["b0"], np.inf)}, "'b0' is not finite floats"),
         ({**arrays, "std": np.zeros_like(arrays["std"])}, "std is not positive"),
-        ({**arrays, **spec_of(value_supervisor(), "FetchReach-v4").guide_q}, "not an MLP"),
+        ({**arrays, **spec_of(value_supervisor(), "FetchReach-v4").arrays}, "not an MLP"),
     ]
     for bad, message in array_cases:
-        frame = encode(WORK_KEY, SECRET, JOB, assign(dataclasses.replace(spec, classifier=bad)))
+        frame = encode(WORK_KEY, SECRET, JOB, assign(dataclasses.replace(spec, arrays=bad)))
         with pytest.raises(ProtocolError, match=message):
             decode(WORK_KEY, SECRET, JOB, frame)
 
@@ -386,11 +389,11 @@ def test_a_malformed_level_set_spec_is_refused_and_named(level_set_supervisor, e
 
 def test_malformed_q_g_arrays_are_refused_and_named():
     spec = spec_of(value_supervisor(), "FetchReach-v4")
-    missing = dict(spec.guide_q)
+    missing = dict(spec.arrays)
     del missing["obs_clip"]
-    bad_chain = {**spec.guide_q, "w1": spec.guide_q["w1"][:, :-1]}
-    as_ints = {**spec.guide_q, "w0": spec.guide_q["w0"].astype(np.int32)}
-    not_finite = {**spec.guide_q, "b0": np.full_like(spec.guide_q["b0"], np.nan)}
+    bad_chain = {**spec.arrays, "w1": spec.arrays["w1"][:, :-1]}
+    as_ints = {**spec.arrays, "w0": spec.arrays["w0"].astype(np.int32)}
+    not_finite = {**spec.arrays, "b0": np.full_like(spec.arrays["b0"], np.nan)}
     cases = [
         (missing, "missing \\['obs_clip'\\]"),
         (bad_chain, "layer 1 has shapes"),
@@ -398,7 +401,7 @@ def test_malformed_q_g_arrays_are_refused_and_named():
         (not_finite, "'b0' is not finite floats"),
     ]
     for arrays, message in cases:
-        frame = encode(WORK_KEY, SECRET, JOB, assign(dataclasses.replace(spec, guide_q=arrays)))
+        frame = encode(WORK_KEY, SECRET, JOB, assign(dataclasses.replace(spec, arrays=arrays)))
         with pytest.raises(ProtocolError, match=message):
             decode(WORK_KEY, SECRET, JOB, frame)
     # Q^G's arrays with no spec to belong to are refused too.

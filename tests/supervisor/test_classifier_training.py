@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.jobs import CLASSIFIER_FILE, start_run
-from service.roa_store import load_classifier
+from service.jobs import start_run
 from supervisor.classifier import ClassifierEstimate
+from supervisor.kinds.classifier import CLASSIFIER_FILE, load_classifier
 from tests.conftest import tiny_config
 
 SETTINGS = {

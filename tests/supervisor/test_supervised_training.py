@@ -75,7 +75,7 @@ def test_episode_records_the_applied_action_and_who_applied_it() -> None:
     cfg = cartpole_config(True)
     estimate, report = load_or_estimate(cfg.task, cfg.supervisor)
     guide = resolve_guide(cfg.task)
-    rule = TakeoverRule(report["takeover_margin"], cfg.supervisor.release_margin)
+    rule = TakeoverRule(report.takeover_margin, cfg.supervisor.release_margin)
     supervisor = GuideSupervisor(estimate, guide, rule)
 
     class Reckless:

@@ -1,0 +1,29 @@
+"""The RoA estimators, by name (``registry``); the built-in ones register here."""
+
+from supervisor.kinds.classifier import CLASSIFIER
+from supervisor.kinds.model import MODEL
+from supervisor.kinds.registry import (
+    ESTIMATORS,
+    EstimatorKind,
+    FitContext,
+    Fitted,
+    RoAReport,
+    estimator_kind,
+    register_estimator,
+    roa_report,
+)
+from supervisor.kinds.value import VALUE
+
+for _kind in (MODEL, VALUE, CLASSIFIER):
+    register_estimator(_kind)
+
+__all__ = [
+    "ESTIMATORS",
+    "EstimatorKind",
+    "FitContext",
+    "Fitted",
+    "RoAReport",
+    "estimator_kind",
+    "register_estimator",
+    "roa_report",
+]
