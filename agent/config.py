@@ -8,6 +8,7 @@ with a message that names the field.
 
 from __future__ import annotations
 
+import json
 from typing import Annotated, Any, Literal
 
 from pydantic import (
@@ -18,6 +19,7 @@ from pydantic import (
     GetJsonSchemaHandler,
     SerializeAsAny,
     ValidationError,
+    ValidationInfo,
     model_validator,
 )
 from pydantic.json_schema import JsonSchemaValue
@@ -394,12 +396,14 @@ def _section_error(key: str, message: str, value: Any) -> ValidationError:
     )
 
 
-def supervisor_section(value: Any) -> Any:
+def supervisor_section(value: Any, info: ValidationInfo) -> Any:
     """The settings of the estimator a ``supervisor`` section names, validated.
 
     A section stored by a version that kept every estimator's settings in one flat class
     still loads with the same meaning: another estimator's setting at its default is
-    dropped; one that is not is refused, named."""
+    dropped; one that is not is refused, named. A section read from JSON is validated as
+    JSON, strictly, as the REST API reads a spec (``false`` is not a number); one read
+    from Python (``--set``, ``config.json`` once parsed) is validated lax."""
     if isinstance(value, SupervisorConfig):
         if SUPERVISOR_SETTINGS.get(value.estimator) is type(value):
             return value
@@ -419,6 +423,8 @@ def supervisor_section(value: Any) -> Any:
         elif not _is_default(setting, other[1]):
             message = f"a setting of estimator '{other[0]}', not of '{name}'"
             raise _section_error(key, message, setting)
+    if info.mode == "json":
+        return settings.model_validate_json(json.dumps(kept), strict=True)
     return settings.model_validate(kept)
 
 
