@@ -273,7 +273,7 @@ def _takeover_errors(run_dir: Path, task: str, estimate: Any) -> Any:
 
 
 def cmd_roa_estimate(args: argparse.Namespace) -> int:
-    from agent.config import ModelSupervisorConfig
+    from agent.supervisor_config import ModelSupervisorConfig
     from clients.roa_plot import plot_roa_slice
     from service.roa_store import load_or_estimate, load_or_measure_predicted
     from supervisor.models import model_problem

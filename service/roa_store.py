@@ -15,9 +15,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from agent.config import ModelSupervisorConfig, TrainConfig
+from agent.config import TrainConfig
 from agent.guide_q import GuideQ
 from agent.rollout import episode_seeds, run_episode
+from agent.supervisor_config import ModelSupervisorConfig
 from controllers.guides import Guide
 from controllers.protocols import Actor, TaskShape
 from controllers.tasks import GymTask

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from agent.config import ClassifierSupervisorConfig, SupervisorConfig
+from agent.supervisor_config import ClassifierSupervisorConfig, SupervisorConfig
 from controllers.guides import Guide
 from supervisor.classifier import (
     ClassifierEstimate,

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from agent.config import ModelSupervisorConfig, SupervisorConfig
+from agent.supervisor_config import ModelSupervisorConfig, SupervisorConfig
 from controllers.guides import Guide
 from supervisor.estimate import LevelSetEstimate, RoAEstimate
 from supervisor.kinds.model_report import LevelSetReport, LookaheadReport, ModelReport

@@ -20,7 +20,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from agent.config import SupervisorConfig, register_supervisor_settings
+from agent.supervisor_config import SupervisorConfig, register_supervisor_settings
 from controllers.guides import Guide
 from supervisor.estimate import RoAEstimate
 from supervisor.kinds.store import Folder
@@ -126,8 +126,9 @@ class EstimatorKind(Protocol):
 
     @property
     def settings(self) -> type[SupervisorConfig]:
-        """Its ``supervisor`` section (``agent.config``): the settings it reads, and whether
-        and by default what it judges (``cannot_judge_action``, ``judges_action``)."""
+        """Its ``supervisor`` section (``agent.supervisor_config``): the settings it reads,
+        and whether and by default what it judges (``cannot_judge_action``,
+        ``judges_action``)."""
         ...
 
     @property
@@ -174,7 +175,7 @@ ESTIMATORS: dict[str, EstimatorKind] = {}
 
 
 def register_estimator(kind: EstimatorKind) -> EstimatorKind:
-    """Add ``kind`` (and its settings, to ``agent.config``) under ``kind.name``."""
+    """Add ``kind`` (and its settings, to ``agent.supervisor_config``) under ``kind.name``."""
     if kind.settings.model_fields["estimator"].default != kind.name:
         raise ValueError(f"the settings of estimator '{kind.name}' name another estimator")
     if kind.name in ESTIMATORS and ESTIMATORS[kind.name] is not kind:

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from agent.config import SupervisorConfig, ValueSupervisorConfig
+from agent.supervisor_config import SupervisorConfig, ValueSupervisorConfig
 from controllers.guides import Guide
 from supervisor.estimate import RoAEstimate
 from supervisor.kinds.registry import (

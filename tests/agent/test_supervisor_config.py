@@ -8,14 +8,13 @@ from pathlib import Path
 
 import pytest
 
-from agent.config import (
+from agent.config import ConfigError, TrainConfig
+from agent.run_dir import RunDirectory
+from agent.supervisor_config import (
     ClassifierSupervisorConfig,
-    ConfigError,
     ModelSupervisorConfig,
-    TrainConfig,
     ValueSupervisorConfig,
 )
-from agent.run_dir import RunDirectory
 from service.jobs import ResumeMismatchError, resolve_resume
 
 FLAT = {

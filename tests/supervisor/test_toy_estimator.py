@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 from pydantic import Field
 
-from agent.config import SUPERVISOR_SETTINGS, SupervisorConfig, TrainConfig
+from agent.config import TrainConfig
+from agent.supervisor_config import SUPERVISOR_SETTINGS, SupervisorConfig
 from controllers.guides import Guide
 from service.jobs import start_run
 from supervisor.estimate import RoAEstimate

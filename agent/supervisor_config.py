@@ -1,0 +1,297 @@
+"""The ``supervisor`` section of a run's config: the settings every RoA estimator
+shares, and each estimator's own in a subclass, registered by its name.
+
+``TrainConfig.supervisor`` is the subclass its ``estimator`` names (``SupervisorSection``):
+validated as that class and dumped with its fields, for the built-in estimators here and
+for any registered later (``supervisor.kinds.register_estimator`` registers its settings).
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated, Any, Literal
+
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    GetJsonSchemaHandler,
+    SerializeAsAny,
+    ValidationError,
+    ValidationInfo,
+    model_validator,
+)
+from pydantic.json_schema import JsonSchemaValue
+from pydantic_core import CoreSchema, PydanticCustomError
+
+
+class SupervisorConfig(BaseModel):
+    """The supervisor: the guide takes over near the edge of its estimated region of
+    attraction (RoA) and keeps control until the state is well inside again (DESIGN.md).
+
+    The settings every estimator shares. Each estimator adds its own in a subclass,
+    registered by its ``estimator`` name (``register_supervisor_settings``); a run's
+    ``supervisor`` section is the subclass its ``estimator`` names."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", validate_default=True)
+
+    enabled: bool = Field(
+        False, description="Supervise every step (collection and, see below, evaluation)."
+    )
+    estimator: str = Field(
+        "model",
+        description="'model': a Lyapunov level set from the task's symbolic model, certified "
+        "by IPOPT and checked in simulation (tasks with a model: CartPoleGoal-v0). 'value': "
+        "for tasks without one, the guide's value V^G = Q^G(s, a_G) above a threshold "
+        "calibrated on guide rollouts from perturbed states (Q^G fitted as for qfilter). "
+        "'classifier': for tasks without one, P(guide recovers | s, g) from a small MLP "
+        "fitted on such rollouts, above a threshold chosen the same way.",
+    )
+    takeover_margin: float | None = Field(
+        None,
+        lt=1.0,
+        description="The guide takes over when the estimate's margin (1 inside, 0 on its "
+        "boundary) falls below this. None: the estimate's certified one-step margin, above "
+        "which no single action can leave the estimate.",
+    )
+    release_margin: float = Field(
+        0.8, gt=0.0, le=1.0, description="The guide hands back once the margin is this or more."
+    )
+    judge: Literal["action", "state"] | None = Field(
+        None,
+        description="What the takeover rule judges. 'action': the learner's proposed action, "
+        "by the margin of where it leads ('model' with a lookahead: the state the model "
+        "predicts after it; 'value': Q^G(s, a), the value of doing it and then following "
+        "the guide); 'state': the margin of the state alone. None: 'action' for 'model' "
+        "with a lookahead, 'state' otherwise. The classifier can only judge the state.",
+    )
+    in_evaluation: bool = Field(
+        True, description="Supervise the evaluation episodes too (the deployed system)."
+    )
+
+    @model_validator(mode="after")
+    def _margins_ordered(self) -> SupervisorConfig:
+        if self.takeover_margin is not None and self.takeover_margin >= self.release_margin:
+            raise ValueError("takeover_margin must be below release_margin")
+        return self
+
+    @model_validator(mode="after")
+    def _judge_possible(self) -> SupervisorConfig:
+        refusal = self.cannot_judge_action()
+        if self.judge == "action" and refusal is not None:
+            raise ValueError(f"judge: {refusal}")
+        return self
+
+    def cannot_judge_action(self) -> str | None:
+        """Why this estimate cannot judge the learner's action; None: it can."""
+        return None
+
+    def judges_action_by_default(self) -> bool:
+        """What ``judge`` None means: judge the action (True) or the state."""
+        return False
+
+    @property
+    def judges_action(self) -> bool:
+        """What the takeover rule judges, with ``judge`` None resolved."""
+        if self.judge is None:
+            return self.judges_action_by_default()
+        return self.judge == "action"
+
+
+SUPERVISOR_SETTINGS: dict[str, type[SupervisorConfig]] = {}
+"""The settings class of each estimator, by its ``estimator`` name."""
+
+
+def register_supervisor_settings(settings: type[SupervisorConfig]) -> type[SupervisorConfig]:
+    """Make ``settings`` the section of the estimator its ``estimator`` default names."""
+    name = settings.model_fields["estimator"].default
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"{settings.__name__} names no estimator (its 'estimator' default)")
+    known = SUPERVISOR_SETTINGS.get(name)
+    if known is not None and known is not settings:
+        raise ValueError(f"estimator '{name}' already has its settings: {known.__name__}")
+    SUPERVISOR_SETTINGS[name] = settings
+    return settings
+
+
+@register_supervisor_settings
+class ModelSupervisorConfig(SupervisorConfig):
+    """'model': a Lyapunov level set of the task's symbolic model, looked ahead on it."""
+
+    estimator: Literal["model"] = "model"
+    lookahead: int = Field(
+        100,
+        ge=0,
+        le=1000,
+        description="'model' only: guide steps the estimate looks ahead on the task's model. "
+        "A state is inside when the guide, from it, stays in the safe box and ends inside the "
+        "certified level set; the learner's proposed action is judged by the margin of the "
+        "state it leads to, and the guide takes over only when that one is below the takeover "
+        "margin (default then 0.1, for the model's error). 0: the level set alone, and the "
+        "state judged, with its certified one-step takeover margin.",
+    )
+    starts: int = Field(24, ge=1, description="IPOPT starts for the level set's certificate.")
+    check_samples: int = Field(
+        200, ge=1, description="States inside the level set simulated to check it."
+    )
+    conservatism_samples: int = Field(
+        600, ge=1, description="States in a box around the estimate simulated for its report."
+    )
+
+    def cannot_judge_action(self) -> str | None:
+        if self.lookahead == 0:
+            return (
+                "the level set alone (lookahead 0) cannot judge actions; give it a "
+                "lookahead, or set judge=state"
+            )
+        return None
+
+    def judges_action_by_default(self) -> bool:
+        return self.lookahead > 0
+
+
+class PerturbedRolloutsConfig(SupervisorConfig):
+    """What the data-driven estimates share: states labelled by perturbed guide rollouts."""
+
+    value_precision: float = Field(
+        0.9,
+        gt=0.0,
+        le=1.0,
+        description="'value' and 'classifier': the guide must recover at least this share of "
+        "the calibration states inside the estimate (above its threshold).",
+    )
+    perturb_steps: int = Field(
+        20,
+        ge=0,
+        description="'value' and 'classifier': each calibration episode starts with up to "
+        "this many uniformly random actions before the guide takes over.",
+    )
+
+
+@register_supervisor_settings
+class ValueSupervisorConfig(PerturbedRolloutsConfig):
+    """'value': the guide's value V^G above a calibrated threshold."""
+
+    estimator: Literal["value"] = "value"
+    calibration_episodes: int = Field(
+        200, ge=10, description="'value': guide rollouts from perturbed states to calibrate on."
+    )
+
+
+@register_supervisor_settings
+class ClassifierSupervisorConfig(PerturbedRolloutsConfig):
+    """'classifier': P(guide recovers | s, g) from a small MLP, above a chosen threshold."""
+
+    estimator: Literal["classifier"] = "classifier"
+    classifier_episodes: int = Field(
+        2500,
+        ge=20,
+        description="'classifier': guide rollouts from perturbed states (one labelled state "
+        "each): 60% to fit the network on, 20% to choose its threshold on, 20% held out for "
+        "the report. More than 'value' needs: the network learns the boundary from them "
+        "(bench/roa_estimators.py: its 1000-state fits fell short of 0.9 precision on "
+        "FetchPickAndPlace held-out states, its 2000-state ones did not).",
+    )
+    classifier_hidden: tuple[int, ...] = Field(
+        (64, 64), min_length=1, description="'classifier': hidden layer widths of its MLP."
+    )
+    classifier_epochs: int = Field(
+        100, ge=1, description="'classifier': passes over the fit states (Adam, batch 128)."
+    )
+
+    def cannot_judge_action(self) -> str | None:
+        return (
+            "the classifier estimate cannot judge actions (it predicts no step); "
+            "set judge=state, or use estimator=value or model"
+        )
+
+    @model_validator(mode="after")
+    def _widths_positive(self) -> ClassifierSupervisorConfig:
+        if any(w <= 0 for w in self.classifier_hidden):
+            raise ValueError("classifier_hidden: every layer width must be positive")
+        return self
+
+
+def _is_default(value: Any, default: Any) -> bool:
+    """Whether a stored value is a field's default (JSON holds a tuple as a list)."""
+    if isinstance(default, tuple) and isinstance(value, list):
+        value = tuple(value)
+    return bool(value == default)
+
+
+def _other_estimators_setting(key: str, own: type[SupervisorConfig]) -> tuple[str, Any] | None:
+    """``(estimator, default)`` when ``key`` is a setting of another estimator only."""
+    if key in own.model_fields:
+        return None
+    for name, settings in SUPERVISOR_SETTINGS.items():
+        if key in settings.model_fields:
+            return name, settings.model_fields[key].default
+    return None
+
+
+def _section_error(key: str, message: str, value: Any) -> ValidationError:
+    return ValidationError.from_exception_data(
+        "SupervisorConfig",
+        [{"type": PydanticCustomError("supervisor", message), "loc": (key,), "input": value}],
+    )
+
+
+def supervisor_section(value: Any, info: ValidationInfo) -> Any:
+    """The settings of the estimator a ``supervisor`` section names, validated.
+
+    A section stored by a version that kept every estimator's settings in one flat class
+    still loads with the same meaning: another estimator's setting at its default is
+    dropped; one that is not is refused, named. A section read from JSON is validated as
+    JSON, strictly, as the REST API reads a spec (``false`` is not a number); one read
+    from Python (``--set``, ``config.json`` once parsed) is validated lax."""
+    if isinstance(value, SupervisorConfig):
+        if SUPERVISOR_SETTINGS.get(value.estimator) is type(value):
+            return value
+        value = value.model_dump()
+    if not isinstance(value, dict):
+        return value  # refused, with its type, as a SupervisorConfig
+    name = value.get("estimator", SupervisorConfig.model_fields["estimator"].default)
+    settings = SUPERVISOR_SETTINGS.get(name) if isinstance(name, str) else None
+    if settings is None:
+        known = ", ".join(sorted(SUPERVISOR_SETTINGS))
+        raise _section_error("estimator", f"{name!r} is not one of {known}", name)
+    kept = {}
+    for key, setting in value.items():
+        other = _other_estimators_setting(key, settings)
+        if other is None:
+            kept[key] = setting
+        elif not _is_default(setting, other[1]):
+            message = f"a setting of estimator '{other[0]}', not of '{name}'"
+            raise _section_error(key, message, setting)
+    if info.mode == "json":
+        return settings.model_validate_json(json.dumps(kept), strict=True)
+    return settings.model_validate(kept)
+
+
+def switched_supervisor(section: dict[str, Any], estimator: Any) -> dict[str, Any]:
+    """A dumped ``supervisor`` section switched to ``estimator``: the shared settings kept,
+    the new estimator's own at their defaults (so that overrides of them apply)."""
+    settings = SUPERVISOR_SETTINGS.get(estimator) if isinstance(estimator, str) else None
+    shared = {k: v for k, v in section.items() if k in SupervisorConfig.model_fields}
+    if settings is None:
+        return {**shared, "estimator": estimator}  # refused, named, when validated
+    return {**settings.model_construct().model_dump(), **shared, "estimator": estimator}
+
+
+class _RegisteredSettingsSchema:
+    """The JSON schema of a ``supervisor`` section: any registered estimator's settings."""
+
+    def __get_pydantic_json_schema__(
+        self, core_schema: CoreSchema, handler: GetJsonSchemaHandler
+    ) -> JsonSchemaValue:
+        variants = [handler(s.__pydantic_core_schema__) for s in SUPERVISOR_SETTINGS.values()]
+        return {"anyOf": variants}
+
+
+SupervisorSection = Annotated[
+    SerializeAsAny[SupervisorConfig],
+    BeforeValidator(supervisor_section),
+    _RegisteredSettingsSchema(),
+]
+"""A ``supervisor`` section: validated as, and dumped with, the settings of its estimator."""
