@@ -1,0 +1,87 @@
+"""The estimator registry and its typed reports, on hand-built records."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import pytest
+
+from agent.supervisor_config import SupervisorConfig
+from supervisor.kinds import ESTIMATORS, register_estimator, roa_report
+from supervisor.kinds.classifier import ClassifierReport
+from supervisor.kinds.model_report import ModelReport
+from supervisor.kinds.value import ValueReport
+
+CALIBRATION = {"threshold": -7.5, "precision": 0.92, "inside": 0.3, "recovered": 0.5,
+               "missed": 0.41}  # fmt: skip
+LEVEL_SET = {"level": 13.6, "level_decrease": 13.61, "level_safe": 22.4, "starts_feasible": 24,
+             "shrinks": 0, "escaped_before_shrinking": 0, "check_samples": 200,
+             "holds_in_simulation": 1.0, "conservatism": 0.93, "recovered_in_box": 0.168,
+             "inside_in_box": 0.012, "spectral_radius": 0.98, "takeover_margin": 0.558,
+             "seconds": 12.5, "settings": {"starts": 24}, "cache": "hit",
+             "cache_path": "/c/k.json"}  # fmt: skip
+LOOKAHEAD = {"lookahead": 100, "samples": 600, "recovered_in_box": 0.2, "inside_in_box": 0.195,
+             "conservatism": 0.01, "precision": 0.93, "precision_converging": 1.0,
+             "level_set_inside_in_box": 0.01, "level_set_conservatism": 0.95,
+             "cache": "miss"}  # fmt: skip
+RECORDS = {
+    "model": {"estimator": "model", "estimate": {"p": [[1.0]], "level": 13.6,
+              "goal_to_state": [[1.0]], "wrap_dims": []}, "report": LEVEL_SET,
+              "lookahead": LOOKAHEAD},
+    "value": {"estimator": "value", "report": {**CALIBRATION, "episodes": 200, "seconds": 3.5,
+              "cache": "miss", "cache_path": "/c/value-k.json"}},
+    "classifier": {"estimator": "classifier", "report": {**CALIBRATION, "fit_states": 1500,
+                   "threshold_states": 500, "fit_loss": 0.5, "fit_accuracy": 0.7,
+                   "held_out": {"states": 500, "inside": 0.4, "precision": 0.88,
+                                "coverage": 0.61, "recovered": 0.5},
+                   "episodes": 2500, "gather_seconds": 100.0, "fit_seconds": 2.0,
+                   "cache": "hit", "cache_path": "/c/classifier-k.json"}},
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", RECORDS)
+def test_a_records_typed_report_writes_the_same_record(name):
+    report = roa_report(RECORDS[name])
+    assert type(report) is {"model": ModelReport, "value": ValueReport,
+                            "classifier": ClassifierReport}[name]  # fmt: skip
+    assert report.to_json() == RECORDS[name]
+
+
+def test_reports_describe_what_shepherd_train_prints():
+    model = roa_report(RECORDS["model"]).describe().splitlines()
+    assert model == [
+        "RoA estimate (hit): level 13.6 (decrease 13.6, safe box 22.4, 0 shrink(s) after "
+        "simulation), holds for 1.00 of 200 sampled states; conservatism 0.93; certified "
+        "takeover margin 0.558",
+        "looked ahead 100 guide steps on the model (miss): holds 0.195 of the box against "
+        "the level set's 0.010; conservatism 0.01 (level set 0.95), precision 1.00; the "
+        "learner's actions are judged by the state they lead to",
+    ]
+    assert roa_report(RECORDS["value"]).describe() == (
+        "value estimate (miss): V^G >= -7.50, where the guide recovered 0.92 of 200 "
+        "perturbed rollouts' states; conservatism 0.41"
+    )
+    assert roa_report(RECORDS["classifier"]).describe() == (
+        "classifier estimate (hit): P(guide recovers) >= -7.500, fitted on 1500 of 2500 "
+        "perturbed rollouts' states; held out: precision 0.88, coverage 0.61"
+    )
+
+
+def test_an_estimator_is_registered_once_with_settings_of_its_own_name():
+    class Settings(SupervisorConfig):
+        estimator: Literal["other"] = "other"
+
+    class Misnamed:
+        name = "mine"
+        settings = Settings
+
+    with pytest.raises(ValueError, match="the settings of estimator 'mine' name another"):
+        register_estimator(Misnamed())  # type: ignore[arg-type]
+
+    class Again:
+        name = "model"
+        settings = ESTIMATORS["model"].settings
+
+    with pytest.raises(ValueError, match="estimator 'model' is registered already"):
+        register_estimator(Again())  # type: ignore[arg-type]
+    assert list(ESTIMATORS) == ["model", "value", "classifier"]
