@@ -24,6 +24,7 @@ from agent.supervisor_config import SupervisorConfig, register_supervisor_settin
 from controllers.guides import Guide
 from supervisor.estimate import RoAEstimate
 from supervisor.kinds.store import Folder
+from supervisor.value import GuideValue
 
 ESTIMATE_VERSION = 1
 """In every estimate's cache key: raised whenever an estimator's code changes what it
@@ -73,7 +74,7 @@ class FitContext(Protocol):
         ``perturb_steps`` random actions, seeded by ``seed + CALIBRATION_SEED_OFFSET``."""
         ...
 
-    def guide_value(self, run_copy: Path | None) -> Any:
+    def guide_value(self, run_copy: Path | None) -> GuideValue:
         """Q^G of the built-in guide: from ``run_copy`` where it exists, else the cache's
         (fitted there if need be)."""
         ...

@@ -29,7 +29,7 @@ from supervisor.kinds.registry import (
 )
 from supervisor.kinds.wire import layer_count, number
 from supervisor.lyapunov import EstimateError
-from supervisor.value import Calibration, ValueEstimate, calibrate_threshold
+from supervisor.value import Calibration, GuideValue, ValueEstimate, calibrate_threshold
 
 GUIDE_Q_FILE = "supervisor_guide_q.pt"
 
@@ -78,7 +78,7 @@ def calibration_key(ctx: FitContext, sc: ValueSupervisorConfig) -> str:
     return hashlib.sha256(json.dumps(depends_on, sort_keys=True).encode()).hexdigest()[:20]
 
 
-def calibrate_value(ctx: FitContext, sc: ValueSupervisorConfig, guide_q: Any) -> ValueReport:
+def calibrate_value(ctx: FitContext, sc: ValueSupervisorConfig, guide_q: GuideValue) -> ValueReport:
     """The value threshold from guide rollouts that start with random actions: each
     rollout's state at the handover is labelled recovered when the episode ends in
     success without entering the unsafe set. Cached by Q^G's key and the settings."""

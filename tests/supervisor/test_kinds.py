@@ -85,3 +85,30 @@ def test_an_estimator_is_registered_once_with_settings_of_its_own_name():
     with pytest.raises(ValueError, match="estimator 'model' is registered already"):
         register_estimator(Again())  # type: ignore[arg-type]
     assert list(ESTIMATORS) == ["model", "value", "classifier"]
+
+
+def test_cache_keys_are_those_the_estimates_were_cached_under_before():
+    """Computed by the code before the registry: estimates cached then are found now."""
+    from controllers.guides import resolve_guide
+    from service.roa_store import JobFitContext
+    from supervisor.kinds.classifier import classifier_key
+    from supervisor.kinds.model import cache_key, lyapunov_settings
+    from supervisor.kinds.value import calibration_key
+    from supervisor.models import model_problem
+    from tests.conftest import tiny_config
+
+    model = tiny_config(task="CartPoleGoal-v0").supervisor
+    assert isinstance(model, ESTIMATORS["model"].settings)
+    fingerprint = model_problem("CartPoleGoal-v0").fingerprint
+    assert cache_key("CartPoleGoal-v0", fingerprint, lyapunov_settings(model)) == (
+        "c16c18defc24a2981019"
+    )
+    guide = resolve_guide("FetchReach-v4")
+    value = tiny_config(**{"supervisor.estimator": "value", "supervisor.calibration_episodes": 20})
+    ctx = JobFitContext(value, None, None, guide)  # type: ignore[arg-type]
+    assert calibration_key(ctx, value.supervisor) == "f804d7c39c483277aa33"  # type: ignore[arg-type]
+    classifier = tiny_config(**{"supervisor.estimator": "classifier",
+                                "supervisor.classifier_episodes": 40,
+                                "supervisor.classifier_hidden": [16]})  # fmt: skip
+    ctx = JobFitContext(classifier, None, None, guide)  # type: ignore[arg-type]
+    assert classifier_key(ctx, classifier.supervisor) == "479e208f1ec3de645183"  # type: ignore[arg-type]
