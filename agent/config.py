@@ -8,7 +8,7 @@ with a message that names the field.
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Any
 
 from pydantic import (
     BaseModel,
@@ -20,6 +20,7 @@ from pydantic import (
 )
 
 from agent import guidance
+from agent.supervisor_config import ModelSupervisorConfig, SupervisorSection, switched_supervisor
 
 
 class ConfigError(ValueError):
@@ -183,130 +184,6 @@ class GuidanceConfig(_Frozen):
     )
 
 
-class SupervisorConfig(_Frozen):
-    """The supervisor: the guide takes over near the edge of its estimated region of
-    attraction (RoA) and keeps control until the state is well inside again (DESIGN.md)."""
-
-    enabled: bool = Field(
-        False, description="Supervise every step (collection and, see below, evaluation)."
-    )
-    estimator: Literal["model", "value", "classifier"] = Field(
-        "model",
-        description="'model': a Lyapunov level set from the task's symbolic model, certified "
-        "by IPOPT and checked in simulation (tasks with a model: CartPoleGoal-v0). 'value': "
-        "for tasks without one, the guide's value V^G = Q^G(s, a_G) above a threshold "
-        "calibrated on guide rollouts from perturbed states (Q^G fitted as for qfilter). "
-        "'classifier': for tasks without one, P(guide recovers | s, g) from a small MLP "
-        "fitted on such rollouts, above a threshold chosen the same way.",
-    )
-    takeover_margin: float | None = Field(
-        None,
-        lt=1.0,
-        description="The guide takes over when the estimate's margin (1 inside, 0 on its "
-        "boundary) falls below this. None: the estimate's certified one-step margin, above "
-        "which no single action can leave the estimate.",
-    )
-    release_margin: float = Field(
-        0.8, gt=0.0, le=1.0, description="The guide hands back once the margin is this or more."
-    )
-    judge: Literal["action", "state"] | None = Field(
-        None,
-        description="What the takeover rule judges. 'action': the learner's proposed action, "
-        "by the margin of where it leads ('model' with a lookahead: the state the model "
-        "predicts after it; 'value': Q^G(s, a), the value of doing it and then following "
-        "the guide); 'state': the margin of the state alone. None: 'action' for 'model' "
-        "with a lookahead, 'state' otherwise. The classifier can only judge the state.",
-    )
-    lookahead: int = Field(
-        100,
-        ge=0,
-        le=1000,
-        description="'model' only: guide steps the estimate looks ahead on the task's model. "
-        "A state is inside when the guide, from it, stays in the safe box and ends inside the "
-        "certified level set; the learner's proposed action is judged by the margin of the "
-        "state it leads to, and the guide takes over only when that one is below the takeover "
-        "margin (default then 0.1, for the model's error). 0: the level set alone, and the "
-        "state judged, with its certified one-step takeover margin.",
-    )
-    in_evaluation: bool = Field(
-        True, description="Supervise the evaluation episodes too (the deployed system)."
-    )
-    starts: int = Field(24, ge=1, description="IPOPT starts for the level set's certificate.")
-    check_samples: int = Field(
-        200, ge=1, description="States inside the level set simulated to check it."
-    )
-    conservatism_samples: int = Field(
-        600, ge=1, description="States in a box around the estimate simulated for its report."
-    )
-
-    value_precision: float = Field(
-        0.9,
-        gt=0.0,
-        le=1.0,
-        description="'value' and 'classifier': the guide must recover at least this share of "
-        "the calibration states inside the estimate (above its threshold).",
-    )
-    calibration_episodes: int = Field(
-        200, ge=10, description="'value': guide rollouts from perturbed states to calibrate on."
-    )
-    perturb_steps: int = Field(
-        20,
-        ge=0,
-        description="'value' and 'classifier': each calibration episode starts with up to "
-        "this many uniformly random actions before the guide takes over.",
-    )
-    classifier_episodes: int = Field(
-        2500,
-        ge=20,
-        description="'classifier': guide rollouts from perturbed states (one labelled state "
-        "each): 60% to fit the network on, 20% to choose its threshold on, 20% held out for "
-        "the report. More than 'value' needs: the network learns the boundary from them "
-        "(bench/roa_estimators.py: its 1000-state fits fell short of 0.9 precision on "
-        "FetchPickAndPlace held-out states, its 2000-state ones did not).",
-    )
-    classifier_hidden: tuple[int, ...] = Field(
-        (64, 64), min_length=1, description="'classifier': hidden layer widths of its MLP."
-    )
-    classifier_epochs: int = Field(
-        100, ge=1, description="'classifier': passes over the fit states (Adam, batch 128)."
-    )
-
-    @model_validator(mode="after")
-    def _margins_ordered(self) -> SupervisorConfig:
-        if self.takeover_margin is not None and self.takeover_margin >= self.release_margin:
-            raise ValueError("takeover_margin must be below release_margin")
-        return self
-
-    @model_validator(mode="after")
-    def _judge_possible(self) -> SupervisorConfig:
-        if self.judge != "action":
-            return self
-        if self.estimator == "classifier":
-            raise ValueError(
-                "judge: the classifier estimate cannot judge actions (it predicts no step); "
-                "set judge=state, or use estimator=value or model"
-            )
-        if self.estimator == "model" and self.lookahead == 0:
-            raise ValueError(
-                "judge: the level set alone (lookahead 0) cannot judge actions; give it a "
-                "lookahead, or set judge=state"
-            )
-        return self
-
-    @property
-    def judges_action(self) -> bool:
-        """What the takeover rule judges, with ``judge`` None resolved."""
-        if self.judge is None:
-            return self.estimator == "model" and self.lookahead > 0
-        return self.judge == "action"
-
-    @model_validator(mode="after")
-    def _widths_positive(self) -> SupervisorConfig:
-        if any(w <= 0 for w in self.classifier_hidden):
-            raise ValueError("classifier_hidden: every layer width must be positive")
-        return self
-
-
 def _method_help() -> str:
     return f"Guidance, a BC filter of agent.guidance: {guidance.describe_methods()}."
 
@@ -335,7 +212,7 @@ class TrainConfig(_Frozen):
     exploration: ExplorationConfig = Field(default_factory=ExplorationConfig)
     schedule: ScheduleConfig = Field(default_factory=ScheduleConfig)
     guidance: GuidanceConfig = Field(default_factory=GuidanceConfig)
-    supervisor: SupervisorConfig = Field(default_factory=SupervisorConfig)
+    supervisor: SupervisorSection = Field(default_factory=ModelSupervisorConfig)
 
     @field_validator("method")
     @classmethod
@@ -364,6 +241,11 @@ class TrainConfig(_Frozen):
     def with_overrides(self, overrides: dict[str, Any]) -> TrainConfig:
         """Return a copy with dotted keys (``td3.gamma``) replaced, validated again."""
         data = self.model_dump()
+        if "supervisor.estimator" in overrides:
+            # The estimator first, in any order of the keys: its own settings come with it.
+            estimator = overrides["supervisor.estimator"]
+            if estimator != data["supervisor"]["estimator"]:
+                data["supervisor"] = switched_supervisor(data["supervisor"], estimator)
         for dotted, value in overrides.items():
             node = data
             *parents, leaf = dotted.split(".")

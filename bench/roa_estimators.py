@@ -35,7 +35,7 @@ from controllers.guides import resolve_guide
 from controllers.tasks import GymTask
 from service.guide_q_store import cache_dir as guide_q_cache_dir
 from service.guide_q_store import load_or_fit
-from service.roa_store import classifier_settings, perturbed_states
+from service.roa_store import perturbed_states
 from supervisor.classifier import (
     ClassifierEstimate,
     ClassifierSettings,
@@ -44,6 +44,7 @@ from supervisor.classifier import (
     threshold_split,
 )
 from supervisor.estimate import Measured, measure
+from supervisor.kinds.classifier import classifier_settings
 from supervisor.value import calibrate_threshold
 
 
@@ -150,7 +151,10 @@ def compare(
     budgets: list[int],
     extra_seeds: list[int],
 ) -> dict:
-    settings = {} if perturb is None else {"perturb_steps": perturb}
+    settings = {
+        "estimator": "classifier",
+        **({} if perturb is None else {"perturb_steps": perturb}),
+    }
     cfg = TrainConfig.build({"task": task_id, "seed": seed, "supervisor": settings})
     task = GymTask(task_id)
     guide = resolve_guide(task_id)
