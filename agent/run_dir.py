@@ -5,6 +5,8 @@
       metrics.jsonl    one JSON object per training round ("kind": "train") and
                        per evaluation ("kind": "eval")
       checkpoint.pt    networks, optimisers, normalisers, replay, RNG states, counters
+      failure.json     why the last ``shepherd train`` of the run ended with an error
+                       (``RunFailure``); removed when the run starts again
 
 Every write is atomic (a temporary file, then a rename), so a run killed at any
 moment leaves the previous checkpoint whole.
@@ -14,8 +16,9 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 import torch
@@ -23,6 +26,8 @@ import torch
 from agent.config import ConfigError, TrainConfig
 
 FORMAT = "shepherd-run/1"
+FAILURE_FILE = "failure.json"
+FAILURE_FORMAT = "shepherd-failure/1"
 
 
 class RunDirError(ValueError):
@@ -36,6 +41,62 @@ def _atomic_write(path: Path, write: Any) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+FailureKind = Literal["user-error", "diverged", "interrupted", "crashed"]
+"""A refused request or setting (exit 2), non-finite training (1), SIGINT (130), or any
+other exception (1, with Python's traceback in the log)."""
+
+_SERVICE_REASONS: dict[str, str] = {
+    "user-error": "{reason}",
+    "diverged": "{reason}",
+    # What the service said of these when it read them from the process's last log line.
+    "interrupted": "job process exited with status {exit_status}: shepherd: {reason}",
+    "crashed": "job process exited with status {exit_status}: {reason}",
+}
+
+
+@dataclass(frozen=True)
+class RunFailure:
+    """Why a training process ended with an error, as it writes it to ``failure.json``
+    for whoever launched it (the service's job runner reads it, not the log)."""
+
+    kind: FailureKind
+    reason: str
+    """One line: the error message (``shepherd: error: REASON``), or for a crash the
+    exception as the traceback's last line shows it."""
+    exit_status: int
+
+    def describe(self) -> str:
+        """The reason a service job that ended so fails with."""
+        return _SERVICE_REASONS[self.kind].format(**asdict(self))
+
+    def write(self, path: Path) -> None:
+        document = {"format": FAILURE_FORMAT, **asdict(self)}
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _atomic_write(path, lambda f: f.write(json.dumps(document, indent=2).encode()))
+
+    @classmethod
+    def read(cls, path: Path) -> RunFailure | None:
+        """The record at ``path``; None when there is none or it is not one (a process
+        killed before it could write one leaves none)."""
+        try:
+            document = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            return None
+        if not isinstance(document, dict) or document.get("format") != FAILURE_FORMAT:
+            return None
+        valid = (
+            document.get("kind") in get_args(FailureKind)
+            and isinstance(document.get("reason"), str)
+            and isinstance(document.get("exit_status"), int)
+        )
+        return cls(document["kind"], document["reason"], document["exit_status"]) if valid else None
+
+    @staticmethod
+    def clear(path: Path) -> None:
+        """Remove an earlier record: the run starts again."""
+        path.unlink(missing_ok=True)
 
 
 def _to_storable(obj: Any) -> Any:
@@ -70,6 +131,10 @@ class RunDirectory:
     @property
     def checkpoint_path(self) -> Path:
         return self.path / "checkpoint.pt"
+
+    @property
+    def failure_path(self) -> Path:
+        return self.path / FAILURE_FILE
 
     @classmethod
     def create(cls, path: Path, cfg: TrainConfig) -> RunDirectory:

@@ -5,7 +5,9 @@ its children and records how each ended. A child gets its spec on stdin, as
 ``service/experiment.py`` starts grid cells, and resumes with ``shepherd train --resume``
 when its run directory already holds a run. A job with workers gets ``--workers N`` (and
 ``--connect`` to the service's router, when it runs one for remote workers); its process
-writes its workers to ``RUN_DIR/workers/status.json``, which ``live()`` reads.
+writes its workers to ``RUN_DIR/workers/status.json``, which ``live()`` reads. A child
+that fails says why in ``RUN_DIR/failure.json`` (``--failure-file``), which the runner
+reads for the job's reason.
 
 Durability: children die with the service (``PR_SET_PDEATHSIG`` on Linux), so a
 killed service leaves no training process behind; a restarted service first makes
@@ -31,6 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+from agent.run_dir import FAILURE_FILE, RunFailure
 from service.store import Job, JobStore
 from service.worker_router import SupervisedRouter
 from service.worker_status import read_status, status_path
@@ -64,8 +67,16 @@ def log_of(data_dir: Path, job_id: str) -> Path:
     return data_dir / "runs" / f"{job_id}.log"
 
 
+def job_failure_reason(run_dir: Path, log: Path, returncode: int) -> str:
+    """Why a job process failed: the record it wrote (``RunFailure``), else how it ended."""
+    failure = RunFailure.read(run_dir / FAILURE_FILE)
+    return failure.describe() if failure is not None else failure_reason(log, returncode)
+
+
 def failure_reason(log: Path, returncode: int) -> str:
-    """The child's own one-line error if it printed one, else how it ended."""
+    """How a process that left no failure record ended (killed, or dead before its
+    ``main`` could write one): its own one-line error if it printed one, else its exit
+    status and its log's last line."""
     try:
         lines = [ln.strip() for ln in log.read_text(errors="replace").splitlines() if ln.strip()]
     except FileNotFoundError:
@@ -127,6 +138,75 @@ class RunnerSettings:
     workers are its local ones only."""
 
 
+class JobProcesses:
+    """The ``shepherd train`` children of one service: the command line of each job, its
+    start with its spec on stdin and its output in its log, and what it writes back (its
+    simulator workers, and why it failed)."""
+
+    def __init__(self, settings: RunnerSettings, router: SupervisedRouter | None) -> None:
+        self.settings = settings
+        self.router = router
+
+    def command(self, job: Job) -> tuple[list[str], bytes]:
+        run_dir = run_dir_of(self.settings.data_dir, job.id)
+        failure = run_dir / FAILURE_FILE
+        cmd = [sys.executable, "-m", "clients.cli", "train", "--no-progress"]
+        cmd += ["--failure-file", str(failure)]
+        if job.workers:
+            # Not part of the spec: where episodes are simulated does not change them, so
+            # a resume gets the same flags and its stored config still agrees.
+            cmd += ["--workers", str(job.workers)]
+            if self.router is not None:
+                cmd += ["--connect", self.router.connect]
+        if (run_dir / "config.json").exists():
+            RunFailure.clear(failure)  # how the last attempt ended is not this one's reason
+            return [*cmd, "--resume", str(run_dir)], b""
+        if run_dir.exists():
+            shutil.rmtree(run_dir)  # left by a process killed before it wrote its config
+        return [*cmd, "--config", "-", "--run-dir", str(run_dir)], json.dumps(job.spec).encode()
+
+    def start(self, job: Job) -> _Child:
+        """The job's process, its spec written; OSError if it cannot start."""
+        cmd, stdin = self.command(job)
+        log_path = log_of(self.settings.data_dir, job.id)
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        out = open(log_path, "ab")  # noqa: SIM115 (closed when the child ends)
+        try:
+            proc = self._spawn(cmd, out)
+        except OSError:
+            out.close()
+            raise
+        assert proc.stdin is not None
+        with contextlib.suppress(BrokenPipeError):
+            proc.stdin.write(stdin)
+        proc.stdin.close()
+        return _Child(job.id, proc, out, time.time(), job.workers)
+
+    def _spawn(self, cmd: list[str], out: IO[bytes]) -> subprocess.Popen[bytes]:
+        return subprocess.Popen(
+            cmd,
+            stdin=subprocess.PIPE,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            env={**os.environ, **self.settings.env, "PYTHONUNBUFFERED": "1"},
+            # Its own session: a Ctrl-C at the service's terminal reaches the service, which
+            # then decides what its children do.
+            start_new_session=True,
+            preexec_fn=_dying_with(os.getpid()),
+        )
+
+    def simulators(self, child: _Child) -> list[dict[str, Any]]:
+        """The child's simulator workers, live and lost, as it last wrote them."""
+        if child.workers == 0:
+            return []
+        run_dir = run_dir_of(self.settings.data_dir, child.job_id)
+        return read_status(status_path(run_dir), child.proc.pid)
+
+    def failure_reason(self, job_id: str, returncode: int) -> str:
+        run_dir, log = (f(self.settings.data_dir, job_id) for f in (run_dir_of, log_of))
+        return job_failure_reason(run_dir, log, returncode)
+
+
 class JobRunner:
     """Starts, watches and stops the job processes of one service."""
 
@@ -147,6 +227,7 @@ class JobRunner:
             if settings.worker_listen
             else None
         )
+        self.processes = JobProcesses(settings, self.router)
 
     # -- lifecycle -----------------------------------------------------------------
 
@@ -191,7 +272,8 @@ class JobRunner:
                 {"kind": "job-process", "job_id": c.job_id, "pid": c.proc.pid,
                  "started_at": c.started_at}
             )  # fmt: skip
-            out += [{"kind": "simulator", "job_id": c.job_id, **w} for w in self._simulators(c)]
+            simulators = self.processes.simulators(c)
+            out += [{"kind": "simulator", "job_id": c.job_id, **w} for w in simulators]
         return out
 
     def live_workers(self, job_id: str) -> int:
@@ -203,13 +285,7 @@ class JobRunner:
             return 0
         if child.workers == 0:
             return 1
-        return sum(bool(w.get("live")) for w in self._simulators(child))
-
-    def _simulators(self, child: _Child) -> list[dict[str, Any]]:
-        if child.workers == 0:
-            return []
-        run_dir = run_dir_of(self.settings.data_dir, child.job_id)
-        return read_status(status_path(run_dir), child.proc.pid)
+        return sum(bool(w.get("live")) for w in self.processes.simulators(child))
 
     # -- the loop ------------------------------------------------------------------
 
@@ -230,16 +306,7 @@ class JobRunner:
             rc = child.proc.poll()
             if rc is not None:
                 self._finished(child, rc)
-        stopping = {j.id for j in self.store.with_status("stopping")}
-        now = time.monotonic()
-        for job_id, child in list(self._children.items()):
-            if job_id not in stopping:
-                continue
-            if child.interrupted_at is None:
-                child.proc.send_signal(signal.SIGINT)  # as Ctrl-C: the checkpoint is kept
-                child.interrupted_at = now
-            elif now - child.interrupted_at > self.settings.stop_grace_seconds:
-                child.proc.kill()
+        self._stop_requested()
         if self.router is not None:
             self.router.check()
         if len(self._children) < self.settings.max_jobs:
@@ -248,20 +315,19 @@ class JobRunner:
                     break
                 self._launch(job)
 
-    def _command(self, job: Job) -> tuple[list[str], bytes]:
-        run_dir = run_dir_of(self.settings.data_dir, job.id)
-        cmd = [sys.executable, "-m", "clients.cli", "train", "--no-progress"]
-        if job.workers:
-            # Not part of the spec: where episodes are simulated does not change them, so
-            # a resume gets the same flags and its stored config still agrees.
-            cmd += ["--workers", str(job.workers)]
-            if self.router is not None:
-                cmd += ["--connect", self.router.connect]
-        if (run_dir / "config.json").exists():
-            return [*cmd, "--resume", str(run_dir)], b""
-        if run_dir.exists():
-            shutil.rmtree(run_dir)  # left by a process killed before it wrote its config
-        return [*cmd, "--config", "-", "--run-dir", str(run_dir)], json.dumps(job.spec).encode()
+    def _stop_requested(self) -> None:
+        """SIGINT the children of stopping jobs, as Ctrl-C (the checkpoint is kept), and
+        kill those still running after the grace period."""
+        stopping = {j.id for j in self.store.with_status("stopping")}
+        now = time.monotonic()
+        for job_id, child in list(self._children.items()):
+            if job_id not in stopping:
+                continue
+            if child.interrupted_at is None:
+                child.proc.send_signal(signal.SIGINT)
+                child.interrupted_at = now
+            elif now - child.interrupted_at > self.settings.stop_grace_seconds:
+                child.proc.kill()
 
     def _launch(self, job: Job) -> None:
         # Claim first: a stop that lands between the claim and the start is seen next tick.
@@ -270,44 +336,15 @@ class JobRunner:
         ):
             return
         try:
-            cmd, stdin = self._command(job)
-            log_path = log_of(self.settings.data_dir, job.id)
-            log_path.parent.mkdir(parents=True, exist_ok=True)
-            out = open(log_path, "ab")  # noqa: SIM115 (closed when the child ends)
+            child = self.processes.start(job)
         except OSError as exc:
-            self._failed_to_start(job, exc)
+            # Claimed as running, it must not stay so without a process.
+            reason = f"cannot start the job process: {exc}"
+            self.store.transition(job.id, ("running",), "failed", reason=reason)
             return
-        try:
-            proc = self._spawn(cmd, out)
-        except OSError as exc:
-            out.close()
-            self._failed_to_start(job, exc)
-            return
-        assert proc.stdin is not None
-        with contextlib.suppress(BrokenPipeError):
-            proc.stdin.write(stdin)
-        proc.stdin.close()
-        self.store.set_pid(job.id, proc.pid)
+        self.store.set_pid(job.id, child.proc.pid)
         with self._lock:
-            self._children[job.id] = _Child(job.id, proc, out, time.time(), job.workers)
-
-    def _failed_to_start(self, job: Job, exc: OSError) -> None:
-        # Claimed as running, it must not stay so without a process.
-        reason = f"cannot start the job process: {exc}"
-        self.store.transition(job.id, ("running",), "failed", reason=reason)
-
-    def _spawn(self, cmd: list[str], out: IO[bytes]) -> subprocess.Popen[bytes]:
-        return subprocess.Popen(
-            cmd,
-            stdin=subprocess.PIPE,
-            stdout=out,
-            stderr=subprocess.STDOUT,
-            env={**os.environ, **self.settings.env, "PYTHONUNBUFFERED": "1"},
-            # Its own session: a Ctrl-C at the service's terminal reaches the service, which
-            # then decides what its children do.
-            start_new_session=True,
-            preexec_fn=_dying_with(os.getpid()),
-        )
+            self._children[job.id] = child
 
     def _finished(self, child: _Child, rc: int) -> None:
         with self._lock:
@@ -321,7 +358,7 @@ class JobRunner:
         elif job.status == "stopping":
             self.store.transition(job.id, ("stopping",), "stopped", pid=None)
         else:
-            reason = failure_reason(log_of(self.settings.data_dir, job.id), rc)
+            reason = self.processes.failure_reason(job.id, rc)
             self.store.transition(job.id, ("running",), "failed", pid=None, reason=reason)
 
     def _interrupt_all(self) -> None:

@@ -4,7 +4,8 @@ import json
 
 import pytest
 
-from clients.cli import _is_job_id, main
+from clients.cli import main
+from clients.cli.plot import _is_job_id
 from tests.clients.test_cli import TINY
 from tests.service.live import TOKEN, ThreadServer, wait_for
 

@@ -1,0 +1,118 @@
+"""``shepherd roa estimate``: the guide's region of attraction on a task with a model,
+cached, drawn as a 2-D slice with the guide's trajectories (and a run's takeovers)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from agent.config import ConfigError
+
+
+def describe_roa(r: dict[str, Any]) -> str:
+    margin = r.get("takeover_margin")
+    return (
+        f"RoA estimate ({r['cache']}): level {r['level']:.3g} (decrease {r['level_decrease']:.3g}, "
+        f"safe box {r['level_safe']:.3g}, {r['shrinks']} shrink(s) after simulation), holds "
+        f"for {r['holds_in_simulation']:.2f} of {r['check_samples']} sampled states; "
+        f"conservatism {r['conservatism']:.2f}"
+        + ("" if margin is None else f"; certified takeover margin {margin:.3f}")
+    )
+
+
+def describe_lookahead(r: dict[str, Any]) -> str:
+    return (
+        f"looked ahead {r['lookahead']} guide steps on the model ({r['cache']}): holds "
+        f"{r['inside_in_box']:.3f} of the box against the level set's "
+        f"{r['level_set_inside_in_box']:.3f}; conservatism {r['conservatism']:.2f} (level set "
+        f"{r['level_set_conservatism']:.2f}), precision {r['precision_converging']:.2f}; the "
+        "learner's actions are judged by the state they lead to"
+    )
+
+
+def _takeover_errors(run_dir: Path, task: str, estimate: Any) -> Any:
+    """The error states where the guide took over in a supervised run of ``task``."""
+    import numpy as np
+
+    from agent.run_dir import RunDirectory
+
+    run = RunDirectory.open(run_dir)
+    cfg = run.load_config()
+    if cfg.task != task or not cfg.supervisor.enabled:
+        raise ConfigError(f"--run '{run_dir}' is not a supervised run of {task}")
+    states = [s for r in run.read_metrics() for s in r.get("takeover_states", [])]
+    if not states:
+        return np.zeros((0, len(estimate.p)))
+    flat = np.asarray(states)
+    n = len(estimate.p)
+    return estimate.error(flat[:, :n], flat[:, n:])
+
+
+def cmd_roa_estimate(args: argparse.Namespace) -> int:
+    from agent.config import SupervisorConfig
+    from clients.roa_plot import plot_roa_slice
+    from service.roa_store import load_or_estimate, load_or_measure_predicted
+    from supervisor.models import model_problem
+
+    settings: dict[str, int] = {}
+    for flag, value, fields in (
+        ("--starts", args.starts, ("starts",)),
+        ("--samples", args.samples, ("check_samples", "conservatism_samples")),
+    ):
+        if value is not None:
+            if value < 1:
+                raise ConfigError(f"{flag} must be at least 1")
+            settings.update(dict.fromkeys(fields, value))
+    if args.lookahead is not None and args.lookahead < 0:
+        raise ConfigError("--lookahead must be 0 or more")
+    cfg = SupervisorConfig.model_validate(
+        settings if args.lookahead is None else {**settings, "lookahead": args.lookahead}
+    )
+    problem = model_problem(args.task)
+    print(f"estimating the region of attraction of the built-in guide on {args.task} ...")
+    estimate, report = load_or_estimate(args.task, cfg)
+    print(describe_roa(report))
+    predicted, lookahead = None, None
+    if cfg.lookahead > 0:
+        predicted, lookahead = load_or_measure_predicted(args.task, cfg, estimate)
+        print(describe_lookahead(lookahead))
+    takeovers = None
+    if args.run is not None:
+        takeovers = _takeover_errors(Path(args.run), args.task, estimate)
+        print(f"{len(takeovers)} takeovers in {args.run}")
+    out = plot_roa_slice(
+        problem, estimate, report, Path(args.output),
+        takeovers=takeovers, predicted=predicted, predicted_report=lookahead,
+    )  # fmt: skip
+    print(f"wrote {out}")
+    return 0
+
+
+def add_commands(sub: Any) -> None:
+    roa = sub.add_parser("roa", help="the guide's region of attraction")
+    roa_sub = roa.add_subparsers(dest="roa_command", required=True)
+    roa_est = roa_sub.add_parser(
+        "estimate", help="estimate it (cached) and draw a 2-D slice with sampled trajectories"
+    )
+    roa_est.add_argument("--task", required=True, help="a task with a model: CartPoleGoal-v0")
+    roa_est.add_argument("-o", "--output", default="roa.png", help="PNG file to write")
+    roa_est.add_argument("--starts", type=int, help="IPOPT starts (default 24)")
+    roa_est.add_argument(
+        "--samples",
+        type=int,
+        help="states simulated to check the estimate and to measure its conservatism "
+        "(default 200 and 600)",
+    )
+    roa_est.add_argument(
+        "--lookahead",
+        type=int,
+        help="guide steps the estimate looks ahead on the model (default 100, as "
+        "supervisor.lookahead; 0: the level set alone)",
+    )
+    roa_est.add_argument(
+        "--run",
+        metavar="RUN_DIR",
+        help="also mark where the guide took over in this supervised run",
+    )
+    roa_est.set_defaults(func=cmd_roa_estimate)

@@ -1,0 +1,90 @@
+"""``shepherd serve``: the REST service, its job store and job processes, in the
+foreground until Ctrl-C."""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+from typing import Any
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from service.api import serve
+    from service.settings import ServiceSettings, default_data_dir, service_token
+    from service.store import exclusive_data_dir
+
+    data_dir = Path(args.data_dir) if args.data_dir else default_data_dir()
+    token_file = Path(args.token_file) if args.token_file else None
+    values: dict[str, Any] = {
+        "data_dir": data_dir,
+        "token": service_token(token_file, data_dir),
+        "host": args.host,
+        "port": args.port,
+        "open_reads": args.open_reads,
+        "guide_modules": tuple(args.guide_module),
+        "workers": args.workers,
+        "worker_listen": tuple(args.worker_listen),
+    }
+    if args.max_jobs is not None:
+        values["max_jobs"] = args.max_jobs
+    settings = ServiceSettings.build(**values)
+    with exclusive_data_dir(data_dir):
+        pass  # refused here in one line, rather than by uvicorn's startup with a traceback
+    where = (
+        "$SHEPHERD_TOKEN" if os.environ.get("SHEPHERD_TOKEN") else token_file or data_dir / "token"
+    )
+    remote = (
+        f"remote workers on {', '.join(settings.worker_listen)}"
+        if settings.worker_listen
+        else "no remote workers"
+    )
+    print(
+        f"shepherd service on http://{settings.host}:{settings.port}: data in {data_dir}, "
+        f"token in {where}, {settings.max_jobs} job(s) at once, {settings.workers} local "
+        f"worker(s) per job by default, {remote}",
+        flush=True,
+    )
+    serve(settings)
+    return 0
+
+
+def add_commands(sub: Any) -> None:
+    serve = sub.add_parser("serve", help="run the REST service (jobs that survive restarts)")
+    serve.add_argument("--host", default="127.0.0.1", help="address (default 127.0.0.1)")
+    serve.add_argument("--port", type=int, default=8000, help="port (default 8000)")
+    serve.add_argument(
+        "--data-dir", help="job store and run directories (default $SHEPHERD_HOME or ~/.shepherd)"
+    )
+    serve.add_argument("--max-jobs", type=int, help="job processes at once (default: one per core)")
+    serve.add_argument(
+        "--open-reads", action="store_true", help="serve GET endpoints without the token"
+    )
+    serve.add_argument(
+        "--guide-module",
+        action="append",
+        default=[],
+        metavar="PACKAGE",
+        help="jobs may name guides by import path from this package or module (repeatable; "
+        "default none: the import runs its code in the service)",
+    )
+    serve.add_argument(
+        "--token-file",
+        help="read the token here (default $SHEPHERD_TOKEN, else DATA_DIR/token, made if missing)",
+    )
+    serve.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="local simulator worker processes per job whose spec asks for none (default 1; "
+        "0: each job collects in its own process)",
+    )
+    serve.add_argument(
+        "--worker-listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="run a Zenoh router here for remote workers, e.g. tcp/0.0.0.0:7447 "
+        "(repeatable); they join jobs with workers (shepherd worker-token JOB)",
+    )
+    serve.set_defaults(func=cmd_serve)
