@@ -8,7 +8,7 @@ from agent.guide_q import value_horizon
 from agent.learner import Learner
 from controllers.guides import Guide, resolve_guide
 from controllers.tasks import GymTask
-from service.guide_q_store import cache_key, load_or_fit
+from service.guide_q_store import GuideQReport, cache_key, load_or_fit
 from service.jobs import start_run
 from tests.conftest import tiny_config
 
@@ -124,3 +124,25 @@ def test_a_resumed_qfilter_run_uses_its_own_copy_of_q_g(tmp_path, cache):
     resumed, _ = start_run(tmp_path / "part", resume=True)
     resumed.train()
     assert learning_rows(tmp_path / "part") == learning_rows(tmp_path / "full")
+
+
+def test_the_report_keeps_guide_q_json_as_it_was_and_describes_itself():
+    stored = {
+        "env_steps": 1000, "gather_seconds": 1.3, "fit_seconds": 12.4, "quality_seconds": 0.7,
+        "final_loss": 0.0123, "guide_test_success": 1.0, "v0_horizon": 228,
+        "v0_mean_error": -0.31, "v0_mean_abs_error": 0.5, "v0_correlation": 0.97,
+        "v0_predicted_mean": -4.2, "v0_actual_mean": -3.9, "cache": "miss",
+        "cache_path": "/cache/guide_q/k.pt",
+    }  # fmt: skip
+    report = GuideQReport.from_json(stored)
+    assert list(report.to_json().items()) == list(stored.items())
+    assert report.describe() == (
+        "Q^G (miss): fitted on 1000 guide env steps in 14 s (not counted in the run's env "
+        "steps); V^G(s0) error -0.31, correlation 0.97 with the guide's discounted returns "
+        "over 228 steps"
+    )
+    # Stored before the quality was timed and the returns ran past the time limit.
+    older = {k: v for k, v in stored.items() if k not in ("quality_seconds", "v0_horizon")}
+    older_report = GuideQReport.from_json(older)
+    assert older_report.describe() == report.describe().removesuffix(" over 228 steps")
+    assert "quality_seconds" not in older_report.to_json()
