@@ -134,6 +134,11 @@ def method_names() -> tuple[str, ...]:
     return tuple(_FILTERS)
 
 
+def variant_names() -> tuple[str, ...]:
+    """The experiment grid's variants: every method, then the ablations each declares."""
+    return method_names() + tuple(a.name for f in _FILTERS.values() for a in f.ablations)
+
+
 def filter_of(method: str) -> BCFilter:
     """The method's filter; an unknown name raises ValueError listing the known ones."""
     try:

@@ -15,6 +15,7 @@ from typing import Any
 import torch
 
 from agent.config import ConfigError, TrainConfig
+from agent.guidance import filter_of
 from agent.guide_q import GuideQ
 from agent.run_dir import RunDirectory, RunDirError
 from agent.training import Progress, Trainer
@@ -176,7 +177,7 @@ def start_run(
     task = GymTask(cfg.task)
     info = task.info()
     guide = None
-    if cfg.method != "none":
+    if filter_of(cfg.method).needs_guide:
         g = cfg.guidance
         guide = resolve_guide(
             cfg.task, g.guide, Proficiency(g.gain_scale, g.noise_std, g.random_prob)

@@ -67,13 +67,6 @@ class WorkerSummary:
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
 
-    def __getitem__(self, name: str) -> Any:
-        """The field ``name``, for the callers that still read the summary as the dict it
-        was (clients/cli.py, two tests); to go once they read its attributes."""
-        if name not in self.__dataclass_fields__:
-            raise KeyError(name)
-        return getattr(self, name)
-
     @classmethod
     def from_json(cls, body: dict[str, Any]) -> WorkerSummary:
         return cls(

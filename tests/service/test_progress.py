@@ -3,7 +3,7 @@
 import json
 
 from service.progress import page_rows, progress_of, read_complete_rows
-from service.runner import failure_reason
+from service.runner import exit_reason
 
 
 def train(step, **extra):
@@ -52,11 +52,10 @@ def test_a_line_being_written_or_torn_is_left_out(tmp_path):
     assert read_complete_rows(tmp_path / "none.jsonl") == []
 
 
-def test_failure_reason_is_the_processes_own_error_line(tmp_path):
+def test_a_process_without_a_failure_record_is_described_by_how_it_ended(tmp_path):
     log = tmp_path / "job.log"
-    log.write_text("training FetchReach-v4 ...\nshepherd: error: training diverged: critic_loss "
-                   "not finite (NaN or infinity) at 200 env steps\n")  # fmt: skip
-    assert failure_reason(log, 1).startswith("training diverged: critic_loss not finite")
-    log.write_text("Traceback (most recent call last):\nMemoryError\n")
-    assert failure_reason(log, 1) == "job process exited with status 1: MemoryError"
-    assert failure_reason(tmp_path / "none.log", -9) == "job process killed by SIGKILL"
+    log.write_text("shepherd: error: training diverged: critic_loss not finite\n")
+    assert exit_reason(1, log) == (
+        f"job process exited with status 1 without a failure record; see {log}"
+    )
+    assert exit_reason(-9, tmp_path / "none.log") == "job process killed by SIGKILL"

@@ -3,8 +3,6 @@
 
 import os
 
-import pytest
-
 from service.worker_status import (
     StatusPublisher,
     WorkerRow,
@@ -66,9 +64,3 @@ def test_the_status_file_keeps_the_rows_the_service_reads(tmp_path):
     ]
     assert [WorkerRow.from_json(r) for r in rows] == SUMMARY.rows({"a": 1234}, ended=True)
     assert read_status(path, os.getpid() + 1) == []  # another process's file says nothing
-
-
-def test_callers_not_yet_moved_to_attributes_still_read_it_by_key():
-    assert SUMMARY["live_workers"] == ["a"] and SUMMARY["rejected"] == SUMMARY.rejected
-    with pytest.raises(KeyError):
-        SUMMARY["describe"]

@@ -148,7 +148,7 @@ def collect_both(task_id, supervisor, supervise_evaluation, tmp_path, min_steps,
         report = z.report()
     finally:
         z.close()
-    assert report["rejected"] == {} and report["lost_workers"] == {}
+    assert report.rejected == {} and report.lost_workers == {}
     return got, expected
 
 
