@@ -1,7 +1,7 @@
 """Typed, frozen configuration for the learner.
 
 One schema serves the CLI (``--set section.field=value``), the run directory
-(``config.json``) and, later, the REST API and the job store. Every field carries
+(``config.json``), the REST API and the job store. Every field carries
 its default and the reason for it; a bad value fails when the config is built,
 with a message that names the field.
 """

@@ -40,6 +40,10 @@ def non_finite_episode(episodes: list[Episode]) -> str | None:
     return None
 
 
+class CollectorError(RuntimeError):
+    """A collector could not deliver: its process or its workers died, or a wait ran out."""
+
+
 class PendingEpisodes(Protocol):
     def result(self) -> list[Episode]:
         """Block until the episodes are here (collectors bound every wait)."""

@@ -46,7 +46,7 @@ def run_shepherd(steps: int, seed: int, threads: int, overlap: bool) -> dict:
     from pathlib import Path
 
     from agent.config import TrainConfig
-    from service.jobs import start_run
+    from service.jobs.compose import start_run
 
     cfg = TrainConfig.build({
         "task": TASK, "seed": seed, "steps": steps, "torch_threads": threads,

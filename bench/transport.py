@@ -39,9 +39,9 @@ import numpy as np
 from agent.config import ExplorationConfig
 from agent.policy import PolicySnapshot
 from controllers.tasks import GymTask
-from service.collection import LocalCollector
-from service.protocol import EpisodeDims
-from service.zenoh_collection import WorkerOptions, ZenohCollector
+from service.jobs.collection import LocalCollector
+from service.transport.checks import EpisodeDims
+from service.transport.collector import WorkerOptions, ZenohCollector
 
 
 def random_policy(obs_dim: int, goal_dim: int, act_dim: int, hidden=(400, 300)) -> PolicySnapshot:
@@ -80,7 +80,7 @@ def training_rate(task: str, steps: int, workers: WorkerOptions | None, overlap:
     import tempfile
 
     from agent.config import TrainConfig
-    from service.jobs import start_run
+    from service.jobs.compose import start_run
 
     cfg = TrainConfig.build({
         "task": task, "steps": steps, "torch_threads": 1,
@@ -105,7 +105,8 @@ def training_rate(task: str, steps: int, workers: WorkerOptions | None, overlap:
 def frame_cost(task: GymTask, policy: PolicySnapshot, repeats: int = 200) -> tuple[float, float]:
     """Seconds per episode of the protocol (encode + decode) and of the episode loop."""
     from agent.rollout import episode_seeds, run_episode
-    from service.protocol import EpisodeResult, decode, encode
+    from service.transport.messages import EpisodeResult
+    from service.transport.wire import decode, encode
 
     reset_seed, rng = episode_seeds(0, 0)
     started = time.perf_counter()

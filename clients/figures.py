@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from agent.run_dir import RunDirectory
-from service.experiment import Cell, GridSpec, ablation_of, guide_success_by_point, variants
+from service.jobs.experiment import Cell, GridSpec, ablation_of, guide_success_by_point, variants
 
 METRICS = {
     "success_rate": "test success rate",

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from supervisor.estimate import LevelSetEstimate
+from supervisor.kinds.model_report import LevelSetReport, LookaheadReport
 from supervisor.lyapunov import ModelProblem
 from supervisor.predicted import PredictedLevelSet
 
@@ -19,13 +19,13 @@ others are 0 at the start of every trajectory."""
 def plot_roa_slice(
     problem: ModelProblem,
     estimate: LevelSetEstimate,
-    report: dict[str, Any],
+    report: LevelSetReport,
     out: Path,
     grid: int = 13,
     steps: int = 200,
     takeovers: np.ndarray | None = None,
     predicted: PredictedLevelSet | None = None,
-    predicted_report: dict[str, Any] | None = None,
+    predicted_report: LookaheadReport | None = None,
 ) -> Path:
     """The slice at zero for the coordinates not plotted; ``takeovers`` (error states
     ``[K, n]`` where the guide took over in training) are drawn projected onto it; the
@@ -39,15 +39,7 @@ def plot_roa_slice(
     n = len(problem.safe_bounds)
     half = problem.sample_box[[i, j]]
     u, w = np.meshgrid(np.linspace(-half[0], half[0], grid), np.linspace(-half[1], half[1], grid))
-    starts = np.zeros((grid * grid, n))
-    starts[:, i], starts[:, j] = u.ravel(), w.ravel()
-    paths = problem.simulate(starts, steps)
-    unsafe = problem.unsafe(paths).any(axis=1)
-    settled = np.abs(paths[:, -1]).max(axis=1) <= problem.settle_tolerance
-    # Ending inside the certified (invariant, contracting) set counts as recovered too:
-    # the guide is slow, and many of its paths are still settling when the plot stops.
-    inside_at_end = estimate.value(paths[:, -1]) <= estimate.level
-    recovered = (settled | inside_at_end) & ~unsafe
+    paths, recovered = _guide_paths(problem, estimate, u.ravel(), w.ravel(), steps)
 
     fig, ax = plt.subplots(figsize=(6.4, 5.2))
     fu, fw = np.meshgrid(np.linspace(-half[0], half[0], 201), np.linspace(-half[1], half[1], 201))
@@ -55,7 +47,7 @@ def plot_roa_slice(
     flat[:, i], flat[:, j] = fu.ravel(), fw.ravel()
     v = estimate.value(flat).reshape(fu.shape) / estimate.level
     levels, styles, names = [1.0], ["-"], ["estimate (V = c)"]
-    takeover = report.get("takeover_margin")
+    takeover = report.takeover_margin
     if takeover is not None and predicted is None:  # the looked-ahead rule judges actions
         levels.insert(0, 1.0 - takeover)
         styles.insert(0, "--")
@@ -87,9 +79,9 @@ def plot_roa_slice(
     ax.set_ylim(-half[1], half[1])
     ax.set_xlabel("cart to goal (m)")
     ax.set_ylabel("pole angle (rad)")
-    title = f"RoA estimate, slice at zero rates; conservatism {report['conservatism']:.2f}"
+    title = f"RoA estimate, slice at zero rates; conservatism {report.conservatism:.2f}"
     if predicted_report is not None:
-        title += f" (level set), {predicted_report['conservatism']:.2f} (looked ahead)"
+        title += f" (level set), {predicted_report.conservatism:.2f} (looked ahead)"
     ax.set_title(title, fontsize=10)
     ax.legend(loc="upper right", fontsize=8)
     ax.grid(alpha=0.3)
@@ -98,3 +90,20 @@ def plot_roa_slice(
     fig.savefig(out, dpi=120)
     plt.close(fig)
     return out
+
+
+def _guide_paths(
+    problem: ModelProblem, estimate: LevelSetEstimate, u: np.ndarray, w: np.ndarray, steps: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The guide's paths on the model from starts ``(u, w)`` in the slice (the other
+    coordinates 0), and whether each recovers."""
+    i, j = SLICE
+    starts = np.zeros((len(u), len(problem.safe_bounds)))
+    starts[:, i], starts[:, j] = u, w
+    paths = problem.simulate(starts, steps)
+    unsafe = problem.unsafe(paths).any(axis=1)
+    settled = np.abs(paths[:, -1]).max(axis=1) <= problem.settle_tolerance
+    # Ending inside the certified (invariant, contracting) set counts as recovered too:
+    # the guide is slow, and many of its paths are still settling when the plot stops.
+    inside_at_end = estimate.value(paths[:, -1]) <= estimate.level
+    return paths, (settled | inside_at_end) & ~unsafe

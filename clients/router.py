@@ -13,7 +13,7 @@ import signal
 import sys
 import threading
 
-from service.protocol import check_endpoint, zenoh_config
+from service.transport.keys import check_endpoint, zenoh_config
 
 log = logging.getLogger("shepherd.router")
 

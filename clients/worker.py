@@ -26,7 +26,9 @@ from typing import TYPE_CHECKING, Any
 from agent.config import ExplorationConfig
 from agent.policy import PolicySnapshot
 from agent.rollout import episode_seeds, run_episode
-from service.protocol import (
+from service.transport.checks import RejectLog
+from service.transport.keys import JobKeys, JobToken, check_endpoint, check_name, zenoh_config
+from service.transport.messages import (
     LEARNER_GRACE_LEASES,
     POLICY_CACHE_SIZE,
     SUPERVISOR_CACHE_SIZE,
@@ -34,17 +36,9 @@ from service.protocol import (
     EpisodeResult,
     Failure,
     Heartbeat,
-    JobKeys,
-    JobToken,
-    ProtocolError,
-    RejectLog,
     Stop,
-    check_endpoint,
-    check_name,
-    decode,
-    encode,
-    zenoh_config,
 )
+from service.transport.wire import ProtocolError, decode, encode
 
 if TYPE_CHECKING:
     from controllers.tasks import GymTask
@@ -172,7 +166,7 @@ class Worker:
         assert digest is not None
         if assign.supervisor is not None:
             # Imported here, like the task: the guides pull in the simulators.
-            from service.supervisor_spec import build_supervisor
+            from service.transport.supervisor_spec import build_supervisor
             from supervisor.kinds import estimator_kind
 
             self.supervisors[digest] = build_supervisor(assign.supervisor, assign.task)

@@ -2,7 +2,7 @@
 
 One thread (not the event loop) starts queued jobs up to the concurrency limit, watches
 its children and records how each ended. A child gets its spec on stdin, as
-``service/experiment.py`` starts grid cells, and resumes with ``shepherd train --resume``
+``service/jobs/experiment.py`` starts grid cells, and resumes with ``shepherd train --resume``
 when its run directory already holds a run. A job with workers gets ``--workers N`` (and
 ``--connect`` to the service's router, when it runs one for remote workers); its process
 writes its workers to ``RUN_DIR/workers/status.json``, which ``live()`` reads. A child
@@ -35,8 +35,8 @@ from typing import IO, Any
 
 from agent.run_dir import FAILURE_FILE, RunFailure
 from service.store import Job, JobStore
-from service.worker_router import SupervisedRouter
-from service.worker_status import read_status, status_path
+from service.transport.router import SupervisedRouter
+from service.transport.worker_status import read_status, status_path
 
 _PR_SET_PDEATHSIG = 1
 logger = logging.getLogger("shepherd.jobs")

@@ -9,7 +9,7 @@ from pathlib import Path
 from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, field_validator
 
 from agent.config import ConfigError
-from service.protocol import check_endpoint
+from service.transport.keys import check_endpoint
 
 DEFAULT_URL = "http://127.0.0.1:8000"
 TOKEN_ENV = "SHEPHERD_TOKEN"

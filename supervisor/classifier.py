@@ -67,7 +67,7 @@ class LogisticMLP:
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray]) -> LogisticMLP:
         """The inverse of ``to_arrays``. Checks only what a forward pass needs; arrays from
-        the network are checked field by field in ``service.supervisor_spec`` first."""
+        the network are checked field by field in ``service.transport.supervisor_spec`` first."""
         layers = sum(1 for k in arrays if re.fullmatch(r"w\d+", k))
         if layers == 0:
             raise ValueError("a classifier needs at least one layer")

@@ -16,7 +16,7 @@ from clients.cli.spec import parse_sets
 
 def cmd_experiment(args: argparse.Namespace) -> int:
     from clients.figures import render
-    from service.experiment import (
+    from service.jobs.experiment import (
         GridSpec,
         build_cells,
         parse_list,
@@ -49,7 +49,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     if not args.figures_only:
         from tqdm import tqdm
 
-        from service.experiment import write_spec
+        from service.jobs.experiment import write_spec
 
         write_spec(spec, out)
         parallel = args.parallel or len(os.sched_getaffinity(0))

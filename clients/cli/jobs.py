@@ -24,8 +24,8 @@ def _job_line(job: dict[str, Any]) -> str:
 
 
 def cmd_submit(args: argparse.Namespace) -> int:
-    from service.experiment import parse_list
-    from service.jobs import DEFAULT_JOB
+    from service.jobs.compose import DEFAULT_JOB
+    from service.jobs.experiment import parse_list
 
     if args.config is not None:
         base = TrainConfig.build(read_config(args.config))
@@ -168,7 +168,7 @@ def cmd_workers(args: argparse.Namespace) -> int:
 
 
 def cmd_worker_token(args: argparse.Namespace) -> int:
-    from service.protocol import JobToken
+    from service.transport.keys import JobToken
 
     with client_for(args) as client:
         answer = client.worker_token(args.job)

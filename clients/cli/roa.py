@@ -31,7 +31,7 @@ def _takeover_errors(run_dir: Path, task: str, estimate: Any) -> Any:
 def cmd_roa_estimate(args: argparse.Namespace) -> int:
     from agent.supervisor_config import ModelSupervisorConfig
     from clients.roa_plot import plot_roa_slice
-    from service.roa_store import load_or_estimate, load_or_measure_predicted
+    from service.jobs.roa_store import load_or_estimate, load_or_measure_predicted
     from supervisor.models import model_problem
 
     settings: dict[str, int] = {}
@@ -61,8 +61,8 @@ def cmd_roa_estimate(args: argparse.Namespace) -> int:
         takeovers = _takeover_errors(Path(args.run), args.task, estimate)
         print(f"{len(takeovers)} takeovers in {args.run}")
     out = plot_roa_slice(
-        problem, estimate, report.to_json(), Path(args.output), takeovers=takeovers,
-        predicted=predicted, predicted_report=None if lookahead is None else lookahead.to_json(),
+        problem, estimate, report, Path(args.output),
+        takeovers=takeovers, predicted=predicted, predicted_report=lookahead,
     )  # fmt: skip
     print(f"wrote {out}")
     return 0

@@ -57,7 +57,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace, failure: _FailureReport) -> int:
-    from service.jobs import DEFAULT_JOB, start_run
+    from service.jobs.compose import DEFAULT_JOB, start_run
 
     overrides = train_overrides(args)
     if args.resume is not None:
@@ -83,10 +83,10 @@ def _train(args: argparse.Namespace, failure: _FailureReport) -> int:
     failure.run_started(trainer.run.failure_path)
     publisher = None
     try:
-        from service.zenoh_collection import ZenohCollector
+        from service.transport.collector import ZenohCollector
 
         if isinstance(trainer.collector, ZenohCollector):
-            from service.worker_status import StatusPublisher, status_path
+            from service.transport.worker_status import StatusPublisher, status_path
 
             # For the service, which shows a job's workers without joining its Zenoh session.
             publisher = StatusPublisher(trainer.collector, status_path(run_dir)).start()
@@ -104,8 +104,8 @@ def _worker_options(args: argparse.Namespace) -> Any:
     """``WorkerOptions`` when the command line asks for simulator workers, else None."""
     if not (args.workers or args.listen or args.connect):
         return None
-    from service.protocol import check_endpoint
-    from service.zenoh_collection import WorkerOptions
+    from service.transport.collector import WorkerOptions
+    from service.transport.keys import check_endpoint
 
     if args.workers < 0:
         raise ConfigError("--workers must be 0 or more")
@@ -127,7 +127,7 @@ def _worker_options(args: argparse.Namespace) -> Any:
 
 def _print_fit_reports(cfg: TrainConfig, run_dir: Path) -> None:
     """What the run's Q^G and its supervisor's estimate cost and how good they are."""
-    from service.guide_q_store import GuideQReport
+    from service.jobs.guide_q_store import GuideQReport
 
     report_path = run_dir / "guide_q.json"
     if report_path.exists():

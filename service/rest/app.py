@@ -20,7 +20,7 @@ from service.rest.routes import ROUTERS
 from service.runner import JobRunner, RunnerSettings
 from service.settings import ServiceSettings
 from service.store import JobStore, exclusive_data_dir
-from service.worker_router import RouterError
+from service.transport.router import RouterError
 
 
 def create_app(settings: ServiceSettings) -> FastAPI:

@@ -24,8 +24,8 @@ from agent.td3 import BCInputs
 from clients.figures import main_variants
 from controllers.guides import resolve_guide
 from controllers.tasks import GymTask
-from service.experiment import Cell, GridSpec, ablation_of, build_cells, variants
-from service.jobs import start_run
+from service.jobs.compose import start_run
+from service.jobs.experiment import Cell, GridSpec, ablation_of, build_cells, variants
 from tests.conftest import tiny_config
 
 HUGE = 1e9

@@ -15,7 +15,7 @@ from agent.supervisor_config import (
     ModelSupervisorConfig,
     ValueSupervisorConfig,
 )
-from service.jobs import ResumeMismatchError, resolve_resume
+from service.jobs.compose import ResumeMismatchError, resolve_resume
 
 FLAT = {
     "enabled": True,

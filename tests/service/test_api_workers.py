@@ -17,7 +17,7 @@ from agent.config import ConfigError
 from clients.cli import main
 from service.settings import ServiceSettings
 from service.store import JobStore
-from service.worker_router import RouterError, SupervisedRouter
+from service.transport.router import RouterError, SupervisedRouter
 from tests.service.live import TOKEN, ThreadServer, child_env, free_port, tiny_spec, wait_for
 
 PROBLEM = "application/problem+json"

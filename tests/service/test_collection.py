@@ -6,8 +6,9 @@ import pytest
 
 from agent.config import ExplorationConfig
 from agent.learner import Learner
+from agent.training import CollectorError
 from controllers.tasks import GymTask
-from service.collection import CollectorError, LocalCollector, ProcessCollector
+from service.jobs.collection import LocalCollector, ProcessCollector
 from tests.conftest import tiny_config
 
 

@@ -7,7 +7,8 @@ import pytest
 
 from agent.episode import Episode
 from agent.policy import PolicySnapshot
-from service.dispatch import (
+from service.transport.checks import EpisodeDims
+from service.transport.dispatch import (
     Assignment,
     Dispatcher,
     DispatchRules,
@@ -18,7 +19,7 @@ from service.dispatch import (
     evaluation_round,
     training_round,
 )
-from service.protocol import EpisodeDims, EpisodeResult, Failure, Heartbeat, Stop
+from service.transport.messages import EpisodeResult, Failure, Heartbeat, Stop
 
 DIMS = EpisodeDims(obs_dim=2, goal_dim=1, act_dim=1)
 RULES = DispatchRules(lease_s=5.0, stall_s=20.0, window=2)

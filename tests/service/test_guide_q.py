@@ -8,8 +8,8 @@ from agent.guide_q import value_horizon
 from agent.learner import Learner
 from controllers.guides import Guide, resolve_guide
 from controllers.tasks import GymTask
-from service.guide_q_store import GuideQReport, cache_key, load_or_fit
-from service.jobs import start_run
+from service.jobs.compose import start_run
+from service.jobs.guide_q_store import GuideQReport, cache_key, load_or_fit
 from tests.conftest import tiny_config
 
 QG_TINY = {"guidance.qg_collect_steps": 1000, "guidance.qg_gradient_steps": 1500}

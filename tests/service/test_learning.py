@@ -5,7 +5,7 @@ import json
 import pytest
 
 from agent.config import TrainConfig
-from service.jobs import start_run
+from service.jobs.compose import start_run
 
 
 @pytest.mark.slow

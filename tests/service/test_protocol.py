@@ -9,20 +9,10 @@ import pytest
 
 from agent.episode import Episode
 from agent.policy import PolicySnapshot
-from service.protocol import (
-    Assign,
-    EpisodeDims,
-    EpisodeResult,
-    Heartbeat,
-    JobKeys,
-    JobToken,
-    ProtocolError,
-    Stop,
-    check_episode,
-    decode,
-    encode,
-    policy_digest,
-)
+from service.transport.checks import EpisodeDims, check_episode
+from service.transport.keys import JobKeys, JobToken
+from service.transport.messages import Assign, EpisodeResult, Heartbeat, Stop, policy_digest
+from service.transport.wire import ProtocolError, decode, encode
 
 SECRET = b"s" * 32
 JOB = "job1"
@@ -254,7 +244,7 @@ def test_hostile_array_specs_are_malformed_not_a_crash():
 
 
 def test_a_failure_round_trips_and_an_eval_assignment_needs_a_seed_per_id():
-    from service.protocol import Failure
+    from service.transport.messages import Failure
 
     got = decode(KEY, SECRET, JOB, encode(KEY, SECRET, JOB, Failure("w0", 3, "no such task")))
     assert got == Failure("w0", 3, "no such task")
@@ -266,14 +256,14 @@ def test_a_failure_round_trips_and_an_eval_assignment_needs_a_seed_per_id():
 
 def test_a_field_added_to_episode_passes_without_a_protocol_change(monkeypatch):
     """A per-step record added to Episode later travels as it is, with no protocol change."""
-    import service.protocol
+    import service.transport.wire
 
     @dataclasses.dataclass(frozen=True)
     class WithMore(Episode):
         operator_flag: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, bool))
         interventions: int = 0
 
-    monkeypatch.setattr(service.protocol, "Episode", WithMore)
+    monkeypatch.setattr(service.transport.wire, "Episode", WithMore)
     base = episode()
     ep = WithMore(**{f.name: getattr(base, f.name) for f in dataclasses.fields(Episode)},
                   operator_flag=np.array([0, 1, 1, 0, 0], bool), interventions=1)  # fmt: skip
@@ -281,8 +271,8 @@ def test_a_field_added_to_episode_passes_without_a_protocol_change(monkeypatch):
     assert isinstance(got, WithMore) and got.interventions == 1
     np.testing.assert_array_equal(got.operator_flag, ep.operator_flag)
     # A worker still on the old Episode is refused, with the missing fields named.
-    monkeypatch.setattr(service.protocol, "Episode", Episode)
+    monkeypatch.setattr(service.transport.wire, "Episode", Episode)
     old = encode(KEY, SECRET, JOB, EpisodeResult("w0", 0, base))
-    monkeypatch.setattr(service.protocol, "Episode", WithMore)
+    monkeypatch.setattr(service.transport.wire, "Episode", WithMore)
     with pytest.raises(ProtocolError, match="missing \\['interventions', 'operator_flag'\\]"):
         decode(KEY, SECRET, JOB, old)

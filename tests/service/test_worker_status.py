@@ -3,7 +3,7 @@
 
 import os
 
-from service.worker_status import (
+from service.transport.worker_status import (
     StatusPublisher,
     WorkerRow,
     WorkerSummary,

@@ -7,9 +7,9 @@ import pytest
 from agent.config import ExplorationConfig
 from agent.learner import Learner
 from controllers.tasks import GymTask
-from service.collection import LocalCollector
-from service.protocol import EpisodeDims
-from service.zenoh_collection import WorkerOptions, ZenohCollector
+from service.jobs.collection import LocalCollector
+from service.transport.checks import EpisodeDims
+from service.transport.collector import WorkerOptions, ZenohCollector
 from tests.conftest import tiny_config
 
 TASK = "FetchReach-v4"
@@ -88,7 +88,7 @@ def test_workers_return_exactly_what_local_collection_does(shape, policy, tmp_pa
 )
 def test_shepherd_worker_names_bad_input_in_one_line(tmp_path, capsys, argv, message):
     from clients.cli import main
-    from service.protocol import JobToken
+    from service.transport.keys import JobToken
 
     (tmp_path / "bad.token").write_text("{}")
     JobToken.new().write(tmp_path / "job.token")

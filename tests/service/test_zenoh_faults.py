@@ -15,9 +15,9 @@ import pytest
 from agent.config import ExplorationConfig
 from agent.learner import Learner
 from controllers.tasks import GymTask
-from service.collection import LocalCollector
-from service.protocol import EpisodeDims
-from service.zenoh_collection import PROJECT_ROOT, WorkerOptions, ZenohCollector
+from service.jobs.collection import LocalCollector
+from service.transport.checks import EpisodeDims
+from service.transport.collector import PROJECT_ROOT, WorkerOptions, ZenohCollector
 from tests.conftest import tiny_config
 
 TASK = "FetchReach-v4"
@@ -131,7 +131,7 @@ ROGUE = textwrap.dedent(
     import numpy as np
     import zenoh
     from agent.episode import Episode
-    from service.protocol import EpisodeResult, Heartbeat, JobKeys, encode, zenoh_config
+    from service.transport.wire import EpisodeResult, Heartbeat, JobKeys, encode, zenoh_config
 
     endpoint, job = sys.argv[1], sys.argv[2]
     keys = JobKeys(job)

@@ -10,8 +10,8 @@ import pytest
 from agent.config import ExplorationConfig
 from agent.learner import Learner
 from controllers.tasks import GymTask
-from service.protocol import EpisodeDims
-from service.zenoh_collection import PROJECT_ROOT, WorkerOptions, ZenohCollector, free_port
+from service.transport.checks import EpisodeDims
+from service.transport.collector import PROJECT_ROOT, WorkerOptions, ZenohCollector, free_port
 from tests.conftest import tiny_config
 
 ENV = {**os.environ, "PYTHONPATH": str(PROJECT_ROOT)}

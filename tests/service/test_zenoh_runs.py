@@ -3,8 +3,8 @@ paper's synchronous schedule and overlapped."""
 
 import json
 
-from service.jobs import start_run
-from service.zenoh_collection import WorkerOptions
+from service.jobs.compose import start_run
+from service.transport.collector import WorkerOptions
 from tests.conftest import tiny_config
 
 TIMING = {"wall_time", "steps_per_second", "train_seconds"}

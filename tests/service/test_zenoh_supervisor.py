@@ -21,21 +21,14 @@ from clients.cli import main
 from clients.worker import Worker
 from controllers.guides import resolve_guide
 from controllers.tasks import GymTask
-from service.collection import LocalCollector
-from service.protocol import (
-    Assign,
-    EpisodeDims,
-    EpisodeResult,
-    JobKeys,
-    JobToken,
-    ProtocolError,
-    decode,
-    encode,
-    zenoh_config,
-)
-from service.roa_store import load_or_estimate
-from service.supervisor_spec import SupervisorSpec, build_supervisor, spec_of
-from service.zenoh_collection import WorkerOptions, ZenohCollector, free_port
+from service.jobs.collection import LocalCollector
+from service.jobs.roa_store import load_or_estimate
+from service.transport.checks import EpisodeDims
+from service.transport.collector import WorkerOptions, ZenohCollector, free_port
+from service.transport.keys import JobKeys, JobToken, zenoh_config
+from service.transport.messages import Assign, EpisodeResult
+from service.transport.supervisor_spec import SupervisorSpec, build_supervisor, spec_of
+from service.transport.wire import ProtocolError, decode, encode
 from supervisor.classifier import ClassifierEstimate, ClassifierSettings, fit_classifier
 from supervisor.estimate import LevelSetEstimate
 from supervisor.models import model_problem
@@ -65,7 +58,7 @@ def own_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
 
 @pytest.fixture(scope="module")
 def level_set_supervisor() -> GuideSupervisor:
-    """The supervisor of a supervised CartPoleGoal run, built as ``service.jobs`` does."""
+    """The supervisor of a supervised CartPoleGoal run, built as ``service.jobs.compose`` does."""
     cfg = tiny_config(task=CARTPOLE, **{"supervisor.enabled": True}, **FAST)
     estimate, report = load_or_estimate(CARTPOLE, cfg.supervisor)
     rule = TakeoverRule(report.takeover_margin, cfg.supervisor.release_margin)

@@ -10,10 +10,11 @@ import pytest
 
 from agent.config import ExplorationConfig
 from agent.learner import Learner
+from agent.training import CollectorError
 from controllers.tasks import GymTask
-from service.collection import CollectorError
-from service.protocol import EpisodeDims, JobToken
-from service.zenoh_collection import PROJECT_ROOT, WorkerOptions, ZenohCollector, free_port
+from service.transport.checks import EpisodeDims
+from service.transport.collector import PROJECT_ROOT, WorkerOptions, ZenohCollector, free_port
+from service.transport.keys import JobToken
 from tests.conftest import tiny_config
 
 ENV = {**os.environ, "PYTHONPATH": str(PROJECT_ROOT)}
@@ -70,7 +71,9 @@ def test_a_worker_that_heartbeats_but_never_answers_is_dropped_and_its_work_reas
 
     import zenoh
 
-    from service.protocol import Heartbeat, encode, zenoh_config
+    from service.transport.keys import zenoh_config
+    from service.transport.messages import Heartbeat
+    from service.transport.wire import encode
 
     cfg = tiny_config()
     shape = GymTask(cfg.task).info().shape
@@ -110,8 +113,8 @@ def test_a_worker_that_heartbeats_but_never_answers_is_dropped_and_its_work_reas
 LEARNER = """
 import sys
 from agent.config import ExplorationConfig
-from service.protocol import EpisodeDims
-from service.zenoh_collection import WorkerOptions, ZenohCollector
+from service.transport.wire import EpisodeDims
+from service.transport.collector import WorkerOptions, ZenohCollector
 z = ZenohCollector("FetchReach-v4", 0, ExplorationConfig(), EpisodeDims(10, 3, 4),
                    WorkerOptions(local=1), work_dir=__import__("pathlib").Path(sys.argv[1]))
 print(*z.worker_pids().values(), flush=True)
@@ -186,7 +189,8 @@ def test_an_episode_sent_twice_is_stored_once(tmp_path):
     import zenoh
 
     from clients.worker import Worker, _beat
-    from service.protocol import EpisodeResult, zenoh_config
+    from service.transport.keys import zenoh_config
+    from service.transport.messages import EpisodeResult
 
     class SendsTwice(Worker):
         def send(self, message):
@@ -242,7 +246,7 @@ def test_a_worker_whose_learner_vanishes_without_a_stop_ends_by_itself(tmp_path)
     goes, and the worker ends LEARNER_GRACE_LEASES leases later (2 s at a 0.5 s lease)."""
     import zenoh
 
-    from service.protocol import JobKeys, zenoh_config
+    from service.transport.keys import JobKeys, zenoh_config
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     token = JobToken.new()

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.jobs import start_run
+from service.jobs.compose import start_run
 from supervisor.classifier import ClassifierEstimate
 from supervisor.kinds.classifier import CLASSIFIER_FILE, load_classifier
 from tests.conftest import tiny_config

@@ -90,7 +90,7 @@ def test_an_estimator_is_registered_once_with_settings_of_its_own_name():
 def test_cache_keys_are_those_the_estimates_were_cached_under_before():
     """Computed by the code before the registry: estimates cached then are found now."""
     from controllers.guides import resolve_guide
-    from service.roa_store import JobFitContext
+    from service.jobs.roa_store import JobFitContext
     from supervisor.kinds.classifier import classifier_key
     from supervisor.kinds.model import cache_key, lyapunov_settings
     from supervisor.kinds.value import calibration_key

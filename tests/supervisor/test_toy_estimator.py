@@ -20,7 +20,7 @@ from pydantic import Field
 from agent.config import TrainConfig
 from agent.supervisor_config import SUPERVISOR_SETTINGS, SupervisorConfig
 from controllers.guides import Guide
-from service.jobs import start_run
+from service.jobs.compose import start_run
 from supervisor.estimate import RoAEstimate
 from supervisor.kinds import ESTIMATORS, FitContext, Fitted, register_estimator, roa_report
 from supervisor.kinds.registry import stored_record

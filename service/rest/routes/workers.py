@@ -4,12 +4,12 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from service.protocol import JobToken
 from service.rest.deps import READ, ROUTE_CHECKS, WRITE, JobId, RunnerDep, SettingsDep, StoreDep
 from service.rest.errors import PROBLEMS, Problem
 from service.rest.models import Worker, Workers, WorkerToken
 from service.rest.public import job_or_404
 from service.runner import run_dir_of
+from service.transport.keys import JobToken
 
 # No prefix or tags of its own: the token is a job's (under /jobs, tagged with them), the
 # list the service's.

@@ -14,7 +14,7 @@ import service.rest.app as app_module
 from service.rest import create_app
 from service.rest.routes import ROUTERS
 from service.settings import ServiceSettings
-from service.worker_router import RouterError
+from service.transport.router import RouterError
 
 
 def _settings(data_dir: Path) -> ServiceSettings:

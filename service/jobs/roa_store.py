@@ -22,9 +22,9 @@ from agent.supervisor_config import ModelSupervisorConfig
 from controllers.guides import Guide
 from controllers.protocols import Actor, TaskShape
 from controllers.tasks import GymTask
-from service.guide_q_store import cache_dir as guide_q_cache_dir
-from service.guide_q_store import cache_key as guide_q_cache_key
-from service.guide_q_store import load_or_fit
+from service.jobs.guide_q_store import cache_dir as guide_q_cache_dir
+from service.jobs.guide_q_store import cache_key as guide_q_cache_key
+from service.jobs.guide_q_store import load_or_fit
 from supervisor.estimate import LevelSetEstimate
 from supervisor.kinds import model
 from supervisor.kinds.model_report import LevelSetReport, LookaheadReport

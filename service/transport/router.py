@@ -21,7 +21,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from agent.config import ConfigError
-from service.worker_pool import loopback
+from service.transport.worker_pool import loopback
 
 log = logging.getLogger("shepherd.router")
 READY = "routing on"

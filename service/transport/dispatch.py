@@ -27,19 +27,18 @@ from dataclasses import dataclass, field
 
 from agent.episode import Episode
 from agent.policy import PolicySnapshot
-from service.protocol import (
+from service.transport.checks import EpisodeDims, check_episode
+from service.transport.messages import (
     POLICY_CACHE_SIZE,
     SUPERVISOR_CACHE_SIZE,
-    EpisodeDims,
     EpisodeResult,
     Failure,
     Heartbeat,
     Message,
-    ProtocolError,
-    check_episode,
     policy_digest,
 )
-from service.worker_status import WorkerSummary
+from service.transport.wire import ProtocolError
+from service.transport.worker_status import WorkerSummary
 
 
 @dataclass

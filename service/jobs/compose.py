@@ -1,7 +1,7 @@
 """Jobs: the one code path from a job spec to a finished run.
 
-The CLI's ``shepherd train`` calls it directly; the REST service will call it from a
-job process. Both build the same ``TrainConfig``.
+``shepherd train`` calls it, whether a user runs it or the REST service starts it as a
+job process (and the experiment grid as a cell): all build the same ``TrainConfig``.
 """
 
 from __future__ import annotations
@@ -22,12 +22,12 @@ from agent.training import Progress, Trainer
 from controllers.guides import Guide, Proficiency, resolve_guide
 from controllers.protocols import TaskShape
 from controllers.tasks import GymTask
-from service.collection import LocalCollector, ProcessCollector
-from service.guide_q_store import load_or_fit
-from service.protocol import EpisodeDims
-from service.roa_store import JobFitContext
-from service.supervisor_spec import spec_of
-from service.zenoh_collection import WorkerOptions, ZenohCollector
+from service.jobs.collection import LocalCollector, ProcessCollector
+from service.jobs.guide_q_store import load_or_fit
+from service.jobs.roa_store import JobFitContext
+from service.transport.checks import EpisodeDims
+from service.transport.collector import WorkerOptions, ZenohCollector
+from service.transport.supervisor_spec import spec_of
 from supervisor.kinds import Fitted, estimator_kind
 from supervisor.takeover import GuideSupervisor, TakeoverRule
 

@@ -6,7 +6,7 @@ it receives, so the learner sends a description instead: which estimate, the tak
 rule's margins, and the estimate's own fields and raw arrays, as its estimator describes
 it (``supervisor.kinds``: a level set's numbers, Q^G's arrays, the classifier network's).
 The worker rebuilds the same ``GuideSupervisor`` from it, around the task's built-in
-guide, undegraded: the guide the estimate is of, as ``service.jobs`` builds it for local
+guide, undegraded: the guide the estimate is of, as ``service.jobs.compose`` builds it for local
 collection.
 
 Everything received is validated here (``SupervisorSpec.from_wire``, and the estimator's

@@ -11,17 +11,9 @@ with the job's secret, so a frame without the secret, or replayed onto another k
 refused. Episodes travel as all the fields of ``agent.episode.Episode``, read generically
 from the dataclass: a field added to ``Episode`` passes through without a protocol change,
 as long as learner and workers run the same code (a mismatch is refused, and named). The
-supervisor travels as a description (``service.supervisor_spec.SupervisorSpec``), never as
+supervisor travels as a description (``service.transport.supervisor_spec.SupervisorSpec``), never as
 a pickle: a worker rebuilds it from numbers it has checked.
-
-Key expressions, under one job's namespace ``shepherd/<job>``:
-
-- ``worker/<id>``: each worker's liveliness token;
-- ``worker/<id>/work``: the learner's ``Assign`` messages to that worker;
-- ``from/<id>``: a worker's ``EpisodeResult``, ``Heartbeat`` and ``Failure`` messages;
-- ``control``: the learner's ``Stop`` to every worker when the job ends;
-- ``learner``: the learner's liveliness token: a worker whose learner has been gone for
-  ``LEARNER_GRACE_LEASES`` leases ends by itself, in case the ``Stop`` never came.
+The key expressions are in ``keys.py``, the messages in ``messages.py``.
 """
 
 from __future__ import annotations
@@ -30,22 +22,23 @@ import dataclasses
 import hashlib
 import hmac
 import json
-import logging
 import math
-import re
-import secrets
 import struct
-import threading
-from collections import Counter
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from agent.episode import Episode
 from agent.policy import PolicySnapshot
-from service.supervisor_spec import SupervisorSpec
+from service.transport.messages import (
+    Assign,
+    EpisodeResult,
+    Failure,
+    Heartbeat,
+    Message,
+    Stop,
+)
+from service.transport.supervisor_spec import SupervisorSpec
 
 PROTOCOL_VERSION = 3
 """2: assignments may carry the supervisor. A version 1 worker would ignore it and run
@@ -54,23 +47,11 @@ carries its lookahead (and judges actions), which a version 2 worker would refus
 MAGIC = b"SHPD"
 _PREFIX = struct.Struct("<4sH32sI")
 MAX_HEADER_BYTES = 1 << 20
-NAME_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
-"""Job and worker ids: no '/', '*' or '$', so they cannot widen a key expression."""
 ALLOWED_DTYPES = frozenset(
     {"bool", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "uint64",
      "float16", "float32", "float64"}
 )  # fmt: skip
 """Plain numeric dtypes only: an object dtype in a frame could not be read without pickle."""
-POLICY_CACHE_SIZE = 4
-"""Policies a worker keeps by digest; the learner resends one a worker may have dropped."""
-SUPERVISOR_CACHE_SIZE = 2
-"""Supervisors a worker keeps built, by digest (a job has one)."""
-
-LEARNER_GRACE_LEASES = 4
-"""Leases a worker waits for a learner whose liveliness token went away (killed, or its
-``Stop`` lost) before it ends: long enough for a restarted router to bring the token back."""
-
-log = logging.getLogger(__name__)
 
 
 class ProtocolError(ValueError):
@@ -80,218 +61,6 @@ class ProtocolError(ValueError):
         super().__init__(f"{reason}: {detail}")
         self.reason = reason
         self.detail = detail
-
-
-# -- keys -------------------------------------------------------------------------------
-
-
-def check_name(name: str, what: str) -> str:
-    if not NAME_PATTERN.match(name):
-        raise ValueError(f"{what} '{name}' must be 1-64 letters, digits, '_' or '-'")
-    return name
-
-
-@dataclass(frozen=True)
-class JobKeys:
-    """The key expressions of one job."""
-
-    job: str
-
-    def __post_init__(self) -> None:
-        check_name(self.job, "job id")
-
-    @property
-    def root(self) -> str:
-        return f"shepherd/{self.job}"
-
-    def alive(self, worker: str) -> str:
-        return f"{self.root}/worker/{worker}"
-
-    @property
-    def alive_all(self) -> str:
-        return f"{self.root}/worker/*"
-
-    def work(self, worker: str) -> str:
-        return f"{self.root}/worker/{worker}/work"
-
-    def from_worker(self, worker: str) -> str:
-        return f"{self.root}/from/{worker}"
-
-    @property
-    def from_all(self) -> str:
-        return f"{self.root}/from/*"
-
-    @property
-    def control(self) -> str:
-        return f"{self.root}/control"
-
-    @property
-    def learner(self) -> str:
-        return f"{self.root}/learner"
-
-    def worker_of(self, key: str, prefix: str) -> str | None:
-        """The worker id in ``<root>/<prefix>/<id>``, or None for any other key."""
-        head = f"{self.root}/{prefix}/"
-        if not key.startswith(head):
-            return None
-        rest = key[len(head) :]
-        return rest if NAME_PATTERN.match(rest) else None
-
-
-# -- the job token ----------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class JobToken:
-    """What a worker needs to join a job: its namespace and its secret."""
-
-    job: str
-    secret: bytes
-
-    @classmethod
-    def new(cls, job: str | None = None) -> JobToken:
-        return cls(check_name(job or secrets.token_hex(6), "job id"), secrets.token_bytes(32))
-
-    def dumps(self) -> str:
-        return json.dumps({"shepherd_job": self.job, "secret": self.secret.hex()}) + "\n"
-
-    @classmethod
-    def loads(cls, text: str, source: str = "token") -> JobToken:
-        try:
-            data = json.loads(text)
-            job, secret = data["shepherd_job"], bytes.fromhex(data["secret"])
-        except (ValueError, KeyError, TypeError):
-            raise ValueError(f"{source} is not a Shepherd job token") from None
-        if len(secret) < 16:
-            raise ValueError(f"{source}: the secret is shorter than 16 bytes")
-        return cls(check_name(str(job), f"{source}: job id"), secret)
-
-    def write(self, path: Path) -> Path:
-        """Written readable by its owner only: the secret admits workers to the job."""
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.touch(mode=0o600, exist_ok=True)
-        path.chmod(0o600)
-        path.write_text(self.dumps())
-        return path
-
-    @classmethod
-    def read(cls, path: Path) -> JobToken:
-        try:
-            text = path.read_text()
-        except OSError as exc:
-            raise ValueError(f"cannot read token file '{path}': {exc.strerror}") from None
-        return cls.loads(text, f"token file '{path}'")
-
-
-# -- Zenoh configuration ----------------------------------------------------------------
-
-
-def zenoh_config(
-    mode: str,
-    *,
-    listen: list[str] | None = None,
-    connect: list[str] | None = None,
-    lease_s: float = 5.0,
-) -> Any:
-    """The one connection config of learner and workers: no multicast scouting, explicit
-    endpoints, and a transport lease of twice the learner's worker lease: a stopped worker
-    is noticed by its silence first (and banned), before Zenoh drops its token."""
-    import zenoh
-
-    config = zenoh.Config()
-    config.insert_json5("mode", json.dumps(mode))
-    config.insert_json5("scouting/multicast/enabled", "false")
-    config.insert_json5("listen/endpoints", json.dumps(listen or []))
-    config.insert_json5("connect/endpoints", json.dumps(connect or []))
-    config.insert_json5("transport/link/tx/lease", str(max(1000, int(2000 * lease_s))))
-    return config
-
-
-def check_endpoint(endpoint: str) -> str:
-    """A Zenoh locator such as ``tcp/127.0.0.1:7447``; anything else is a user error."""
-    if not re.match(r"^(tcp|udp|tls|quic|ws)/[^\s/]+:\d{1,5}$", endpoint):
-        raise ValueError(f"endpoint '{endpoint}' is not of the form tcp/HOST:PORT")
-    return endpoint
-
-
-# -- messages ---------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Assign:
-    """Learner -> worker: run these episodes of request ``request_id`` with this policy.
-
-    Training episodes (``kind == "train"``) are seeded by ``(run_seed, episode_id)``;
-    evaluation episodes run noiselessly from ``reset_seeds``, one per episode id. The
-    policy's weights travel with the first assignment that uses them (``policy`` is None
-    when the worker already holds ``policy_digest``)."""
-
-    sender: str
-    request_id: int
-    kind: str
-    task: str
-    run_seed: int
-    exploration: dict[str, float]
-    policy_version: int
-    policy_digest: str
-    episode_ids: list[int]
-    reset_seeds: list[int]
-    policy: PolicySnapshot | None = None
-    lease_s: float = 5.0
-    """The learner's lease: the worker heartbeats at least every quarter of it."""
-    supervisor_digest: str | None = None
-    """The supervisor to run every episode under; None: unsupervised."""
-    supervisor: SupervisorSpec | None = None
-    """The spec of ``supervisor_digest``, with the first assignment that uses it (as the
-    policy travels)."""
-
-
-@dataclass(frozen=True)
-class EpisodeResult:
-    """Worker -> learner: one whole episode of request ``request_id``."""
-
-    sender: str
-    request_id: int
-    episode: Episode
-
-
-@dataclass(frozen=True)
-class Heartbeat:
-    """Worker -> learner, every quarter lease: alive, authenticated, and how busy."""
-
-    sender: str
-    episodes_done: int
-
-
-@dataclass(frozen=True)
-class Stop:
-    """Learner -> workers: the job is over."""
-
-    sender: str
-
-
-@dataclass(frozen=True)
-class Failure:
-    """Worker -> learner: this worker cannot run request ``request_id`` (a task it cannot
-    build, say); the learner fails the request with ``detail`` rather than wait."""
-
-    sender: str
-    request_id: int
-    detail: str
-
-
-Message = Assign | EpisodeResult | Heartbeat | Stop | Failure
-
-
-def policy_digest(policy: PolicySnapshot) -> str:
-    """A content hash: the version stays 0 until the first update while the normaliser
-    statistics already change, so a worker caches snapshots by digest, not by version."""
-    h = hashlib.sha256()
-    for name, array in sorted(policy.to_arrays().items()):
-        a = np.asarray(array)  # tobytes() is C order; ascontiguousarray would make 0-d arrays 1-d
-        h.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
-        h.update(a.tobytes())
-    return h.hexdigest()[:32]
 
 
 def _episode_kinds() -> dict[str, str]:
@@ -552,59 +321,3 @@ def _decode_assign(sender: str, header: dict[str, Any], arrays: dict[str, np.nda
         supervisor_digest=supervisor_digest,
         supervisor=supervisor,
     )
-
-
-@dataclass(frozen=True)
-class EpisodeDims:
-    """The sizes a task's episodes must have."""
-
-    obs_dim: int
-    goal_dim: int
-    act_dim: int
-
-
-def check_episode(episode: Episode, dims: EpisodeDims) -> None:
-    """Refuse an episode the replay buffer could not take: wrong shapes, non-finite values."""
-    t = len(episode.actions)
-    expected = {
-        "obs": (t + 1, dims.obs_dim),
-        "achieved_goal": (t + 1, dims.goal_dim),
-        "desired_goal": (t, dims.goal_dim),
-        "actions": (t, dims.act_dim),
-        "rewards": (t,),
-    }
-    if t < 1:
-        raise ProtocolError("invalid", "an episode with no steps")
-    for name, shape in expected.items():
-        array = getattr(episode, name)
-        if array.shape != shape:
-            raise ProtocolError("invalid", f"episode {name} has shape {array.shape}, not {shape}")
-        if array.dtype.kind != "f" or not np.isfinite(array).all():
-            raise ProtocolError("invalid", f"episode {name} is not finite floats")
-
-
-class RejectLog:
-    """Counts refused frames by reason and logs the first few of each, then every 100th,
-    so that a flood of bad frames neither goes unseen nor fills the log."""
-
-    def __init__(self, logger: logging.Logger, first: int = 5) -> None:
-        self.counts: Counter[str] = Counter()
-        self._logger = logger
-        self._first = first
-        self._lock = threading.Lock()
-
-    def reject(self, reason: str, key: str, detail: str) -> None:
-        with self._lock:
-            self.counts[reason] += 1
-            n = self.counts[reason]
-        if n <= self._first or n % 100 == 0:
-            self._logger.warning("rejected frame #%d (%s) on %s: %s", n, reason, key, detail)
-
-    def snapshot(self) -> dict[str, int]:
-        with self._lock:
-            return dict(self.counts)
-
-    @property
-    def total(self) -> int:
-        with self._lock:
-            return sum(self.counts.values())

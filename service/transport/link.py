@@ -18,22 +18,14 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from agent.config import ConfigError
-from service.protocol import (
-    Assign,
-    JobKeys,
-    JobToken,
-    Message,
-    ProtocolError,
-    RejectLog,
-    Stop,
-    decode,
-    encode,
-    zenoh_config,
-)
-from service.supervisor_spec import SupervisorSpec
+from service.transport.checks import RejectLog
+from service.transport.keys import JobKeys, JobToken, zenoh_config
+from service.transport.messages import Assign, Message, Stop
+from service.transport.supervisor_spec import SupervisorSpec
+from service.transport.wire import ProtocolError, decode, encode
 
 if TYPE_CHECKING:
-    from service.dispatch import Assignment
+    from service.transport.dispatch import Assignment
 
 log = logging.getLogger("shepherd.collector")
 LEARNER = "learner"

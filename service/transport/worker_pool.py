@@ -18,10 +18,10 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from service.collection import CollectorError
+from agent.training import CollectorError
 
 log = logging.getLogger("shepherd.collector")
-PROJECT_ROOT = Path(__file__).resolve().parents[1]
+PROJECT_ROOT = Path(__file__).resolve().parents[2]  # service/transport/ -> the project
 
 
 def loopback(endpoint: str) -> str:

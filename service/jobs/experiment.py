@@ -25,8 +25,8 @@ from agent.guidance import filter_of, filters
 from agent.run_dir import RunDirectory
 from controllers.guides import Proficiency, resolve_guide
 from controllers.tasks import GymTask
-from service.guide_eval import evaluate_guide
-from service.jobs import flatten, resolve_resume
+from service.jobs.compose import flatten, resolve_resume
+from service.jobs.guide_eval import evaluate_guide
 
 
 @dataclass(frozen=True)

@@ -26,9 +26,10 @@ from typing import Any
 from agent.config import ConfigError, ExplorationConfig
 from agent.episode import Episode
 from agent.policy import PolicySnapshot
+from agent.training import CollectorError
 from controllers.tasks import fixed_test_seeds
-from service.collection import CollectorError
-from service.dispatch import (
+from service.transport.checks import EpisodeDims
+from service.transport.dispatch import (
     Assignment,
     Decision,
     Dispatcher,
@@ -41,11 +42,11 @@ from service.dispatch import (
     evaluation_round,
     training_round,
 )
-from service.protocol import EpisodeDims, JobToken
-from service.supervisor_spec import SupervisorSpec
-from service.worker_pool import PROJECT_ROOT, WorkerPool
-from service.worker_status import WorkerSummary
-from service.zenoh_link import JobTerms, ZenohLink
+from service.transport.keys import JobToken
+from service.transport.link import JobTerms, ZenohLink
+from service.transport.supervisor_spec import SupervisorSpec
+from service.transport.worker_pool import PROJECT_ROOT, WorkerPool
+from service.transport.worker_status import WorkerSummary
 
 __all__ = ["PROJECT_ROOT", "WorkerOptions", "ZenohCollector", "ZenohPending", "free_port"]
 log = logging.getLogger("shepherd.collector")

@@ -2,8 +2,8 @@
 
 ``LocalCollector`` runs it in this process. ``ProcessCollector`` runs it in a child
 process, so that collecting the next round can overlap with training on another core.
-Simulator workers over Zenoh will offer the same verbs, so the training loop cannot
-tell them apart.
+``ZenohCollector`` (service/transport) offers the same verbs on simulator workers over
+Zenoh, so the training loop cannot tell them apart.
 """
 
 from __future__ import annotations
@@ -18,12 +18,9 @@ from agent.config import ExplorationConfig
 from agent.episode import Episode
 from agent.policy import PolicySnapshot
 from agent.rollout import episode_seeds, run_episode
+from agent.training import CollectorError
 from controllers.protocols import Supervisor
 from controllers.tasks import GymTask, fixed_test_seeds
-
-
-class CollectorError(RuntimeError):
-    """A collector could not deliver: its process died or a wait ran out."""
 
 
 @dataclass
