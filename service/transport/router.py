@@ -5,7 +5,7 @@ with workers connects to it over loopback, and remote ``shepherd worker --connec
 processes reach the jobs through it. A child rather than a session in the service's own
 process, so that a fault in Zenoh cannot take the REST API down with it and the service
 can restart it; the job processes' sessions and the workers reconnect on their own after
-a restart (``tests/service/test_zenoh_router.py``).
+a restart (``tests/service/transport/test_zenoh_router.py``).
 """
 
 from __future__ import annotations

@@ -112,7 +112,7 @@ def test_qfilter_run_logs_the_filter_and_the_ablation_switches_it_off(tmp_path, 
 
 
 def test_a_resumed_qfilter_run_uses_its_own_copy_of_q_g(tmp_path, cache):
-    from tests.service.test_jobs import learning_rows, train_until_killed
+    from tests.service.jobs.test_jobs import learning_rows, train_until_killed
 
     cfg = tiny_config(method="qfilter", **QG_TINY)
     full, _ = start_run(tmp_path / "full", cfg)

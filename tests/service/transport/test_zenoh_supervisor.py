@@ -36,7 +36,14 @@ from supervisor.predicted import PredictedLevelSet
 from supervisor.takeover import GuideSupervisor, TakeoverRule
 from supervisor.value import ValueEstimate
 from tests.conftest import tiny_config
-from tests.service.test_protocol import JOB, SECRET, assert_same_episode, episode, policy, resign
+from tests.service.transport.test_protocol import (
+    JOB,
+    SECRET,
+    assert_same_episode,
+    episode,
+    policy,
+    resign,
+)
 
 CARTPOLE = "CartPoleGoal-v0"
 # Small estimator settings, as in tests/supervisor: the point is the loop, not the estimate.
