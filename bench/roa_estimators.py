@@ -164,7 +164,7 @@ def compare(
           f"{seconds:.0f} s ({seconds / n:.3f} s per episode); the guide recovers "
           f"{data['recovered'].mean():.3f} of them")  # fmt: skip
     qg, qg_report = load_or_fit(cfg, task, task.info().shape, guide)
-    print(f"  Q^G ({qg_report['cache']}): {qg_report['cache_path']}")
+    print(f"  Q^G ({qg_report.cache}): {qg_report.cache_path}")
     obs, goal, y = data["obs"], data["goal"], data["recovered"].astype(bool)
     action = np.asarray(guide.act(obs, goal), np.float32)
     values = np.asarray(qg.q(obs.astype(np.float32), goal.astype(np.float32), action), np.float64)

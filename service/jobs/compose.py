@@ -79,7 +79,7 @@ def _guide_q_for(
     assert guide is not None
     guide_q, report = load_or_fit(cfg, task, shape, guide)
     torch.save(guide_q.state_dict(), path)
-    (run.path / "guide_q.json").write_text(json.dumps(report, indent=2))
+    (run.path / "guide_q.json").write_text(json.dumps(report.to_json(), indent=2))
     return guide_q
 
 

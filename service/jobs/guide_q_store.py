@@ -174,9 +174,9 @@ def _store(path: Path, qg: GuideQ, report: GuideQReport) -> None:
 
 def load_or_fit(
     cfg: TrainConfig, task: GymTask, shape: TaskShape, guide: Guide
-) -> tuple[GuideQ, dict[str, Any]]:
-    """Q^G for this job and a report of what it cost and how good it is, as a run's
-    ``guide_q.json`` holds it (``GuideQReport.from_json`` reads it)."""
+) -> tuple[GuideQ, GuideQReport]:
+    """Q^G for this job and a report of what it cost and how good it is (a run keeps it
+    as ``guide_q.json``)."""
     path = cache_dir() / f"{cache_key(cfg, guide)}.pt"
     if path.exists():
         stored = torch.load(path, weights_only=False)
@@ -185,7 +185,7 @@ def load_or_fit(
         if "v0_horizon" not in stored["report"]:  # stored before the returns ran past the limit
             report = replace(report, **_quality(task, shape, guide, qg, cfg))
             _store(path, qg, report)
-        return qg, replace(report, cache="hit", cache_path=str(path)).to_json()
+        return qg, replace(report, cache="hit", cache_path=str(path))
     started = time.perf_counter()
     episodes = _gather(task, guide, cfg)
     gathered = time.perf_counter()
@@ -201,4 +201,4 @@ def load_or_fit(
         **quality,
     )
     _store(path, qg, report)
-    return qg, replace(report, cache="miss", cache_path=str(path)).to_json()
+    return qg, replace(report, cache="miss", cache_path=str(path))

@@ -26,10 +26,10 @@ def test_guide_q_is_cached_by_what_it_depends_on(cache):
     task = GymTask(cfg.task)
     shape, guide = task.info().shape, resolve_guide(cfg.task)
     first, report = load_or_fit(cfg, task, shape, guide)
-    assert report["cache"] == "miss" and report["env_steps"] >= 1000
-    assert report["gather_seconds"] >= 0 and report["fit_seconds"] > 0
+    assert report.cache == "miss" and report.env_steps >= 1000
+    assert report.gather_seconds >= 0 and report.fit_seconds > 0
     again, report2 = load_or_fit(cfg, task, shape, guide)
-    assert report2["cache"] == "hit"
+    assert report2.cache == "hit"
     for a, b in zip(first.critic.parameters(), again.critic.parameters(), strict=True):
         assert torch.equal(a, b)
     # a report stored before the returns ran past the time limit is brought up to date
@@ -38,7 +38,7 @@ def test_guide_q_is_cached_by_what_it_depends_on(cache):
     stored["report"] = {k: v for k, v in stored["report"].items() if k != "v0_horizon"}
     torch.save(stored, stored_path)
     _, report3 = load_or_fit(cfg, task, shape, guide)
-    assert report3["cache"] == "hit" and report3["v0_horizon"] == 228
+    assert report3.cache == "hit" and report3.v0_horizon == 228
     assert torch.load(stored_path, weights_only=False)["report"]["v0_horizon"] == 228
     other_seed = cfg.with_overrides({"seed": 1})
     assert cache_key(other_seed, guide) != cache_key(cfg, guide)
@@ -51,10 +51,10 @@ def test_guide_q_predicts_the_guides_returns_on_reach(cache):
     cfg = tiny_config(method="qfilter", **{**QG_TINY, "schedule.test_set_size": 20})
     task = GymTask(cfg.task)
     _, report = load_or_fit(cfg, task, task.info().shape, resolve_guide(cfg.task))
-    assert report["guide_test_success"] == 1.0
-    assert abs(report["v0_mean_error"]) < 2.0
-    assert -10.0 < report["v0_predicted_mean"] < 0.0
-    assert report["v0_horizon"] == 228 and report["quality_seconds"] >= 0
+    assert report.guide_test_success == 1.0
+    assert abs(report.quality.mean_error) < 2.0
+    assert -10.0 < report.quality.predicted_mean < 0.0
+    assert report.v0_horizon == 228 and report.quality_seconds >= 0
 
 
 def test_value_horizon_leaves_out_less_than_the_tolerance():
@@ -74,9 +74,9 @@ def test_the_guides_returns_run_past_the_time_limit(cache):
     task = GymTask(cfg.task)
     still = Guide("still", lambda obs, goal: np.zeros((len(obs), 4), np.float32))
     _, report = load_or_fit(cfg, task, task.info().shape, still)
-    assert report["guide_test_success"] == 0.0
+    assert report.guide_test_success == 0.0
     # every pair unsolved for 228 steps: -(1 - 0.98^228) / 0.02 = -49.5
-    assert report["v0_actual_mean"] == pytest.approx(-(1 - 0.98**228) / 0.02, abs=1e-3)
+    assert report.quality.actual_mean == pytest.approx(-(1 - 0.98**228) / 0.02, abs=1e-3)
     assert GymTask(cfg.task).env.spec.max_episode_steps == 50  # the task itself is unchanged
 
 
