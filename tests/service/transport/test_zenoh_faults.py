@@ -131,7 +131,9 @@ ROGUE = textwrap.dedent(
     import numpy as np
     import zenoh
     from agent.episode import Episode
-    from service.transport.wire import EpisodeResult, Heartbeat, JobKeys, encode, zenoh_config
+    from service.transport.keys import JobKeys, zenoh_config
+    from service.transport.messages import EpisodeResult, Heartbeat
+    from service.transport.wire import encode
 
     endpoint, job = sys.argv[1], sys.argv[2]
     keys = JobKeys(job)

@@ -113,7 +113,7 @@ def test_a_worker_that_heartbeats_but_never_answers_is_dropped_and_its_work_reas
 LEARNER = """
 import sys
 from agent.config import ExplorationConfig
-from service.transport.wire import EpisodeDims
+from service.transport.checks import EpisodeDims
 from service.transport.collector import WorkerOptions, ZenohCollector
 z = ZenohCollector("FetchReach-v4", 0, ExplorationConfig(), EpisodeDims(10, 3, 4),
                    WorkerOptions(local=1), work_dir=__import__("pathlib").Path(sys.argv[1]))
