@@ -9,8 +9,9 @@ from agent.config import TrainConfig
 from controllers.tasks import make_env
 
 
-def make_sb3_td3(task: str, seed: int, cfg: TrainConfig | None = None):
-    """SB3's TD3 with the same networks, TD3 and HER settings and schedule as ``cfg``."""
+def make_sb3_td3(task: str, seed: int, cfg: TrainConfig | None = None, *, fused_adam: bool = False):
+    """SB3's TD3 with the same networks, TD3 and HER settings and schedule as ``cfg``;
+    ``fused_adam`` gives its optimisers the fused Adam Shepherd's use (one line for a user)."""
     from stable_baselines3 import TD3, HerReplayBuffer
     from stable_baselines3.common.noise import NormalActionNoise
 
@@ -43,7 +44,10 @@ def make_sb3_td3(task: str, seed: int, cfg: TrainConfig | None = None):
         policy_delay=td3.policy_delay,
         target_policy_noise=td3.target_noise,
         target_noise_clip=td3.target_noise_clip,
-        policy_kwargs={"net_arch": list(td3.hidden)},
+        policy_kwargs={
+            "net_arch": list(td3.hidden),
+            **({"optimizer_kwargs": {"fused": True}} if fused_adam else {}),
+        },
         seed=seed,
         device="cpu",
         verbose=0,

@@ -1,15 +1,39 @@
-"""Training throughput: Shepherd against stable-baselines3 TD3 + HerReplayBuffer.
+"""Training throughput, measured fairly: Shepherd against stable-baselines3 at its best.
 
-Both train FetchPush-v4 at the paper's schedule (1000 gradient steps of batch 100 after
-every 1000 env steps, 400-300 networks, the same TD3 and HER settings), side by side in
-one run. Each configuration runs in its own process, so thread settings do not leak.
-Printed: env steps per second including training for each, their ratios, and the
-gradient step's FLOP rate as a fraction of this CPU's fp32 peak.
+Every configuration trains FetchPush-v4 at the paper's schedule (1000 gradient steps of
+batch 100 after every 1000 env steps, 400-300 networks, HER k = 4, the same TD3 settings),
+each in its own process, at 1 torch thread:
 
-    python bench/throughput.py                      # 8000 steps, 3 seeds, 1 and 2 threads
-    python bench/throughput.py --steps 3000 --seeds 1
+- ``sb3``: stock stable-baselines3 TD3 + HerReplayBuffer;
+- ``sb3_tuned``: the same with the two one-line switches Shepherd uses, flushed denormals
+  (``torch.set_flush_denormal(True)``) and fused Adam
+  (``policy_kwargs={"optimizer_kwargs": {"fused": True}}``);
+- ``shepherd``: synchronous (the paper's schedule), one process;
+- ``shepherd_qfilter``: the same with the paper's guidance (the guide's action for every
+  sample of every batch, Q^G's forward pass), for the guidance overhead;
+- ``shepherd_overlap``: ``--overlap``: a second process collects the next round on the other
+  core, with the actor one round staler than the paper's schedule. It uses two cores and
+  changes what is learned, so it is reported on its own line, never as the headline.
 
-The last line is ``ratio_vs_sb3=X``: Shepherd's best rate over stock SB3's best.
+The clock: ``time.perf_counter`` around the training call alone (SB3's ``learn``,
+Shepherd's ``Trainer.train``), in a run of ``--short`` and one of ``--long`` env steps;
+the rate is ``(long - short) / (T_long - T_short)``, so set-up (building networks and
+environments, fitting or loading Q^G) is outside the span and what every run does once at
+its end (Shepherd's final evaluation and checkpoint) cancels. Both sides are timed the same
+way over the same span.
+
+The CPU's fp32 peak is measured here at run time (a 2048 x 2048 matmul at 1 thread, best
+of several), and the gradient step's FLOP rate is Shepherd's ``TD3Learner.update`` timed
+alone on batches from the long run's buffer, as a fraction of that peak.
+
+    python bench/throughput.py                         # 2000 and 7000 steps, once each
+    python bench/throughput.py --repeats 3             # median of three
+    python bench/throughput.py --configs sb3,shepherd  # a subset (the ratios need theirs)
+
+Its last lines are exactly ``sync_vs_sb3=X``, ``sync_vs_sb3_tuned=Y``, ``peak_fraction=Z``
+and ``overlap_vs_sync=W`` (the overlapped env-step rate over the synchronous learner's
+gradient-step rate: 1 means collection is fully hidden behind training). The qfilter
+overhead is printed above them. Needs ``pip install -e ".[bench]"`` (stable-baselines3).
 """
 
 from __future__ import annotations
@@ -20,11 +44,12 @@ import json
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 TASK = "FetchPush-v4"
-PEAK_GFLOPS_PER_CORE = 170.0
-"""fp32 peak of one core of the reference machine (AVX-512 FMA); see the learner issue."""
+CONFIGS = ("sb3", "sb3_tuned", "shepherd", "shepherd_qfilter", "shepherd_overlap")
 
 
 def td3_step_flops(obs_dim: int, goal_dim: int, act_dim: int, hidden=(400, 300), batch=100):
@@ -40,57 +65,82 @@ def td3_step_flops(obs_dim: int, goal_dim: int, act_dim: int, hidden=(400, 300),
     return critic_step + actor_step / 2
 
 
-def run_shepherd(steps: int, seed: int, threads: int, overlap: bool) -> dict:
-    """Shepherd's own training loop, as ``shepherd train`` runs it; evaluation excluded."""
-    import tempfile
-    from pathlib import Path
+def peak_gflops(n: int = 2048, repeats: int = 10) -> float:
+    """This CPU's fp32 matmul rate at one thread, best of ``repeats``."""
+    import torch
 
+    torch.set_num_threads(1)
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    torch.mm(a, b)  # warm-up
+    best = float("inf")
+    for _ in range(repeats):
+        started = time.perf_counter()
+        torch.mm(a, b)
+        best = min(best, time.perf_counter() - started)
+    return 2 * n**3 / best / 1e9
+
+
+def run_sb3(steps: int, seed: int, tuned: bool) -> dict:
+    import torch
+    from sb3_peer import make_sb3_td3
+
+    torch.set_num_threads(1)
+    if tuned:
+        torch.set_flush_denormal(True)
+    model = make_sb3_td3(TASK, seed, fused_adam=tuned)
+    started = time.perf_counter()
+    model.learn(total_timesteps=steps)
+    return {"env_steps": steps, "seconds": time.perf_counter() - started}
+
+
+def run_shepherd(steps: int, seed: int, method: str, overlap: bool) -> dict:
     from agent.config import TrainConfig
     from service.jobs.compose import start_run
 
     cfg = TrainConfig.build({
-        "task": TASK, "seed": seed, "steps": steps, "torch_threads": threads,
+        "task": TASK, "method": method, "seed": seed, "steps": steps, "torch_threads": 1,
         "schedule": {"overlap": overlap, "test_set_size": 1, "eval_every": 10**9,
                      "checkpoint_every": 10**9},
     })  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
         trainer, _ = start_run(Path(tmp) / "run", cfg)
         try:
+            started = time.perf_counter()
             trainer.train()
+            seconds = time.perf_counter() - started
+            grad = gradient_step_rate(trainer.learner)
         finally:
             trainer.close()
-        rows = [r for r in trainer.run.read_metrics() if r["kind"] == "train"]
-    # Round rows time collection and training, not the evaluation or the checkpoint.
-    seconds = sum(_round_steps(rows, i) / r["steps_per_second"] for i, r in enumerate(rows))
-    grad = sum(r["gradient_steps"] for r in rows) / sum(r["train_seconds"] for r in rows)
-    return {"env_steps": rows[-1]["env_steps"], "seconds": seconds, "grad_steps_per_s": grad}
+    return {"env_steps": steps, "seconds": seconds, "grad_steps_per_s": grad}
 
 
-def _round_steps(rows: list[dict], i: int) -> int:
-    return rows[i]["env_steps"] - (rows[i - 1]["env_steps"] if i else 0)
+def gradient_step_rate(learner, steps: int = 1000) -> float:
+    """``TD3Learner.update`` alone, on ``steps`` batches sampled from the run's buffer."""
+    import numpy as np
 
+    from agent.td3 import TensorBatch
 
-def run_sb3(steps: int, seed: int, threads: int) -> dict:
-    import torch
-    from sb3_peer import make_sb3_td3
-
-    torch.set_num_threads(threads)
-    model = make_sb3_td3(TASK, seed)
+    rng = np.random.default_rng(0)
+    stacked = learner.to_tensors(learner.buffer.sample(100, rng, n_batches=steps))
+    parts = (stacked.x, stacked.action, stacked.reward, stacked.next_x, stacked.terminated)
+    batches = [TensorBatch(*(p[k] for p in parts)) for k in range(steps)]
     started = time.perf_counter()
-    model.learn(total_timesteps=steps)
-    return {"env_steps": steps, "seconds": time.perf_counter() - started}
+    for batch in batches:
+        learner.td3.update(batch)
+    return steps / (time.perf_counter() - started)
 
 
-VARIANTS = {
-    "sb3": lambda steps, seed, threads: run_sb3(steps, seed, threads),
-    "shepherd": lambda steps, seed, threads: run_shepherd(steps, seed, threads, overlap=False),
-    "shepherd-overlap": lambda steps, seed, threads: run_shepherd(steps, seed, threads, True),
+RUNNERS = {
+    "sb3": lambda steps, seed: run_sb3(steps, seed, tuned=False),
+    "sb3_tuned": lambda steps, seed: run_sb3(steps, seed, tuned=True),
+    "shepherd": lambda steps, seed: run_shepherd(steps, seed, "none", overlap=False),
+    "shepherd_qfilter": lambda steps, seed: run_shepherd(steps, seed, "qfilter", overlap=False),
+    "shepherd_overlap": lambda steps, seed: run_shepherd(steps, seed, "none", overlap=True),
 }
 
 
-def measure(which: str, steps: int, seed: int, threads: int) -> dict:
-    cmd = [sys.executable, __file__, "--child", which, "--steps", str(steps),
-           "--seeds", str(seed), "--threads", str(threads)]  # fmt: skip
+def child(which: str, steps: int, seed: int) -> dict:
+    cmd = [sys.executable, __file__, "--child", which, "--steps", str(steps), "--seed", str(seed)]
     out = subprocess.run(cmd, capture_output=True, text=True, check=False)
     lines = [x for x in out.stdout.splitlines() if x.startswith("RESULT ")]
     if out.returncode != 0 or not lines:
@@ -98,46 +148,71 @@ def measure(which: str, steps: int, seed: int, threads: int) -> dict:
     return json.loads(lines[-1].removeprefix("RESULT "))
 
 
+def measure(which: str, short: int, long: int, seed: int) -> dict:
+    """Env steps per second over the span between a short and a long run."""
+    a, b = child(which, short, seed), child(which, long, seed)
+    result = {"env_steps_per_s": (long - short) / (b["seconds"] - a["seconds"])}
+    if "grad_steps_per_s" in b:
+        result["grad_steps_per_s"] = b["grad_steps_per_s"]
+    return result
+
+
+def report(rates: dict[str, dict], peak: float, flops: float) -> None:
+    def rate(which: str) -> float:
+        return rates[which]["env_steps_per_s"] if which in rates else float("nan")
+
+    for which, r in rates.items():
+        line = f"{which:17s} env_steps/s={r['env_steps_per_s']:7.1f}"
+        if "grad_steps_per_s" in r:
+            g = r["grad_steps_per_s"]
+            line += f"  grad_steps/s={g:6.1f} ({g * flops / 1e9:5.1f} GFLOP/s)"
+        if which == "shepherd_overlap":
+            line += "  [2 cores; collects with the actor one round staler than the paper]"
+        print(line, flush=True)
+    sync = rates.get("shepherd", {})
+    if "shepherd_qfilter" in rates:
+        overhead = rate("shepherd") / rate("shepherd_qfilter") - 1.0
+        print(f"guidance overhead (qfilter against none, per env step): {overhead:+.1%}")
+    grad = sync.get("grad_steps_per_s", float("nan"))
+    print(f"sync_vs_sb3={rate('shepherd') / rate('sb3'):.2f}")
+    print(f"sync_vs_sb3_tuned={rate('shepherd') / rate('sb3_tuned'):.2f}")
+    print(f"peak_fraction={grad * flops / 1e9 / peak:.2f}")
+    print(f"overlap_vs_sync={rate('shepherd_overlap') / grad:.2f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=8000)
-    parser.add_argument("--seeds", type=str, default="0,1,2")
-    parser.add_argument("--threads", type=str, default="1,2")
-    parser.add_argument("--variants", type=str, default=",".join(VARIANTS))
-    parser.add_argument("--child", choices=list(VARIANTS))
+    parser.add_argument("--short", type=int, default=2000, help="env steps of the short run")
+    parser.add_argument("--long", type=int, default=7000, help="env steps of the long run")
+    parser.add_argument("--repeats", type=int, default=1, help="median over this many")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--configs", default=",".join(CONFIGS))
+    parser.add_argument("--child", choices=CONFIGS)
+    parser.add_argument("--steps", type=int)
     args = parser.parse_args()
-    seeds = [int(s) for s in args.seeds.split(",")]
-    threads = [int(t) for t in args.threads.split(",")]
     if args.child:
-        result = VARIANTS[args.child](args.steps, seeds[0], threads[0])
-        print("RESULT " + json.dumps(result))
+        print("RESULT " + json.dumps(RUNNERS[args.child](args.steps, args.seed)))
         return
-
+    if args.long <= args.short:
+        raise SystemExit("--long must be more than --short")
+    configs = [c for c in args.configs.split(",") if c]
+    unknown = sorted(set(configs) - set(CONFIGS))
+    if unknown:
+        raise SystemExit(f"unknown configs {unknown}; choose from {', '.join(CONFIGS)}")
     flops = td3_step_flops(25, 3, 4)
-    rates: dict[tuple[str, int], float] = {}
-    print(f"{TASK}, {args.steps} env steps, seeds {seeds}, paper schedule (1000 x batch 100 "
-          f"per 1000 env steps), 400-300; one TD3 step = {flops / 1e9:.3f} GFLOP")  # fmt: skip
-    for n in threads:
-        for which in args.variants.split(","):
-            results = [measure(which, args.steps, s, n) for s in seeds]
-            rate = statistics.median(r["env_steps"] / r["seconds"] for r in results)
-            rates[(which, n)] = rate
-            line = f"{which:16s} threads={n}  env_steps/s={rate:7.1f}"
-            if "grad_steps_per_s" in results[0]:
-                g = statistics.median(r["grad_steps_per_s"] for r in results)
-                frac = g * flops / 1e9 / (PEAK_GFLOPS_PER_CORE * n)
-                line += f"  grad_steps/s={g:6.1f}  {g * flops / 1e9:5.1f} GFLOP/s"
-                line += f" = {frac:.0%} of {n}-core fp32 peak"
-            if ("sb3", n) in rates and which != "sb3":
-                line += f"  ratio_vs_sb3_same_threads={rate / rates[('sb3', n)]:.2f}"
-            print(line, flush=True)
-    best_sb3 = max((v for (w, _), v in rates.items() if w == "sb3"), default=float("nan"))
-    for which in args.variants.split(","):
-        if which != "sb3":
-            best = max(v for (w, _), v in rates.items() if w == which)
-            print(f"{which}: best {best:.1f} env steps/s = {best / best_sb3:.2f} x SB3's best")
-    best_shepherd = max(v for (w, _), v in rates.items() if w != "sb3")
-    print(f"ratio_vs_sb3={best_shepherd / best_sb3:.2f}")
+    peak = peak_gflops()
+    print(f"{TASK}, paper schedule (1000 x batch 100 per 1000 env steps), 400-300, 1 thread; "
+          f"span {args.short} -> {args.long} env steps, {args.repeats} repeat(s); one TD3 "
+          f"step = {flops / 1e9:.3f} GFLOP; this CPU's fp32 peak at 1 thread "
+          f"{peak:.1f} GFLOP/s (2048^2 matmul)", flush=True)  # fmt: skip
+    runs: dict[str, list[dict]] = {c: [] for c in configs}
+    for _ in range(args.repeats):  # interleaved, so drift in the machine's load hits all alike
+        for which in configs:
+            runs[which].append(measure(which, args.short, args.long, args.seed))
+    rates = {
+        which: {k: statistics.median(r[k] for r in rs) for k in rs[0]} for which, rs in runs.items()
+    }
+    report(rates, peak, flops)
 
 
 if __name__ == "__main__":
