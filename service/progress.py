@@ -16,9 +16,15 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-OPTIONAL_KEYS = ("bc_loss", "qfilter_fraction", "takeover_fraction", "safety_violations")
+OPTIONAL_KEYS = (
+    "bc_loss",
+    "qfilter_fraction",
+    "takeover_fraction",
+    "safety_violations",
+    "safety_violations_total",
+)
 """Train-row metrics reported when the run logs them: the guided methods log the first
-two, a supervised run the last two."""
+two, a supervised run the last three."""
 
 
 class MetricsReader:
@@ -82,6 +88,8 @@ class Progress:
     qfilter_fraction: float | None
     takeover_fraction: float | None
     safety_violations: float | None
+    """In the last round; ``safety_violations_total`` counts them over the run."""
+    safety_violations_total: float | None
     live_workers: int
     """What collects the job's episodes now: its live simulator workers (local and remote),
     or 1 for a running job that collects in its own process; 0 when it is not running."""

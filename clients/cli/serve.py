@@ -45,8 +45,19 @@ def cmd_serve(args: argparse.Namespace) -> int:
         f"worker(s) per job by default, {remote}",
         flush=True,
     )
+    print(f"dashboard: {login_url(settings)}", flush=True)
     serve(settings)
     return 0
+
+
+def login_url(settings: Any) -> str:
+    """The dashboard's address with the token, which the page exchanges for a session."""
+    host = settings.host
+    if host in ("0.0.0.0", "::"):
+        host = "127.0.0.1"  # where a browser on this machine reaches it
+    elif ":" in host:
+        host = f"[{host}]"
+    return f"http://{host}:{settings.port}/?token={settings.token.get_secret_value()}"
 
 
 def add_commands(sub: Any) -> None:

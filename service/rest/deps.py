@@ -4,6 +4,9 @@ bearer-token checks, and the request checks that every route or the job body sha
 The dependencies do no I/O, so they are coroutines: FastAPI would run plain functions on
 its thread pool, a thread hop each per request.
 
+A browser that logged in to the dashboard carries its session cookie instead of the
+token (``service.rest.session``): it reads, and it writes from the service's own origin.
+
 The token checks return nothing and go in a route's ``dependencies`` (``WRITE``, ``READ``)
 rather than its parameters: FastAPI solves those first, in order, so an unknown query
 parameter is refused, then a caller without the token, before the body is looked at.
@@ -21,6 +24,7 @@ from pydantic import ValidationError
 
 from service.rest.errors import Problem, field_errors
 from service.rest.models import JobCreate
+from service.rest.session import check_same_origin, has_session
 from service.runner import JobRunner
 from service.settings import ServiceSettings
 from service.store import JobStore
@@ -48,7 +52,16 @@ _bearer = HTTPBearer(auto_error=False, description="The service's token (shepher
 Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
 
 
-def _authorize(settings: ServiceSettings, credentials: HTTPAuthorizationCredentials | None) -> None:
+def _authorize(
+    settings: ServiceSettings,
+    request: Request,
+    credentials: HTTPAuthorizationCredentials | None,
+    write: bool,
+) -> None:
+    if credentials is None and has_session(request, settings):
+        if write:
+            check_same_origin(request)
+        return
     if credentials is None:
         raise Problem(
             401,
@@ -60,13 +73,13 @@ def _authorize(settings: ServiceSettings, credentials: HTTPAuthorizationCredenti
         raise Problem(403, "Authorization: the bearer token is wrong")
 
 
-async def require_write(settings: SettingsDep, credentials: Credentials) -> None:
-    _authorize(settings, credentials)
+async def require_write(settings: SettingsDep, request: Request, credentials: Credentials) -> None:
+    _authorize(settings, request, credentials, write=True)
 
 
-async def require_read(settings: SettingsDep, credentials: Credentials) -> None:
+async def require_read(settings: SettingsDep, request: Request, credentials: Credentials) -> None:
     if not settings.open_reads:
-        _authorize(settings, credentials)
+        _authorize(settings, request, credentials, write=False)
 
 
 WRITE: list[DependsParam] = [Depends(require_write)]

@@ -2,21 +2,34 @@
 
 The order is the OpenAPI document's (its paths, as ``/docs`` lists them) and the order in
 which paths are matched; the paths do not overlap, so it changes no answer. A job's own
-routes come first, then what reads its run, then what changes it, then the service's.
+routes come first, then what reads its run, then what changes it, then the service's,
+and last the dashboard's pages (outside the OpenAPI document).
 """
 
 from __future__ import annotations
 
 from fastapi import APIRouter
 
-from service.rest.routes import events, health, jobs, lifecycle, metrics, plot, workers
+from service.rest.routes import (
+    dashboard,
+    events,
+    health,
+    jobs,
+    lifecycle,
+    logs,
+    metrics,
+    plot,
+    workers,
+)
 
 ROUTERS: tuple[APIRouter, ...] = (
     jobs.router,
     metrics.router,
     events.router,
     plot.router,
+    logs.router,
     lifecycle.router,
     workers.router,
     health.router,
+    dashboard.router,
 )

@@ -1,0 +1,120 @@
+// A job's page: its progress, curves from the event stream, log tail, config, stop/resume.
+"use strict";
+
+const jobId = window.location.pathname.split("/").pop();
+const rows = [];
+let job = null;
+let stream = null;
+let drawPending = false;
+
+const CHARTS = [
+  ["chart-success", "eval", "success_rate", { yMin: 0, yMax: 1, color: "#1b8a3a" }],
+  ["chart-bc", "train", "bc_loss", { color: "#2a6fdb", empty: "no BC term in this method" }],
+  ["chart-filter", "train", "qfilter_fraction", { yMin: 0, yMax: 1, color: "#8a3ab9", empty: "no filter in this method" }],
+  ["chart-takeover", "train", "takeover_fraction", { yMin: 0, yMax: 1, color: "#d9822b", empty: "not supervised" }],
+  ["chart-violations", "train", "safety_violations_total", { color: "#c0392b", empty: "not supervised" }],
+];
+
+function drawCharts() {
+  drawPending = false;
+  for (const [id, kind, key, options] of CHARTS) {
+    const points = rows
+      .filter((r) => r.kind === kind && r[key] !== null && r[key] !== undefined)
+      .map((r) => [Number(r.env_steps), Number(r[key])]);
+    drawChart(document.getElementById(id), points, options);
+  }
+}
+
+function scheduleDraw() {
+  if (!drawPending) {
+    drawPending = true;
+    window.requestAnimationFrame(drawCharts);
+  }
+}
+
+function showJob(current) {
+  job = current;
+  const p = job.progress;
+  document.getElementById("job-id").textContent = job.id;
+  document.getElementById("title").textContent =
+    `${job.spec.task} · ${job.spec.method} · seed ${job.spec.seed} · supervisor ${shepherd.supervisor(job.spec)}`;
+  const status = document.getElementById("status");
+  status.textContent = job.status;
+  status.className = `status status-${job.status}`;
+  document.getElementById("reason").textContent = job.reason || "";
+  document.getElementById("progress").textContent =
+    `${p.env_steps} / ${p.total_steps} env steps · ${shepherd.number(p.steps_per_second, 1)} /s` +
+    ` · ETA ${job.status === "running" ? shepherd.duration(p.eta_seconds) : "–"}` +
+    ` · test success ${shepherd.number(p.success_rate)} · live workers ${p.live_workers}`;
+  document.getElementById("stop").disabled = !["queued", "running"].includes(job.status);
+  document.getElementById("resume").disabled = !["stopped", "failed"].includes(job.status);
+}
+
+function openStream() {
+  if (stream) stream.close();
+  // Last-Event-ID is the browser's business on reconnect; a new stream resends every row,
+  // so the rows kept so far are dropped first.
+  rows.length = 0;
+  stream = new EventSource(`/jobs/${jobId}/events`);
+  stream.addEventListener("metrics", (event) => {
+    rows.push(JSON.parse(event.data));
+    scheduleDraw();
+  });
+  stream.addEventListener("status", (event) => {
+    showJob({ ...job, ...JSON.parse(event.data), spec: job.spec });
+  });
+  stream.addEventListener("end", () => {
+    stream.close();
+    stream = null;
+    refreshJob();
+  });
+}
+
+async function refreshJob() {
+  try {
+    showJob(await shepherd.api(`/jobs/${jobId}`));
+  } catch (e) {
+    document.getElementById("reason").textContent = e.message;
+  }
+}
+
+async function refreshLog() {
+  try {
+    const pre = document.getElementById("log");
+    const atEnd = pre.scrollTop + pre.clientHeight >= pre.scrollHeight - 4;
+    pre.textContent = await shepherd.api(`/jobs/${jobId}/log?tail_bytes=16384`);
+    if (atEnd) pre.scrollTop = pre.scrollHeight;
+  } catch (e) {
+    document.getElementById("log").textContent = e.message;
+  }
+}
+
+async function act(verb) {
+  const error = document.getElementById("action-error");
+  error.textContent = "";
+  try {
+    showJob(await shepherd.post(`/jobs/${jobId}/${verb}`));
+    if (verb === "resume") openStream();
+  } catch (e) {
+    error.textContent = e.message;
+  }
+}
+
+async function start() {
+  document.getElementById("stop").addEventListener("click", () => act("stop"));
+  document.getElementById("resume").addEventListener("click", () => act("resume"));
+  await refreshJob();
+  if (!job) return;
+  document.getElementById("config").textContent = JSON.stringify(job.spec, null, 2);
+  drawCharts();
+  openStream();
+  refreshLog();
+  setInterval(() => {
+    if (job && !["succeeded", "failed", "stopped"].includes(job.status)) {
+      refreshJob();
+      refreshLog();
+    }
+  }, 2000);
+}
+
+start();

@@ -1,0 +1,53 @@
+// The jobs table: GET /jobs every two seconds, redrawn in place (no reload).
+"use strict";
+
+const POLL_MS = 2000;
+
+function jobRow(job) {
+  const p = job.progress;
+  const row = document.createElement("tr");
+  row.dataset.job = job.id;
+  const id = shepherd.cell(row, "");
+  const link = document.createElement("a");
+  link.href = `/job/${job.id}`;
+  link.textContent = job.id;
+  id.appendChild(link);
+  const status = shepherd.cell(row, "");
+  const badge = document.createElement("span");
+  badge.className = `status status-${job.status}`;
+  badge.textContent = job.status;
+  status.appendChild(badge);
+  shepherd.cell(row, job.spec.task);
+  shepherd.cell(row, job.spec.method);
+  shepherd.cell(row, String(job.spec.seed), "num");
+  shepherd.cell(row, shepherd.supervisor(job.spec));
+  const steps = shepherd.cell(row, `${p.env_steps} / ${p.total_steps}`, "num env-steps");
+  steps.dataset.steps = String(p.env_steps);
+  shepherd.cell(row, shepherd.number(p.steps_per_second, 1), "num");
+  shepherd.cell(row, job.status === "running" ? shepherd.duration(p.eta_seconds) : "–", "num");
+  shepherd.cell(row, shepherd.number(p.success_rate), "num");
+  shepherd.cell(row, shepherd.number(p.qfilter_fraction), "num");
+  shepherd.cell(row, shepherd.number(p.takeover_fraction), "num");
+  shepherd.cell(row, p.safety_violations_total === null ? "–" : String(p.safety_violations_total), "num");
+  shepherd.cell(row, String(p.live_workers), "num");
+  return row;
+}
+
+async function refresh() {
+  const error = document.getElementById("error");
+  try {
+    const page = await shepherd.api("/jobs?limit=200");
+    const body = document.querySelector("#jobs tbody");
+    body.replaceChildren(...page.items.map(jobRow));
+    document.getElementById("job-count").textContent = `(${page.total})`;
+    document.getElementById("no-jobs").hidden = page.total > 0;
+    document.getElementById("updated").textContent =
+      `updated ${new Date().toLocaleTimeString()}`;
+    error.textContent = "";
+  } catch (e) {
+    error.textContent = `Cannot read the jobs: ${e.message}`;
+  }
+}
+
+refresh();
+setInterval(refresh, POLL_MS);
