@@ -3,7 +3,7 @@
 
 const SVG = "http://www.w3.org/2000/svg";
 const MAX_DRAWN = 800;
-const PAD = { left: 44, right: 10, top: 8, bottom: 26 };
+const PAD = { left: 44, right: 22, top: 8, bottom: 26 };
 
 function svgElement(name, attributes) {
   const element = document.createElementNS(SVG, name);
@@ -56,7 +56,11 @@ function drawChart(svg, points, options = {}) {
   const x1 = Math.max(...xs, x0 + 1);
   let y0 = options.yMin ?? Math.min(...ys);
   let y1 = options.yMax ?? Math.max(...ys);
-  if (y1 - y0 < 1e-9) { y0 -= 0.5; y1 += 0.5; }
+  if (y1 - y0 < 1e-9) {
+    // A flat series (no violations yet): drawn from zero, not around itself.
+    y0 = Math.min(y0, 0);
+    y1 = Math.max(y1, y0 + 1);
+  }
   const w = width - PAD.left - PAD.right;
   const h = height - PAD.top - PAD.bottom;
   const sx = (x) => PAD.left + ((x - x0) / (x1 - x0)) * w;

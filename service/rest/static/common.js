@@ -5,14 +5,18 @@
 const shepherd = {
   async api(path, options = {}) {
     const response = await fetch(path, { credentials: "same-origin", ...options });
-    if (response.status === 401) {
+    if (response.status === 401 && !options.method) {
+      // A read refused: the session is gone, and the page itself shows the login form.
       window.location.assign(window.location.pathname);
       throw new Error("logged out");
     }
     const type = response.headers.get("content-type") || "";
     const body = type.includes("json") ? await response.json() : await response.text();
     if (!response.ok) {
-      const error = new Error(body && body.detail ? body.detail : `HTTP ${response.status}`);
+      const detail = response.status === 401
+        ? "log in first: open the URL that shepherd serve printed"
+        : body && body.detail;
+      const error = new Error(detail || `HTTP ${response.status}`);
       error.status = response.status;
       throw error;
     }

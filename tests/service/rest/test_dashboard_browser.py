@@ -1,0 +1,166 @@
+"""The dashboard in a real headless Chromium (Debian's, driven by playwright) against a
+real ``shepherd serve`` training a real job: the table's env steps rise without a reload,
+the job page draws its curves, stop works, no token shows no data, and the console stays
+free of errors. The screenshots in docs/figures/ are taken here."""
+
+from __future__ import annotations
+
+import re
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+from tests.service.live import REPO, TOKEN, ServiceProcess, tiny_spec
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+FIGURES = REPO / "docs" / "figures"
+ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+
+pytestmark = pytest.mark.skipif(
+    not Path(CHROMIUM).exists(), reason="needs Chromium (.ci/run installs Debian's)"
+)
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[ServiceProcess, str]]:
+    """One ``shepherd serve`` and one job long enough to watch: FetchReach with the linear
+    filter (BC loss and filter fraction logged), evaluated every 400 env steps."""
+    data = tmp_path_factory.mktemp("dashboard") / "data"
+    data.mkdir()
+    proc = ServiceProcess(data, "--max-jobs", "1").start()
+    spec = tiny_spec(
+        steps=100_000,
+        method="linear",
+        **{"schedule.eval_every": 400, "schedule.checkpoint_every": 400},
+    )
+    with proc.client() as client:
+        job = client.post("/jobs", json={**spec, "workers": 0}).json()
+    try:
+        yield proc, job["id"]
+    finally:
+        proc.stop()
+
+
+def printed_login_url(proc: ServiceProcess) -> str:
+    """The dashboard's address as ``shepherd serve`` printed it."""
+    printed = (proc.data_dir.parent / "serve.log").read_text()
+    found = re.search(r"^dashboard: (\S+)$", printed, re.MULTILINE)
+    assert found, printed
+    assert found[1] == f"{proc.url}/?token={TOKEN}"
+    return found[1]
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        chromium = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        yield chromium
+        chromium.close()
+
+
+@pytest.fixture(scope="module")
+def logged_in(browser: Any, service: tuple[ServiceProcess, str]) -> Iterator[tuple[Any, list[str]]]:
+    """A browser context that opened the login URL; the console's errors it collects."""
+    context = browser.new_context(viewport={"width": 1500, "height": 900})
+    page = context.new_page()
+    errors: list[str] = []
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(printed_login_url(service[0]))
+    yield page, errors
+    context.close()
+
+
+def test_login_url_drops_the_token_and_keeps_an_httponly_session(logged_in: Any) -> None:
+    page, errors = logged_in
+    assert "token" not in page.url
+    cookies = page.context.cookies()
+    assert [(c["name"], c["httpOnly"], c["sameSite"]) for c in cookies] == [
+        ("shepherd_session", True, "Strict")
+    ]
+    assert page.evaluate("document.cookie") == ""  # no script reads it
+    assert errors == []
+
+
+def test_table_shows_the_job_and_its_steps_rise_without_reload(
+    logged_in: Any, service: tuple[ServiceProcess, str]
+) -> None:
+    page, errors = logged_in
+    job_id = service[1]
+    page.evaluate("window.notReloaded = true")
+    cell = page.locator(f'tr[data-job="{job_id}"] td.env-steps')
+    cell.wait_for(timeout=30_000)
+    seen = []
+    for _ in range(3):
+        page.wait_for_function(
+            "([id, after]) => { const c = document.querySelector("
+            '`tr[data-job="${id}"] td.env-steps`); return c && Number(c.dataset.steps) > after; }',
+            arg=[job_id, seen[-1] if seen else 0],
+            timeout=90_000,
+        )
+        seen.append(int(cell.get_attribute("data-steps")))
+    assert seen == sorted(seen) and seen[0] < seen[-1]
+    assert page.evaluate("window.notReloaded") is True
+    row = page.locator(f'tr[data-job="{job_id}"]').inner_text()
+    assert "FetchReach-v4" in row and "linear" in row and "/ 100000" in row
+    FIGURES.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(FIGURES / "dashboard-jobs.png"))
+    assert errors == []
+
+
+def test_job_page_draws_its_curves_and_stop_works(
+    logged_in: Any, service: tuple[ServiceProcess, str]
+) -> None:
+    page, errors = logged_in
+    job_id = service[1]
+    page.click(f'a[href="/job/{job_id}"]')
+    page.wait_for_url(f"**/job/{job_id}")
+    charts = ("chart-success", "chart-bc", "chart-filter", "chart-takeover", "chart-violations")
+    for chart in charts:
+        page.wait_for_function(
+            f"() => Number(document.getElementById('{chart}').dataset.points) >= 2", timeout=120_000
+        )
+        assert page.locator(f"#{chart} polyline.series").count() == 1
+    assert '"method": "linear"' in page.inner_text("#config")
+    page.wait_for_function(
+        "() => document.getElementById('log').textContent.length > 0", timeout=30_000
+    )
+    page.screenshot(path=str(FIGURES / "dashboard-job.png"), full_page=True)
+    page.click("#stop")
+    page.wait_for_function(
+        "() => document.getElementById('status').textContent === 'stopped'", timeout=90_000
+    )
+    assert page.is_enabled("#resume") and not page.is_enabled("#stop")
+    with service[0].client() as client:
+        assert client.get(f"/jobs/{job_id}").json()["status"] == "stopped"
+    assert errors == []
+
+
+def test_a_page_without_the_token_shows_no_data(
+    browser: Any, service: tuple[ServiceProcess, str]
+) -> None:
+    url, job_id = service[0].url, service[1]
+    context = browser.new_context()
+    page = context.new_page()
+    for path in ("/", f"/job/{job_id}", "/?token=wrong"):
+        response = page.goto(url + path)
+        assert response is not None and response.status == 401
+        assert "Log in" in page.inner_text("main")
+        assert job_id not in page.content()
+    assert page.request.get(f"{url}/jobs").status == 401
+    assert context.cookies() == []
+    context.close()
+    assert httpx.get(f"{url}/jobs", timeout=10).status_code == 401
