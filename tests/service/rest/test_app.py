@@ -113,6 +113,7 @@ def test_one_router_per_resource_in_the_documented_order(tmp_path):
         [("GET", "/jobs/{job_id}/metrics")],
         [("GET", "/jobs/{job_id}/events")],
         [("GET", "/jobs/{job_id}/plot.png")],
+        [("GET", "/jobs/{job_id}/log")],
         [
             ("POST", "/jobs/{job_id}/stop"),
             ("POST", "/jobs/{job_id}/resume"),
@@ -120,6 +121,7 @@ def test_one_router_per_resource_in_the_documented_order(tmp_path):
         ],
         [("GET", "/jobs/{job_id}/worker-token"), ("GET", "/workers")],
         [("GET", "/healthz")],
+        [("GET", "/"), ("GET", "/job/{job_id}")],
     ]
     paths = list(create_app(_settings(tmp_path)).openapi()["paths"])
     assert paths == [
@@ -128,6 +130,7 @@ def test_one_router_per_resource_in_the_documented_order(tmp_path):
         "/jobs/{job_id}/metrics",
         "/jobs/{job_id}/events",
         "/jobs/{job_id}/plot.png",
+        "/jobs/{job_id}/log",
         "/jobs/{job_id}/stop",
         "/jobs/{job_id}/resume",
         "/jobs/{job_id}/worker-token",

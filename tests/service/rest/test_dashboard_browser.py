@@ -164,3 +164,31 @@ def test_a_page_without_the_token_shows_no_data(
     assert context.cookies() == []
     context.close()
     assert httpx.get(f"{url}/jobs", timeout=10).status_code == 401
+
+
+def test_a_bad_submit_shows_the_apis_message_by_its_field(
+    logged_in: Any, service: tuple[ServiceProcess, str]
+) -> None:
+    page, errors = logged_in
+    page.goto(f"{service[0].url}/")
+    page.click("#submit-box summary")
+    page.fill('input[name="task"]', "FetchPsh-v4")
+    page.click('#submit button[type="submit"]')
+    task = page.locator('.field-error[data-for="task"]')
+    task.filter(has_text="unknown task").wait_for(timeout=30_000)
+    assert "did you mean FetchPush-v4" in task.inner_text()
+    with service[0].client() as client:
+        assert client.get("/jobs").json()["total"] == 1  # nothing stored
+    page.fill('input[name="task"]', "FetchReach-v4")
+    page.fill('input[name="steps"]', "0")
+    page.fill('textarea[name="settings"]', "td3.gamma=2")
+    page.click('#submit button[type="submit"]')
+    steps = page.locator('.field-error[data-for="steps"]')
+    steps.filter(has_text="steps:").wait_for(timeout=30_000)
+    assert "greater than or equal to 1" in steps.inner_text()
+    assert "td3.gamma" in page.inner_text('.field-error[data-for="settings"]')
+    assert page.inner_text('.field-error[data-for="task"]') == ""
+    page.screenshot(path=str(FIGURES / "dashboard-submit.png"))
+    # The browser reports each refused request itself; nothing else may be in the console.
+    assert errors and all("status of 422" in e for e in errors), errors
+    errors.clear()
