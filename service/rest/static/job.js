@@ -89,12 +89,34 @@ async function refreshLog() {
   }
 }
 
+async function refreshWorkers() {
+  try {
+    const all = (await shepherd.api("/workers")).workers.filter((w) => w.job_id === jobId);
+    const body = document.querySelector("#workers tbody");
+    body.replaceChildren(...all.map((w) => {
+      const row = document.createElement("tr");
+      row.dataset.kind = w.kind;
+      shepherd.cell(row, w.kind);
+      shepherd.cell(row, w.worker_id || "–");
+      shepherd.cell(row, w.live ? "yes" : "no");
+      shepherd.cell(row, w.episodes === null ? "–" : String(w.episodes), "num");
+      shepherd.cell(row, w.pid === null ? "remote" : String(w.pid), "num");
+      shepherd.cell(row, w.lost || "");
+      return row;
+    }));
+    document.getElementById("no-workers").hidden = all.length > 0;
+  } catch (e) {
+    document.getElementById("no-workers").textContent = e.message;
+  }
+}
+
 async function act(verb) {
   const error = document.getElementById("action-error");
   error.textContent = "";
   try {
     showJob(await shepherd.post(`/jobs/${jobId}/${verb}`));
     if (verb === "resume") openStream();
+    refreshWorkers();
   } catch (e) {
     error.textContent = e.message;
   }
@@ -109,10 +131,12 @@ async function start() {
   drawCharts();
   openStream();
   refreshLog();
+  refreshWorkers();
   setInterval(() => {
     if (job && !["succeeded", "failed", "stopped"].includes(job.status)) {
       refreshJob();
       refreshLog();
+      refreshWorkers();
     }
   }, 2000);
 }

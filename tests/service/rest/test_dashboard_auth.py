@@ -94,3 +94,14 @@ def test_static_assets_are_served(server: ThreadServer) -> None:
     with httpx.Client(base_url=server.url, timeout=30.0) as plain:
         for name in ("common.js", "chart.js", "jobs.js", "job.js", "style.css"):
             assert plain.get(f"/static/{name}").status_code == 200, name
+
+
+def test_open_reads_opens_the_pages_but_not_the_writes(tmp_path: Path) -> None:
+    with ThreadServer(tmp_path / "data", max_jobs=0, open_reads=True) as server:
+        job = server.client().post("/jobs", json=tiny_spec()).json()
+        with httpx.Client(base_url=server.url, timeout=30.0) as browser:
+            assert browser.get("/").status_code == 200
+            assert browser.get(f"/job/{job['id']}").status_code == 200
+            assert browser.get("/jobs").json()["total"] == 1
+            stop = browser.post(f"/jobs/{job['id']}/stop", headers={"Origin": server.url})
+            assert stop.status_code == 401

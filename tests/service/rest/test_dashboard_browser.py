@@ -138,6 +138,7 @@ def test_job_page_draws_its_curves_and_stop_works(
     page.wait_for_function(
         "() => document.getElementById('log').textContent.length > 0", timeout=30_000
     )
+    page.locator('#workers tr[data-kind="job-process"]').wait_for(timeout=30_000)
     page.screenshot(path=str(FIGURES / "dashboard-job.png"), full_page=True)
     page.click("#stop")
     page.wait_for_function(
@@ -145,7 +146,19 @@ def test_job_page_draws_its_curves_and_stop_works(
     )
     assert page.is_enabled("#resume") and not page.is_enabled("#stop")
     with service[0].client() as client:
-        assert client.get(f"/jobs/{job_id}").json()["status"] == "stopped"
+        stopped = client.get(f"/jobs/{job_id}").json()
+    assert stopped["status"] == "stopped"
+    page.click("#resume")
+    page.wait_for_function(
+        "() => document.getElementById('status').textContent === 'running'", timeout=90_000
+    )
+    page.click("#stop")
+    page.wait_for_function(
+        "() => document.getElementById('status').textContent === 'stopped'", timeout=90_000
+    )
+    with service[0].client() as client:
+        again = client.get(f"/jobs/{job_id}").json()
+    assert again["status"] == "stopped" and again["attempts"] == stopped["attempts"] + 1
     assert errors == []
 
 
