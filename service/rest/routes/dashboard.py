@@ -4,6 +4,7 @@ A page is plain HTML from ``service/rest/static/``; its scripts read the REST AP
 the session cookie. The login URL ``/?token=...`` (any page takes ``token``) sets the
 cookie and redirects to the same page without the token; a missing or wrong token gets
 the login page (401), which shows no data. With ``--open-reads`` the pages are open.
+``POST /logout`` drops the cookie.
 """
 
 from __future__ import annotations
@@ -15,7 +16,13 @@ from fastapi import APIRouter, Request, Response
 from fastapi.responses import HTMLResponse, RedirectResponse
 
 from service.rest.deps import JobId, SettingsDep
-from service.rest.session import has_session, set_session, token_is_right
+from service.rest.session import (
+    COOKIE,
+    check_same_origin,
+    has_session,
+    set_session,
+    token_is_right,
+)
 
 router = APIRouter(include_in_schema=False)
 
@@ -60,3 +67,12 @@ def jobs_page(request: Request, settings: SettingsDep) -> Response:
 @router.get("/job/{job_id}", response_class=HTMLResponse)
 def job_page(job_id: JobId, request: Request, settings: SettingsDep) -> Response:
     return _page(request, settings, "job.html")
+
+
+@router.post("/logout", status_code=204)
+def logout(request: Request) -> Response:
+    """Ends the browser's session (its cookie); only the dashboard's own page may ask."""
+    check_same_origin(request)
+    response = Response(status_code=204, headers={"Cache-Control": "no-store"})
+    response.delete_cookie(COOKIE, path="/", httponly=True, samesite="strict")
+    return response

@@ -56,3 +56,8 @@ const shepherd = {
     return td;
   },
 };
+
+document.getElementById("logout").addEventListener("click", async () => {
+  await fetch("/logout", { method: "POST", credentials: "same-origin" });
+  window.location.assign("/");
+});

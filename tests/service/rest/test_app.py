@@ -121,7 +121,7 @@ def test_one_router_per_resource_in_the_documented_order(tmp_path):
         ],
         [("GET", "/jobs/{job_id}/worker-token"), ("GET", "/workers")],
         [("GET", "/healthz")],
-        [("GET", "/"), ("GET", "/job/{job_id}")],
+        [("GET", "/"), ("GET", "/job/{job_id}"), ("POST", "/logout")],
     ]
     paths = list(create_app(_settings(tmp_path)).openapi()["paths"])
     assert paths == [

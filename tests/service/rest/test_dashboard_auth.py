@@ -105,3 +105,13 @@ def test_open_reads_opens_the_pages_but_not_the_writes(tmp_path: Path) -> None:
             assert browser.get("/jobs").json()["total"] == 1
             stop = browser.post(f"/jobs/{job['id']}/stop", headers={"Origin": server.url})
             assert stop.status_code == 401
+
+
+def test_logout_drops_the_session_from_the_services_origin_only(server: ThreadServer) -> None:
+    with _session(server) as browser:
+        assert browser.post("/logout", headers={"Origin": "http://evil.example"}).status_code == 403
+        assert browser.get("/jobs").status_code == 200
+        out = browser.post("/logout", headers={"Origin": server.url})
+        assert out.status_code == 204 and f'{COOKIE}=""' in out.headers["set-cookie"]
+        assert browser.get("/jobs").status_code == 401
+        assert browser.get("/").status_code == 401

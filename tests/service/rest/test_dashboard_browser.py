@@ -205,3 +205,13 @@ def test_a_bad_submit_shows_the_apis_message_by_its_field(
     # The browser reports each refused request itself; nothing else may be in the console.
     assert errors and all("status of 422" in e for e in errors), errors
     errors.clear()
+
+
+def test_log_out_ends_the_session(logged_in: Any, service: tuple[ServiceProcess, str]) -> None:
+    page, errors = logged_in
+    page.goto(f"{service[0].url}/")
+    assert errors == []
+    page.click("#logout")
+    page.locator("#login-message").wait_for(timeout=30_000)
+    assert page.context.cookies() == []
+    assert service[1] not in page.content()
