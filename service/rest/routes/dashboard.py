@@ -23,6 +23,7 @@ from service.rest.session import (
     set_session,
     token_is_right,
 )
+from service.settings import ServiceSettings
 
 router = APIRouter(include_in_schema=False)
 
@@ -41,7 +42,7 @@ def _html(name: str) -> str:
     return (resources.files("service.rest") / "static" / name).read_text(encoding="utf-8")
 
 
-def _page(request: Request, settings: SettingsDep, name: str) -> Response:
+def _page(request: Request, settings: ServiceSettings, name: str) -> Response:
     token = request.query_params.get("token")
     if token is not None:
         if not token_is_right(settings, token):
