@@ -1,10 +1,13 @@
 """The dashboard in a real headless Chromium (Debian's, driven by playwright) against a
 real ``shepherd serve`` training a real job: the table's env steps rise without a reload,
 the job page draws its curves, stop works, no token shows no data, and the console stays
-free of errors. The screenshots in docs/figures/ are taken here."""
+free of errors. Each page's screenshot is taken here, into the test's temporary folder, or
+into ``$SHEPHERD_SCREENSHOTS`` when set (``SHEPHERD_SCREENSHOTS=docs/figures`` renews the
+README's): a test run leaves the working tree as it was."""
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 from collections.abc import Iterator
@@ -17,7 +20,6 @@ import pytest
 from tests.service.live import REPO, TOKEN, ServiceProcess, tiny_spec
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-FIGURES = REPO / "docs" / "figures"
 ARGS = [
     "--no-sandbox",
     "--disable-gpu",
@@ -26,6 +28,14 @@ ARGS = [
     "--disable-sync",
     "--no-first-run",
 ]
+
+
+@pytest.fixture(scope="module")
+def figures(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Where the screenshots go."""
+    chosen = os.environ.get("SHEPHERD_SCREENSHOTS")
+    return (REPO / chosen) if chosen else tmp_path_factory.mktemp("screenshots")
+
 
 pytestmark = pytest.mark.skipif(
     not Path(CHROMIUM).exists(), reason="needs Chromium (.ci/run installs Debian's)"
@@ -96,7 +106,7 @@ def test_login_url_drops_the_token_and_keeps_an_httponly_session(logged_in: Any)
 
 
 def test_table_shows_the_job_and_its_steps_rise_without_reload(
-    logged_in: Any, service: tuple[ServiceProcess, str]
+    logged_in: Any, service: tuple[ServiceProcess, str], figures: Path
 ) -> None:
     page, errors = logged_in
     job_id = service[1]
@@ -116,13 +126,13 @@ def test_table_shows_the_job_and_its_steps_rise_without_reload(
     assert page.evaluate("window.notReloaded") is True
     row = page.locator(f'tr[data-job="{job_id}"]').inner_text()
     assert "FetchReach-v4" in row and "linear" in row and "/ 100000" in row
-    FIGURES.mkdir(parents=True, exist_ok=True)
-    page.screenshot(path=str(FIGURES / "dashboard-jobs.png"))
+    figures.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(figures / "dashboard-jobs.png"))
     assert errors == []
 
 
 def test_job_page_draws_its_curves_and_stop_works(
-    logged_in: Any, service: tuple[ServiceProcess, str]
+    logged_in: Any, service: tuple[ServiceProcess, str], figures: Path
 ) -> None:
     page, errors = logged_in
     job_id = service[1]
@@ -139,7 +149,7 @@ def test_job_page_draws_its_curves_and_stop_works(
         "() => document.getElementById('log').textContent.length > 0", timeout=30_000
     )
     page.locator('#workers tr[data-kind="job-process"]').wait_for(timeout=30_000)
-    page.screenshot(path=str(FIGURES / "dashboard-job.png"), full_page=True)
+    page.screenshot(path=str(figures / "dashboard-job.png"), full_page=True)
     page.click("#stop")
     page.wait_for_function(
         "() => document.getElementById('status').textContent === 'stopped'", timeout=90_000
@@ -180,7 +190,7 @@ def test_a_page_without_the_token_shows_no_data(
 
 
 def test_a_bad_submit_shows_the_apis_message_by_its_field(
-    logged_in: Any, service: tuple[ServiceProcess, str]
+    logged_in: Any, service: tuple[ServiceProcess, str], figures: Path
 ) -> None:
     page, errors = logged_in
     page.goto(f"{service[0].url}/")
@@ -201,7 +211,7 @@ def test_a_bad_submit_shows_the_apis_message_by_its_field(
     assert "greater than or equal to 1" in steps.inner_text()
     assert "td3.gamma" in page.inner_text('.field-error[data-for="settings"]')
     assert page.inner_text('.field-error[data-for="task"]') == ""
-    page.screenshot(path=str(FIGURES / "dashboard-submit.png"))
+    page.screenshot(path=str(figures / "dashboard-submit.png"))
     # The browser reports each refused request itself; nothing else may be in the console.
     assert errors and all("status of 422" in e for e in errors), errors
     errors.clear()
