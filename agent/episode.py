@@ -6,6 +6,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+NAME_SEP = ";"
+"""Joins the predicate names of ``Episode.unsafe_names`` (a plain string on the wire)."""
+
 
 @dataclass(frozen=True)
 class Episode:
@@ -43,6 +46,12 @@ class Episode:
     (on the steps the guide held control, the state's); NaN without a supervisor."""
     unsafe: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     """``[T]``: the task's own unsafe predicate after each step (never the estimate's)."""
+    unsafe_by: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), bool))
+    """``[T, P]``: each of the task's named predicates after each step, in the order of
+    ``unsafe_names``; width 0 for a task with none (``unsafe`` is their any, or the
+    environment's own report)."""
+    unsafe_names: str = ""
+    """The predicates' names, one per column of ``unsafe_by``, joined by ``NAME_SEP``."""
 
     def __post_init__(self) -> None:
         # Episodes built without the supervisor's records get the "no supervisor" ones.
@@ -50,6 +59,8 @@ class Episode:
         for name, fill in (("guide_acted", False), ("takeover", False), ("unsafe", False)):
             if len(getattr(self, name)) != steps:
                 object.__setattr__(self, name, np.full(steps, fill, bool))
+        if len(self.unsafe_by) != steps:
+            object.__setattr__(self, "unsafe_by", np.zeros((steps, 0), bool))
         if len(self.margin) != steps:
             object.__setattr__(self, "margin", np.full(steps, np.nan, np.float32))
 
@@ -64,3 +75,8 @@ class Episode:
     def violated(self) -> bool:
         """Whether the episode entered the task's unsafe set at any step."""
         return bool(self.unsafe.any())
+
+    def violated_by(self) -> dict[str, bool]:
+        """Per named predicate, whether it fired at any step of the episode."""
+        names = self.unsafe_names.split(NAME_SEP) if self.unsafe_names else []
+        return {n: bool(self.unsafe_by[:, i].any()) for i, n in enumerate(names)}

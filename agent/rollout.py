@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from agent.config import ExplorationConfig
-from agent.episode import Episode
+from agent.episode import NAME_SEP, Episode
 from controllers.protocols import Actor, ArrayEnv, Supervisor
 
 
@@ -56,7 +56,7 @@ def run_episode(
         raise ValueError("exploration needs a random generator")
     obs, ag, dg = env.reset(reset_seed)
     all_obs, all_ag, all_dg, actions, rewards = [obs], [ag], [], [], []
-    guide_acted, takeover, margin, unsafe = [], [], [], []
+    guide_acted, takeover, margin, unsafe, unsafe_by = [], [], [], [], []
     if supervisor is not None:
         supervisor.reset()
     while True:
@@ -71,6 +71,7 @@ def run_episode(
             margin.append(decision.margin)
         step = env.step(action)
         unsafe.append(step.unsafe)
+        unsafe_by.append([fired for _, fired in step.unsafe_by])
         all_dg.append(dg)
         actions.append(action)
         rewards.append(step.reward)
@@ -93,4 +94,6 @@ def run_episode(
         takeover=np.asarray(takeover, bool),
         margin=np.asarray(margin, np.float32),
         unsafe=np.asarray(unsafe, bool),
+        unsafe_by=np.asarray(unsafe_by, bool).reshape(len(actions), len(step.unsafe_by)),
+        unsafe_names=NAME_SEP.join(name for name, _ in step.unsafe_by),
     )

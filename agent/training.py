@@ -103,7 +103,25 @@ def supervision_stats(episodes: list[Episode]) -> dict[str, Any]:
             sum(e.takeover.sum() for e in episodes) / max(1, len(episodes))
         ),
         "safety_violations": int(sum(e.violated for e in episodes)),
+        **violations_by_predicate(episodes),
     }
+
+
+def violation_key(name: str) -> str:
+    """The metrics key of one predicate's count: ``safety_violations/<name>``, spaces as
+    underscores (``safety_violations/object_off_the_table``)."""
+    return "safety_violations/" + name.replace(" ", "_")
+
+
+def violations_by_predicate(episodes: list[Episode]) -> dict[str, int]:
+    """Per named predicate, the episodes in which it fired; an episode where several
+    fired counts once in ``safety_violations`` and once under each of them."""
+    counts: dict[str, int] = {}
+    for e in episodes:
+        for name, fired in e.violated_by().items():
+            key = violation_key(name)
+            counts[key] = counts.get(key, 0) + int(fired)
+    return counts
 
 
 def evaluation_row(episodes: list[Episode], env_steps: int, wall_time: float) -> dict[str, Any]:

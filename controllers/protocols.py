@@ -39,6 +39,9 @@ class StepResult(NamedTuple):
     success: float
     unsafe: bool = False
     """The task's own unsafe predicate after the step; False for tasks that define none."""
+    unsafe_by: tuple[tuple[str, bool], ...] = ()
+    """Each registered predicate by name, whether it fired after the step (``unsafe`` is
+    also True where the environment reported it itself)."""
 
 
 class Decision(NamedTuple):

@@ -23,9 +23,9 @@ from types import MappingProxyType
 
 import gymnasium as gym
 
-from controllers import cartpole, fetch_guides
+from controllers import cartpole, fetch_guides, safety
 from controllers.protocols import GuideFn
-from controllers.safety import UnsafeFn, object_off_table
+from controllers.safety import UnsafeFn
 
 
 def family_of(env_id: str) -> str:
@@ -73,30 +73,46 @@ def register_robotics() -> None:
         gym.register_envs(gymnasium_robotics)
 
 
-_OFF_TABLE = {"object off the table": object_off_table}
+def _fetch_unsafe(workspace: safety.Workspace, *, moves_object: bool) -> dict[str, UnsafeFn]:
+    """The Fetch predicates (``controllers.safety``), the object's on the tasks with one."""
+    off_table: dict[str, UnsafeFn] = (
+        {"object off the table": safety.object_off_table} if moves_object else {}
+    )
+    return {
+        **off_table,
+        "gripper outside its workspace": workspace.outside,
+        "gripper into the table": safety.gripper_into_table,
+    }
+
 
 BUILTIN_TASKS = (
-    TaskFamily("FetchReach", ("FetchReach-v4",), register_robotics, guide=fetch_guides.reach),
+    TaskFamily(
+        "FetchReach",
+        ("FetchReach-v4",),
+        register_robotics,
+        guide=fetch_guides.reach,
+        unsafe=_fetch_unsafe(safety.REACH_WORKSPACE, moves_object=False),
+    ),
     TaskFamily(
         "FetchPush",
         ("FetchPush-v4",),
         register_robotics,
         guide=fetch_guides.push,
-        unsafe=_OFF_TABLE,
+        unsafe=_fetch_unsafe(safety.PUSH_WORKSPACE, moves_object=True),
     ),
     TaskFamily(
         "FetchSlide",
         ("FetchSlide-v4",),
         register_robotics,
         guide=fetch_guides.slide,
-        unsafe=_OFF_TABLE,
+        unsafe=_fetch_unsafe(safety.SLIDE_WORKSPACE, moves_object=True),
     ),
     TaskFamily(
         "FetchPickAndPlace",
         ("FetchPickAndPlace-v4",),
         register_robotics,
         guide=fetch_guides.pick_and_place,
-        unsafe=_OFF_TABLE,
+        unsafe=_fetch_unsafe(safety.PICK_AND_PLACE_WORKSPACE, moves_object=True),
     ),
     # Its environment reports its own unsafe set (the pole down, the cart at the rail's end).
     TaskFamily(
@@ -107,7 +123,7 @@ BUILTIN_TASKS = (
         model="cartpole",
     ),
 )
-"""Shepherd's own tasks; FetchReach moves no object and has no unsafe predicate."""
+"""Shepherd's own tasks; FetchReach moves no object and has no object predicate."""
 
 _TASKS: dict[str, TaskFamily] = {t.family: t for t in BUILTIN_TASKS}
 _REGISTERED: set[str] = set()

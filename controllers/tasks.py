@@ -65,7 +65,7 @@ class GymTask:
         if not (np.all(np.isfinite(self._low)) and np.all(np.isfinite(self._high))):
             raise UnknownTaskError(f"task '{env_id}' has an unbounded action space")
         self.act_dim = int(np.prod(action_space.shape))
-        self._unsafe = tuple(unsafe_predicates(env_id).values())
+        self._unsafe = tuple(unsafe_predicates(env_id).items())
         self._first_obs = np.zeros(0, np.float32)
 
     def _split(self, obs: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -90,11 +90,10 @@ class GymTask:
         o, ag, dg = self._split(obs)
         success = float(info.get("is_success", np.nan))
         # The task's own report, or any of its registered predicates.
-        unsafe = bool(info.get("unsafe", False)) or any(
-            is_unsafe(o, self._first_obs) for is_unsafe in self._unsafe
-        )
+        fired = tuple((name, is_unsafe(o, self._first_obs)) for name, is_unsafe in self._unsafe)
+        unsafe = bool(info.get("unsafe", False)) or any(f for _, f in fired)
         return StepResult(
-            o, ag, dg, float(reward), bool(terminated), bool(truncated), success, unsafe
+            o, ag, dg, float(reward), bool(terminated), bool(truncated), success, unsafe, fired
         )
 
     def compute_reward(self, achieved_goal: np.ndarray, goal: np.ndarray) -> np.ndarray:

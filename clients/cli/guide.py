@@ -24,7 +24,8 @@ def cmd_guide_eval(args: argparse.Namespace) -> int:
     print(
         f"{report.task}, guide {report.guide}{degraded}: success rate "
         f"{report.success_rate:.2f} on {report.episodes} test pairs, mean return "
-        f"{report.mean_return:.1f}, discounted return {report.discounted_return:.2f}"
+        f"{report.mean_return:.1f}, discounted return {report.discounted_return:.2f}; "
+        f"{report.describe_safety()}"
     )
     return 0
 

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from agent.episode import Episode
 from agent.rollout import run_episode
 from controllers.guides import Guide
 from controllers.tasks import GymTask, fixed_test_seeds
@@ -21,6 +22,14 @@ class GuideReport:
     discounted_return: float
     """Mean of sum_t gamma^t r_t from the initial states, over the task's time limit. V^G(s0)
     predicts the return past the limit; Q^G's quality report runs the guide that far."""
+    unsafe_episodes: int = 0
+    """Test pairs where any unsafe predicate fired (or the environment reported one)."""
+    unsafe_by: dict[str, int] = field(default_factory=dict)
+    """Per unsafe predicate, by its name, the test pairs where it fired."""
+
+    def describe_safety(self) -> str:
+        per = ", ".join(f"{name} {n}" for name, n in self.unsafe_by.items())
+        return f"unsafe in {self.unsafe_episodes} of {self.episodes}" + (f" ({per})" if per else "")
 
 
 def evaluate_guide(
@@ -40,4 +49,14 @@ def evaluate_guide(
         discounted_return=float(
             np.mean([d @ e.rewards for d, e in zip(discounts, runs, strict=True)])
         ),
+        unsafe_episodes=int(sum(e.violated for e in runs)),
+        unsafe_by=_violations_by_name(runs),
     )
+
+
+def _violations_by_name(runs: list[Episode]) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for e in runs:
+        for name, fired in e.violated_by().items():
+            counts[name] = counts.get(name, 0) + int(fired)
+    return counts

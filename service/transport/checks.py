@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.episode import Episode
+from agent.episode import NAME_SEP, Episode
 from service.transport.wire import ProtocolError
 
 
@@ -41,6 +41,12 @@ def check_episode(episode: Episode, dims: EpisodeDims) -> None:
             raise ProtocolError("invalid", f"episode {name} has shape {array.shape}, not {shape}")
         if array.dtype.kind != "f" or not np.isfinite(array).all():
             raise ProtocolError("invalid", f"episode {name} is not finite floats")
+    names = episode.unsafe_names.split(NAME_SEP) if episode.unsafe_names else []
+    by = episode.unsafe_by
+    if by.shape != (t, len(names)) or by.dtype != np.bool_:
+        raise ProtocolError(
+            "invalid", f"episode unsafe_by is {by.dtype} {by.shape}, not bool {(t, len(names))}"
+        )
 
 
 class RejectLog:

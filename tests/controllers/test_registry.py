@@ -41,11 +41,16 @@ def test_the_built_in_tasks():
     }
 
 
-def test_object_tasks_have_the_off_table_predicate_and_others_none():
+def test_fetch_tasks_have_their_predicates_and_others_none():
+    gripper = ["gripper outside its workspace", "gripper into the table"]
     for task in ("FetchPush-v4", "FetchSlide-v4", "FetchPickAndPlace-v4"):
-        assert dict(unsafe_predicates(task)) == {"object off the table": object_off_table}
-    # FetchReach moves no object; CartPoleGoal reports its own unsafe set.
-    for task in ("FetchReach-v4", "CartPoleGoal-v0", "Pendulum-v1"):
+        predicates = unsafe_predicates(task)
+        assert list(predicates) == ["object off the table", *gripper]
+        assert predicates["object off the table"] is object_off_table
+    # FetchReach moves no object: the gripper's predicates only.
+    assert list(unsafe_predicates("FetchReach-v4")) == gripper
+    # CartPoleGoal reports its own unsafe set.
+    for task in ("CartPoleGoal-v0", "Pendulum-v1"):
         assert not unsafe_predicates(task)
     with pytest.raises(TypeError):
         unsafe_predicates("FetchPush-v4")["more"] = object_off_table  # type: ignore[index]

@@ -276,3 +276,33 @@ def test_a_field_added_to_episode_passes_without_a_protocol_change(monkeypatch):
     monkeypatch.setattr(service.transport.wire, "Episode", WithMore)
     with pytest.raises(ProtocolError, match="missing \\['interventions', 'operator_flag'\\]"):
         decode(KEY, SECRET, JOB, old)
+
+
+def test_the_predicates_of_an_episode_round_trip_by_name():
+    ep = dataclasses.replace(
+        episode(),
+        unsafe=np.array([0, 0, 1, 1, 0], bool),
+        unsafe_by=np.array([[0, 0], [0, 0], [1, 0], [1, 1], [0, 0]], bool),
+        unsafe_names="object off the table;gripper into the table",
+    )
+    got = decode(KEY, SECRET, JOB, encode(KEY, SECRET, JOB, EpisodeResult("w0", 4, ep)))
+    assert_same_episode(got.episode, ep)
+    assert got.episode.violated_by() == {
+        "object off the table": True,
+        "gripper into the table": True,
+    }
+
+
+def test_check_episode_refuses_predicate_flags_that_do_not_match_their_names():
+    dims = EpisodeDims(10, 3, 4)
+    named = dataclasses.replace(
+        episode(), unsafe_by=np.zeros((5, 1), bool), unsafe_names="object off the table"
+    )
+    check_episode(named, dims)
+    for bad in (
+        dataclasses.replace(named, unsafe_names="a;b"),  # two names, one column
+        dataclasses.replace(named, unsafe_by=np.zeros((5, 1), np.float32)),
+        dataclasses.replace(named, unsafe_by=np.zeros(5, bool)),
+    ):
+        with pytest.raises(ProtocolError, match="unsafe_by"):
+            check_episode(bad, dims)
