@@ -34,8 +34,13 @@ give and the site sinks to 0.414 at the lowest (uniform random actions over the 
 test pairs of each task: below 0.415 on 0.1-0.5% of their steps, below 0.416 on 0.4-3%).
 The Reach and PickAndPlace guides never go below 0.418; the Push and Slide guides do,
 following the block over the table's edge, down to 0.39 and further."""
-WORKSPACE_MARGIN = 0.1
-"""How far (m) the workspace box reaches past the task's own sampling ranges."""
+WORKSPACE_MARGIN = 0.2
+"""How far (m) the workspace box reaches past the task's own sampling ranges: the room a
+gripper needs to reach behind a block at the edge of its range, and to follow it when the
+block is nudged past it. Over the 100 test pairs, the Push and Slide guides, in the
+episodes where they keep the block on the table, go up to 0.195 and 0.166 m past the
+ranges (0.134 and 0.06 at the median; with 0.1 m, 52 of Push's 67 such episodes would
+count); uniform random actions go past 0.2 m in 24 (Push) and 21 (Slide) of 100."""
 
 UnsafeFn = Callable[[np.ndarray, np.ndarray], bool]
 """``(obs, first_obs_of_the_episode) -> unsafe``."""

@@ -203,8 +203,8 @@ def test_guide_eval_prints_the_unsafe_episodes_of_the_guide_per_predicate(capsys
     out = capsys.readouterr().out
     assert "success rate 0.40 on 10 test pairs" in out
     # The built-in Push guide pushes the block off the table, and follows it (issue 16).
-    per = "object off the table 2, gripper outside its workspace 7, gripper into the table 2"
-    assert f"unsafe in 7 of 10 ({per})" in out
+    per = "object off the table 2, gripper outside its workspace 1, gripper into the table 2"
+    assert f"unsafe in 2 of 10 ({per})" in out
 
 
 def test_guided_train_with_a_bad_guide_writes_nothing(tmp_path, capsys):

@@ -166,21 +166,23 @@ def test_box_observation_task_trains_without_her(tmp_path):
 
 
 def test_each_predicate_is_counted_in_the_train_and_eval_rows(tmp_path):
-    # Uniform random actions wander out of FetchReach's workspace within a few hundred steps.
-    cfg = tiny_config(**{"exploration.random_eps": 1.0})
+    # Uniform random actions on FetchPush knock the block about and wander off.
+    cfg = tiny_config(task="FetchPush-v4", steps=1000, **{"exploration.random_eps": 1.0})
     trainer, _ = start_run(tmp_path / "run", cfg)
     trainer.train()
     trainer.close()
     rows = learning_rows(tmp_path / "run")
-    keys = {
+    keys = [
+        "safety_violations/object_off_the_table",
         "safety_violations/gripper_outside_its_workspace",
         "safety_violations/gripper_into_the_table",
-    }
+    ]
     for row in rows:
-        assert keys <= set(row), row["kind"]
+        assert set(keys) <= set(row), row["kind"]
         # Each predicate counts episodes; the total counts an episode once.
         per = [row[k] for k in keys]
         assert max(per) <= row["safety_violations"] <= sum(per)
     train = [r for r in rows if r["kind"] == "train"]
-    assert sum(r["safety_violations/gripper_outside_its_workspace"] for r in train) > 0
+    fired = {k: sum(r[k] for r in train) for k in keys}
+    assert sum(fired.values()) > 0, fired
     assert any(r["kind"] == "eval" for r in rows)
