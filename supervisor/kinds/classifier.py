@@ -32,6 +32,7 @@ from supervisor.kinds.registry import (
     FitContext,
     Fitted,
     RunFile,
+    labels_key,
     stored_record,
 )
 from supervisor.kinds.store import read_arrays, write_arrays
@@ -104,6 +105,7 @@ def classifier_key(ctx: FitContext, sc: ClassifierSupervisorConfig) -> str:
         "perturb_steps": sc.perturb_steps,
         "settings": asdict(classifier_settings(sc)),
         "version": ESTIMATE_VERSION,
+        **labels_key(ctx.env_id),
     }
     return hashlib.sha256(json.dumps(depends_on, sort_keys=True).encode()).hexdigest()[:20]
 

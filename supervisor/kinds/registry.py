@@ -22,6 +22,7 @@ import numpy as np
 
 from agent.supervisor_config import SupervisorConfig, register_supervisor_settings
 from controllers.guides import Guide
+from controllers.registry import unsafe_predicates
 from supervisor.estimate import RoAEstimate
 from supervisor.kinds.store import Folder
 from supervisor.value import GuideValue
@@ -35,6 +36,16 @@ CALIBRATION_SEED_OFFSET = 9_191_919
 """Labelled states are seeded apart from training and Q^G's data (``FitContext``)."""
 ROA_FILE = "roa.json"
 """A supervised run's own copy of its estimate's record (``RoAReport.to_json``)."""
+
+
+def labels_key(env_id: str) -> dict[str, Any]:
+    """What the labels of perturbed guide rollouts depend on beyond the settings: the task's
+    unsafe predicates by name (a rollout that enters one is not recovered). Empty for a task
+    with none, so that its cache keys stay as they were before predicates had names."""
+    names = sorted(unsafe_predicates(env_id))
+    return {"unsafe_predicates": names} if names else {}
+
+
 SHARED_WIRE_FIELDS = frozenset({"estimator", "takeover_margin", "release_margin", "judge_action"})
 
 

@@ -25,6 +25,7 @@ from supervisor.kinds.registry import (
     FitContext,
     Fitted,
     RunFile,
+    labels_key,
     stored_record,
 )
 from supervisor.kinds.wire import layer_count, number
@@ -74,6 +75,7 @@ def calibration_key(ctx: FitContext, sc: ValueSupervisorConfig) -> str:
         "episodes": sc.calibration_episodes,
         "perturb_steps": sc.perturb_steps,
         "version": ESTIMATE_VERSION,
+        **labels_key(ctx.env_id),
     }
     return hashlib.sha256(json.dumps(depends_on, sort_keys=True).encode()).hexdigest()[:20]
 

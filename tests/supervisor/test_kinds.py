@@ -87,8 +87,15 @@ def test_an_estimator_is_registered_once_with_settings_of_its_own_name():
     assert list(ESTIMATORS) == ["model", "value", "classifier"]
 
 
-def test_cache_keys_are_those_the_estimates_were_cached_under_before():
-    """Computed by the code before the registry: estimates cached then are found now."""
+def test_cache_keys_are_those_the_estimates_were_cached_under_before(monkeypatch):
+    """Computed by the code before the registry: estimates cached then are found now, for
+    a task whose unsafe predicates are as they were (none named); naming predicates changes
+    the labels of the calibration rollouts, and so the value and classifier keys."""
+    from supervisor.kinds import registry
+
+    named = registry.unsafe_predicates("FetchReach-v4")
+    assert named  # FetchReach's gripper predicates: its labels are not those of before
+    monkeypatch.setattr(registry, "unsafe_predicates", lambda env_id: {})
     from controllers.guides import resolve_guide
     from service.jobs.roa_store import JobFitContext
     from supervisor.kinds.classifier import classifier_key
@@ -112,3 +119,7 @@ def test_cache_keys_are_those_the_estimates_were_cached_under_before():
                                 "supervisor.classifier_hidden": [16]})  # fmt: skip
     ctx = JobFitContext(classifier, None, None, guide)  # type: ignore[arg-type]
     assert classifier_key(ctx, classifier.supervisor) == "479e208f1ec3de645183"  # type: ignore[arg-type]
+    monkeypatch.setattr(registry, "unsafe_predicates", lambda env_id: named)
+    assert classifier_key(ctx, classifier.supervisor) != "479e208f1ec3de645183"  # type: ignore[arg-type]
+    ctx = JobFitContext(value, None, None, guide)  # type: ignore[arg-type]
+    assert calibration_key(ctx, value.supervisor) != "f804d7c39c483277aa33"  # type: ignore[arg-type]
