@@ -10,6 +10,9 @@ changes over a run, and what else the run needs (a guide, Q^G). The methods:
 - ``linear``: no reference (always imitate); the weight decays linearly to 0.
 - ``naive`` (Nair et al. 2018): the learner's own ``Q1(s, a_G)``.
 - ``qfilter`` (the paper): the guide's own fitted ``Q^G(s, a_G)``.
+- ``qfilter-min`` (issue 15): the smaller of ``Q^G(s, a_G)`` and the learner's
+  ``Q1(s, a_G)``: the guide is imitated only where both critics prefer its action, so
+  the comparison with ``Q1(s, pi(s))`` is made by one estimator too.
 
 Everything else (config validation, the learner, the experiment grid, the figures)
 asks this registry; a new filter is one ``register_filter`` call. The tensor formulas
@@ -51,6 +54,17 @@ def guide_q_reference(inputs: BCInputs) -> torch.Tensor:
     if inputs.q_guide is None:
         raise ValueError("this filter needs the guide's Q-values")
     return inputs.q_guide
+
+
+def guide_q_and_learner_reference(inputs: BCInputs) -> torch.Tensor:
+    """``min(Q^G(s, a_G), Q1(s, a_G))``: the guide must be better by the learner's own critic
+    as well as by Q^G. Q^G's side alone is an estimator of another bias (fitted on the
+    guide's data against a static target policy, without target smoothing) than
+    ``Q1(s, pi(s))``; with a slow guide it sits above the learner's values of both actions,
+    so qfilter imitates where the learner's critic already rates its own action as high."""
+    import torch
+
+    return torch.minimum(guide_q_reference(inputs), inputs.learner_q1(inputs.guide_action))
 
 
 def linear_bc_weight(base: float, env_steps: int, decay_steps: int) -> float:
@@ -193,5 +207,15 @@ register_filter(
         needs_guide_q=True,
         init_critic_from_qg=True,
         ablations=(Ablation("qfilter-nobc", {"guidance.bc_term": False}, "tab:purple"),),
+    )
+)
+register_filter(
+    BCFilter(
+        "qfilter-min",
+        "imitates where both Q^G and the learner's Q1 prefer the guide's action (issue 15)",
+        "tab:cyan",
+        reference=guide_q_and_learner_reference,
+        needs_guide_q=True,
+        init_critic_from_qg=True,
     )
 )

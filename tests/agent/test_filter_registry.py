@@ -56,9 +56,10 @@ def toy():
 
 
 def test_the_built_in_methods_answer_as_the_paper_sets_them():
-    assert method_names() == ("none", "linear", "naive", "qfilter")
+    assert method_names() == ("none", "linear", "naive", "qfilter", "qfilter-min")
     assert not filter_of("none").needs_guide
-    assert [filter_of(m).needs_guide_q for m in method_names()] == [False, False, False, True]
+    needs_q = [filter_of(m).needs_guide_q for m in method_names()]
+    assert needs_q == [False, False, False, True, True]
     g = tiny_config().guidance
     assert filter_of("none").bc_weight(g, 0) == 0.0
     assert filter_of("naive").bc_weight(g, 10**9) == 2.0
@@ -78,7 +79,7 @@ def test_the_built_in_methods_answer_as_the_paper_sets_them():
 
 
 def test_an_unknown_method_is_refused_naming_the_field_and_the_known_ones():
-    with pytest.raises(ConfigError, match="method: .*'naive' or 'qfilter'.*not 'toy-half'"):
+    with pytest.raises(ConfigError, match="method: .*'qfilter' or 'qfilter-min'.*not 'toy-half'"):
         TrainConfig.build({"method": "toy-half"})
     with pytest.raises(ValueError, match="already registered: qfilter"):
         register_filter(BCFilter("qfilter", "again", "k"))
@@ -87,7 +88,7 @@ def test_an_unknown_method_is_refused_naming_the_field_and_the_known_ones():
 def test_a_registered_toy_filter_is_a_method_the_config_and_the_grid_know(toy):
     assert TrainConfig.build({"method": "toy-half"}).method == "toy-half"
     schema = TrainConfig.model_json_schema()["properties"]["method"]
-    assert schema["enum"] == ["none", "linear", "naive", "qfilter", "toy-half"]
+    assert schema["enum"] == ["none", "linear", "naive", "qfilter", "qfilter-min", "toy-half"]
     assert "'toy-half': imitates the first half" in schema["description"]
     grid = cells("toy-half,toy-half-nobc,naive")
     assert grid["toy-half-nobc"].cfg.method == "toy-half"

@@ -29,6 +29,27 @@ def test_indicator_is_strict_so_ties_do_not_imitate():
     assert bc_indicator(always, q_actor).tolist() == [1.0, 1.0, 1.0, 1.0]
 
 
+def test_qfilter_min_imitates_only_where_both_critics_prefer_the_guide():
+    # A one-layer critic with Q1(s, a) = a: the learner's Q1(s, a_G) is the guide's action.
+    critic = TwinCritic(2, ())
+    with torch.no_grad():
+        critic.weights[0].copy_(torch.tensor([[[0.0], [1.0]], [[0.0], [1.0]]]))
+        critic.biases[0].zero_()
+    q1_guide = torch.tensor([[1.0], [-1.0], [1.0], [0.5], [2.0]])  # Q1(s, a_G)
+    q_guide = torch.tensor([1.0, 1.0, -1.0, 0.5, 0.5])  # Q^G(s, a_G)
+    q_actor = torch.tensor([0.0, 0.0, 0.0, 0.5, 0.0])  # Q1(s, pi(s))
+    inputs = BCInputs(critic, torch.zeros(5, 1), q1_guide, q_guide)
+    reference = filter_of("qfilter-min").reference(inputs)
+    assert reference is not None
+    assert reference.tolist() == [1.0, -1.0, -1.0, 0.5, 0.5]
+    # both prefer the guide; only Q^G does; only Q1 does; a tie; both, Q^G the smaller
+    assert bc_indicator(reference, q_actor).tolist() == [1.0, 0.0, 0.0, 0.0, 1.0]
+    # the paper's qfilter imitates in the second case too, naive in the third
+    assert bc_indicator(filter_of("qfilter").reference(inputs), q_actor)[1] == 1.0
+    assert bc_indicator(NAIVE.reference(inputs), q_actor)[2] == 1.0
+    assert filter_of("qfilter-min").needs_guide_q and filter_of("qfilter-min").init_critic_from_qg
+
+
 def test_bc_loss_is_the_l2_norm_not_its_square_summed_over_the_batch():
     pi = torch.tensor([[0.0, 0.0], [1.0, 1.0], [0.0, 0.0]])
     guide = torch.tensor([[3.0, 4.0], [1.0, 1.0], [0.0, 1.0]])

@@ -111,6 +111,22 @@ def test_qfilter_run_logs_the_filter_and_the_ablation_switches_it_off(tmp_path, 
     assert all("bc_loss" not in r and r["bc_weight"] == 0.0 for r in rows)
 
 
+def test_a_qfilter_min_run_starts_from_q_g_and_logs_its_filter(tmp_path, cache):
+    cfg = tiny_config(method="qfilter-min", **QG_TINY)
+    trainer, _ = start_run(tmp_path / "min", cfg)
+    learner = trainer.learner
+    assert learner.guide_q is not None
+    for a, b in zip(
+        learner.td3.critic.parameters(), learner.guide_q.critic.parameters(), strict=True
+    ):
+        assert torch.equal(a, b)
+    trainer.train()
+    rows = [r for r in trainer.run.read_metrics() if r["kind"] == "train" and r["gradient_steps"]]
+    assert rows and all(0.0 <= r["qfilter_fraction"] <= 1.0 and "q_guide_mean" in r for r in rows)
+    assert all(r["bc_weight"] == 2.0 for r in rows)
+    assert (tmp_path / "min" / "guide_q.pt").exists()
+
+
 def test_a_resumed_qfilter_run_uses_its_own_copy_of_q_g(tmp_path, cache):
     from tests.service.test_jobs import learning_rows, train_until_killed
 
