@@ -135,6 +135,12 @@ def main() -> None:
     ref_min = torch.minimum(qg_ag, q1_ag)
     for name, ref in (("qfilter", qg_ag), ("naive", q1_ag), ("qfilter-min", ref_min)):
         print(f"  fraction imitated by {name:<12} {float((ref > q1_pi).float().mean()):.3f}")
+    by_qg = qg_ag > q1_pi
+    against = by_qg & (q1_ag <= q1_pi)
+    print(
+        f"  share of qfilter's imitated samples where the learner's own critic rates pi(s) "
+        f"at least as high as a_G: {float(against.sum() / by_qg.sum().clamp(min=1)):.3f}"
+    )
 
     print("\n(b) the scale of the BC term against TD3's actor term (qfilter's mask)")
     params = list(learner.td3.actor.parameters())
