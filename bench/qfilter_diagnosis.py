@@ -7,14 +7,16 @@ guide's action under the relabelled goal), and prints, on the same batches:
 (a) bias: ``Q^G(s, a_G)`` against the learner's ``Q1(s, a_G)``, ``Q1(s, pi(s))`` (and
     ``min_j Qj``, the target critic's), with the share of samples each filter imitates:
     ``qfilter`` (``Q^G(s, a_G) > Q1(s, pi)``), ``naive`` (``Q1(s, a_G) > Q1(s, pi)``) and
-    ``qfilter-min`` (``min(Q^G, Q1)(s, a_G) > Q1(s, pi)``);
+    ``qfilter-min`` (``min(Q^G, Q1)(s, a_G) > Q1(s, pi)``), and the share of qfilter's
+    imitated samples where the learner's own critic does not prefer the guide;
 (b) scale: the norms of the gradients on the actor's parameters of TD3's term
     ``-mean Q1(s, pi(s))`` and of ``bc_weight * L_BC`` under the qfilter mask, and per
     sample, on the action, ``|dQ1/da| / B`` against the BC term's ``bc_weight``;
 (c) exploration: how far the actor is from the guide, how the buffer's episodes did
     (share that reached the goal, per tenth of the buffer), and what the learner's critic
-    and Q^G say of a faster controller's action (the guide at a higher gain, and, with
-    ``--probe-run``, another run's actor, e.g. an unguided one that solved the task).
+    and Q^G say of other actions (the run's guide at 2x and 4x its gain, which is faster
+    only where the gain is what makes the guide slow: check with ``shepherd guide eval``;
+    and, with ``--probe-run``, another run's actor, e.g. one that solved the task).
 
     python bench/qfilter_diagnosis.py RUN_DIR [--probe-run NONE_RUN_DIR] [--guide-q PATH]
 
@@ -52,9 +54,10 @@ def load_learner(run_dir: Path) -> tuple[TrainConfig, TaskShape, Learner, int]:
     return cfg, shape, learner, int(state["counters"]["env_steps"])
 
 
-def guide_of(cfg: TrainConfig, gain_scale: float | None = None) -> Guide:
+def guide_of(cfg: TrainConfig, gain_factor: float = 1.0) -> Guide:
+    """The run's guide, its gain scale multiplied by ``gain_factor``."""
     g = cfg.guidance
-    scale = g.gain_scale if gain_scale is None else gain_scale
+    scale = g.gain_scale * gain_factor
     return resolve_guide(cfg.task, g.guide, Proficiency(scale, g.noise_std, g.random_prob))
 
 
@@ -171,8 +174,8 @@ def main() -> None:
     print(f"  buffer episodes {len(succ)}, share ending at the goal per tenth: {' '.join(tenths)}")
     print(f"  |pi(s)| mean {float(pi.abs().mean()):.3f}   |a_G| mean {float(a_g.abs().mean()):.3f}")
     probes: list[tuple[str, np.ndarray]] = []
-    for scale in (2.0, 4.0):
-        probes.append((f"guide at gain x{scale:g}", guide_of(cfg, scale).act(obs, goal)))
+    for factor in (2.0, 4.0):
+        probes.append((f"guide at gain x{factor:g}", guide_of(cfg, factor).act(obs, goal)))
     if args.probe_run is not None:
         _, _, other, other_steps = load_learner(args.probe_run)
         with torch.no_grad():
