@@ -107,7 +107,9 @@ def main() -> None:
     raw = learner.buffer.sample(b, rng, n_batches=args.batches)
     obs = raw.obs.reshape(-1, raw.obs.shape[-1])
     goal = raw.goal.reshape(-1, raw.goal.shape[-1])
-    x = learner.to_tensors(raw).x.reshape(len(obs), -1)
+    tensors = learner.to_tensors(raw)
+    x = tensors.x.reshape(len(obs), -1)
+    next_x = tensors.next_x.reshape(len(obs), -1)
     a_g_np = guide.act(obs, goal)
     a_g = torch.from_numpy(a_g_np)
     with torch.no_grad():
@@ -135,6 +137,19 @@ def main() -> None:
     print(stats("Q^G(s, a_G) - Q1(s, a_G)", qg_ag - q1_ag))
     print(stats("Q1(s, a_G) - Q1(s, pi(s))", q1_ag - q1_pi))
     print(stats("|a_G - pi(s)|", (a_g - pi).norm(dim=-1)))
+    # TD3's own pessimism, per bootstrap step: what the twin min and the target policy
+    # smoothing take off the next state's value (Q^G's target has neither smoothing nor
+    # a moving target policy).
+    td3 = learner.td3
+    with torch.no_grad():
+        next_a = td3.actor_target(next_x)
+        eps = (torch.randn_like(next_a) * td3.cfg.target_noise).clamp(
+            -td3.cfg.target_noise_clip, td3.cfg.target_noise_clip
+        )
+        clean = td3.critic_target(torch.cat([next_x, next_a], dim=-1))
+        noisy = td3.critic_target(torch.cat([next_x, (next_a + eps).clamp(-1, 1)], dim=-1))
+    print(stats("per step: Q1'(s') - min_j Qj'(s')", clean[0] - clean.min(dim=0).values))
+    print(stats("per step: smoothing, clean - noisy", clean.min(0).values - noisy.min(0).values))
     ref_min = torch.minimum(qg_ag, q1_ag)
     for name, ref in (("qfilter", qg_ag), ("naive", q1_ag), ("qfilter-min", ref_min)):
         print(f"  fraction imitated by {name:<12} {float((ref > q1_pi).float().mean()):.3f}")
