@@ -10,7 +10,7 @@ changes over a run, and what else the run needs (a guide, Q^G). The methods:
 - ``linear``: no reference (always imitate); the weight decays linearly to 0.
 - ``naive`` (Nair et al. 2018): the learner's own ``Q1(s, a_G)``.
 - ``qfilter`` (the paper): the guide's own fitted ``Q^G(s, a_G)``.
-- ``qfilter-min`` (issue 15): the smaller of ``Q^G(s, a_G)`` and the learner's
+- ``qfilter-min``: the smaller of ``Q^G(s, a_G)`` and the learner's
   ``Q1(s, a_G)``: the guide is imitated only where both critics prefer its action, so
   the comparison with ``Q1(s, pi(s))`` is made by one estimator too.
 
@@ -212,7 +212,7 @@ register_filter(
 register_filter(
     BCFilter(
         "qfilter-min",
-        "imitates where both Q^G and the learner's Q1 prefer the guide's action (issue 15)",
+        "imitates where both Q^G and the learner's Q1 prefer the guide's action",
         "tab:cyan",
         reference=guide_q_and_learner_reference,
         needs_guide_q=True,

@@ -1,4 +1,4 @@
-"""Why a Q-filtered run stays with a slow guide: the three candidates of issue 15, measured.
+"""Why a Q-filtered run stays with a slow guide: three candidate causes, measured.
 
 Loads a run directory's checkpoint (learner, normalisers, replay) and its ``guide_q.pt``,
 samples minibatches from its buffer exactly as training does (HER relabelling, the
