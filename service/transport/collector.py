@@ -45,10 +45,10 @@ from service.transport.dispatch import (
 from service.transport.keys import JobToken
 from service.transport.link import JobTerms, ZenohLink
 from service.transport.supervisor_spec import SupervisorSpec
-from service.transport.worker_pool import PROJECT_ROOT, WorkerPool
+from service.transport.worker_pool import WorkerPool
 from service.transport.worker_status import WorkerSummary
 
-__all__ = ["PROJECT_ROOT", "WorkerOptions", "ZenohCollector", "ZenohPending", "free_port"]
+__all__ = ["WorkerOptions", "ZenohCollector", "ZenohPending", "free_port"]
 log = logging.getLogger("shepherd.collector")
 
 

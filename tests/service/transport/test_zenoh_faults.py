@@ -17,7 +17,8 @@ from agent.learner import Learner
 from controllers.tasks import GymTask
 from service.jobs.collection import LocalCollector
 from service.transport.checks import EpisodeDims
-from service.transport.collector import PROJECT_ROOT, WorkerOptions, ZenohCollector
+from service.transport.collector import WorkerOptions, ZenohCollector
+from service.transport.worker_pool import PROJECT_ROOT
 from tests.conftest import tiny_config
 
 TASK = "FetchReach-v4"

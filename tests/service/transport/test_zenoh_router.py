@@ -11,7 +11,8 @@ from agent.config import ExplorationConfig
 from agent.learner import Learner
 from controllers.tasks import GymTask
 from service.transport.checks import EpisodeDims
-from service.transport.collector import PROJECT_ROOT, WorkerOptions, ZenohCollector, free_port
+from service.transport.collector import WorkerOptions, ZenohCollector, free_port
+from service.transport.worker_pool import PROJECT_ROOT
 from tests.conftest import tiny_config
 
 ENV = {**os.environ, "PYTHONPATH": str(PROJECT_ROOT)}

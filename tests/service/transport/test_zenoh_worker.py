@@ -13,8 +13,9 @@ from agent.learner import Learner
 from agent.training import CollectorError
 from controllers.tasks import GymTask
 from service.transport.checks import EpisodeDims
-from service.transport.collector import PROJECT_ROOT, WorkerOptions, ZenohCollector, free_port
+from service.transport.collector import WorkerOptions, ZenohCollector, free_port
 from service.transport.keys import JobToken
+from service.transport.worker_pool import PROJECT_ROOT
 from tests.conftest import tiny_config
 
 ENV = {**os.environ, "PYTHONPATH": str(PROJECT_ROOT)}
