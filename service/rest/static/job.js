@@ -122,6 +122,40 @@ async function act(verb) {
   }
 }
 
+// The RoA slice of a supervised run with the model-based estimate (a task with a model).
+// Read as data: the page's policy admits no blob: images, and a fetch shows the reason
+// when there is no picture yet.
+async function showRoa() {
+  const supervisor = job.spec.supervisor || {};
+  if (!supervisor.enabled || supervisor.estimator !== "model") return;
+  document.getElementById("roa").hidden = false;
+  const status = document.getElementById("roa-status");
+  const img = document.getElementById("roa-slice");
+  const redraw = document.getElementById("roa-redraw");
+  redraw.disabled = true;
+  status.textContent = "drawing the slice …";
+  try {
+    const response = await fetch(`/jobs/${jobId}/roa.png`, { credentials: "same-origin" });
+    if (!response.ok) {
+      const body = await response.json().catch(() => ({}));
+      throw new Error(body.detail || `HTTP ${response.status}`);
+    }
+    const data = await new Promise((resolve, reject) => {
+      const reader = new FileReader();
+      reader.onload = () => resolve(reader.result);
+      reader.onerror = () => reject(reader.error);
+      response.blob().then((blob) => reader.readAsDataURL(blob), reject);
+    });
+    img.src = data;
+    img.hidden = false;
+    status.textContent = "";
+  } catch (e) {
+    status.textContent = `No RoA slice: ${e.message}`;
+  } finally {
+    redraw.disabled = false;
+  }
+}
+
 async function start() {
   document.getElementById("stop").addEventListener("click", () => act("stop"));
   document.getElementById("resume").addEventListener("click", () => act("resume"));
@@ -129,6 +163,8 @@ async function start() {
   if (!job) return;
   document.getElementById("config").textContent = JSON.stringify(job.spec, null, 2);
   drawCharts();
+  document.getElementById("roa-redraw").addEventListener("click", showRoa);
+  showRoa();
   openStream();
   refreshLog();
   refreshWorkers();

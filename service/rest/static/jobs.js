@@ -7,6 +7,7 @@ function jobRow(job) {
   const p = job.progress;
   const row = document.createElement("tr");
   row.dataset.job = job.id;
+  pickCell(row, job.id);
   const id = shepherd.cell(row, "");
   const link = document.createElement("a");
   link.href = `/job/${job.id}`;
@@ -32,6 +33,39 @@ function jobRow(job) {
   shepherd.cell(row, String(p.live_workers), "num");
   return row;
 }
+
+// Jobs picked for the compare view: kept across the table's redraws.
+const picked = new Set();
+
+function pickCell(row, jobId) {
+  const box = document.createElement("input");
+  box.type = "checkbox";
+  box.className = "pick";
+  box.checked = picked.has(jobId);
+  box.title = "pick for the compare view";
+  box.addEventListener("change", () => {
+    if (box.checked) picked.add(jobId);
+    else picked.delete(jobId);
+    showPicked();
+  });
+  shepherd.cell(row, "", "pick").appendChild(box);
+}
+
+function showPicked() {
+  const link = document.getElementById("compare-link");
+  link.href = picked.size ? `/compare?jobs=${[...picked].join(",")}` : "/compare";
+  link.textContent = picked.size ? `Compare the ${picked.size} jobs picked` : "Compare runs";
+}
+
+document.getElementById("pick-all").addEventListener("change", (event) => {
+  for (const box of document.querySelectorAll("#jobs tbody input.pick")) {
+    box.checked = event.target.checked;
+    const jobId = box.closest("tr").dataset.job;
+    if (box.checked) picked.add(jobId);
+    else picked.delete(jobId);
+  }
+  showPicked();
+});
 
 async function refresh() {
   const error = document.getElementById("error");
