@@ -4,7 +4,6 @@ same numbers."""
 
 from __future__ import annotations
 
-import re
 from dataclasses import asdict, dataclass
 from typing import Annotated, Literal
 
@@ -30,7 +29,7 @@ from service.store import Job, JobStore
 
 MAX_COMPARED = 100
 """Jobs one comparison reads at most."""
-_JOB_ID = re.compile(r"^j[0-9a-f]{12}$")
+_JOB_IDS = r"^j[0-9a-f]{12}(,j[0-9a-f]{12})*$"
 
 api = APIRouter(prefix="/compare", tags=["compare"], responses=PROBLEMS, dependencies=ROUTE_CHECKS)
 pages = APIRouter(include_in_schema=False)
@@ -78,37 +77,33 @@ class Comparison(BaseModel):
 JobsQuery = Annotated[
     str | None,
     Query(
-        max_length=MAX_COMPARED * 14,
-        description="Job ids, comma-separated (j0123456789ab,j...); or give task.",
+        pattern=_JOB_IDS,
+        max_length=MAX_COMPARED * 14 - 1,
+        description=f"Up to {MAX_COMPARED} job ids, comma-separated (j0123456789ab,j...).",
     ),
 ]
 TaskQuery = Annotated[
-    str | None, Query(min_length=1, max_length=200, description="Every job of this task.")
-]
+    str | None,
+    Query(min_length=1, max_length=200, description="Every job of this task (with jobs: "
+          "those of the jobs named that are of this task)."),
+]  # fmt: skip
 
 
 def chosen_jobs(store: JobStore, jobs: str | None, task: str | None) -> list[Job]:
-    """The jobs named (in their order, once each), or every job of ``task`` (oldest first)."""
-    if (jobs is None) == (task is None):
-        raise Problem(422, "query.jobs: give job ids (jobs=ID,ID) or a task (task=ID), one of them")
-    if task is not None:
+    """The jobs named (in their order, once each), or every job of ``task`` (oldest first,
+    the first ``MAX_COMPARED``); with both, the named jobs of that task; with neither, none."""
+    if jobs is None:
+        if task is None:
+            return []
         found, _ = store.page(limit=10_000)
-        chosen = [j for j in reversed(found) if j.spec.get("task") == task]
-        if not chosen:
-            raise Problem(404, f"query.task: no job of task '{task}'")
-        return chosen[:MAX_COMPARED]
-    assert jobs is not None
-    ids = list(dict.fromkeys(i.strip() for i in jobs.split(",") if i.strip()))
-    if not ids or len(ids) > MAX_COMPARED:
-        raise Problem(422, f"query.jobs: give 1 to {MAX_COMPARED} job ids, comma-separated")
+        return [j for j in reversed(found) if j.spec.get("task") == task][:MAX_COMPARED]
     out = []
-    for job_id in ids:
-        if not _JOB_ID.match(job_id):
-            raise Problem(422, f"query.jobs: '{job_id}' is not a job id (j and 12 hex digits)")
+    for job_id in dict.fromkeys(jobs.split(",")):
         job = store.get(job_id)
         if job is None:
             raise Problem(404, f"query.jobs: no job '{job_id}'")
-        out.append(job)
+        if task is None or job.spec.get("task") == task:
+            out.append(job)
     return out
 
 

@@ -360,17 +360,24 @@ def test_compare_reads_need_the_token_and_bad_queries_say_what_is_wrong(
     assert page.status_code == 401 and "Log in" in page.text
     with server.client() as client:
         for params, status, detail in (
-            ({}, 422, "query.jobs: give job ids"),
-            ({"jobs": "nope"}, 422, "query.jobs: 'nope' is not a job id"),
+            ({"jobs": "nope"}, 422, "query.jobs: String should match pattern"),
             ({"jobs": "j000000000000"}, 404, "query.jobs: no job 'j000000000000'"),
-            ({"task": "Nope-v0"}, 404, "query.task: no job of task 'Nope-v0'"),
             ({"task": "FetchReach-v4", "seed": "1"}, 422, "query.seed: unknown query parameter"),
+            ({"jobs": jobs["filler"][0], "seeds": "all"}, 422, "query.seeds: Input should be"),
         ):
-            answer = client.get("/compare/curves", params=params)
+            path = "/compare/curves.csv" if "seeds" in params else "/compare/curves"
+            answer = client.get(path, params=params)
             assert (answer.status_code, answer.json()["detail"][: len(detail)]) == (status, detail)
         both = client.get("/compare/curves", params={"jobs": ",".join(jobs["none"])}).json()
         assert [g["label"] for g in both["groups"]] == ["FetchReach-v4 · none · supervisor off"]
         assert [j["seed"] for j in both["jobs"]] == [0, 1, 2]
+        for params in ({}, {"task": "Nope-v0"}, {"jobs": jobs["filler"][0], "task": "Nope-v0"}):
+            assert client.get("/compare/curves", params=params).json()["groups"] == []
+        # RoA slices: a run of the model-based estimate before its first checkpoint; not one.
+        early = client.get(f"/jobs/{jobs['supervised'][0]}/roa.png")
+        assert early.status_code == 409 and "no checkpoint yet" in early.json()["detail"]
+        other = client.get(f"/jobs/{jobs['filler'][0]}/roa.png")
+        assert other.status_code == 404 and "not a supervised run" in other.json()["detail"]
 
 
 # A real supervised run and an unsupervised one, trained by shepherd serve.
