@@ -17,7 +17,7 @@ from fastapi.staticfiles import StaticFiles
 
 from service.progress import MetricsReader
 from service.rest.errors import add_problem_handlers
-from service.rest.routes import ROUTERS, compare, roa
+from service.rest.routes import ROUTERS
 from service.runner import JobRunner, RunnerSettings
 from service.settings import ServiceSettings
 from service.store import JobStore, exclusive_data_dir
@@ -34,7 +34,7 @@ def create_app(settings: ServiceSettings) -> FastAPI:
     )
     app.state.settings = settings
     add_problem_handlers(app)
-    for router in (*ROUTERS, compare.router, roa.router):
+    for router in ROUTERS:
         app.include_router(router)
     app.mount("/static", StaticFiles(packages=[("service.rest", "static")]), name="static")
     return app

@@ -11,6 +11,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from service.rest.routes import (
+    compare,
     dashboard,
     events,
     health,
@@ -19,6 +20,7 @@ from service.rest.routes import (
     logs,
     metrics,
     plot,
+    roa,
     workers,
 )
 
@@ -27,9 +29,11 @@ ROUTERS: tuple[APIRouter, ...] = (
     metrics.router,
     events.router,
     plot.router,
+    roa.router,
     logs.router,
     lifecycle.router,
     workers.router,
     health.router,
+    compare.router,
     dashboard.router,
 )

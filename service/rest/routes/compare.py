@@ -1,4 +1,4 @@
-"""The compare view: its page, and the curves of several jobs it draws (the seeds of a
+"""The compare view's data: the curves of several jobs it draws (the seeds of a
 group aggregated as mean +- 1 std, ``service.curves``), as JSON or as the CSV of the
 same numbers."""
 
@@ -8,7 +8,6 @@ from dataclasses import asdict, dataclass
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query, Request, Response
-from fastapi.responses import HTMLResponse
 from pydantic import BaseModel, Field
 
 from service.curves import (
@@ -21,10 +20,9 @@ from service.curves import (
     series_csv,
     series_of,
 )
-from service.rest.deps import READ, ROUTE_CHECKS, SettingsDep, StoreDep
+from service.rest.deps import READ, ROUTE_CHECKS, StoreDep
 from service.rest.errors import PROBLEMS, Problem
 from service.rest.public import metrics_rows
-from service.rest.routes.dashboard import _page
 from service.store import Job, JobStore
 
 MAX_COMPARED = 100
@@ -32,7 +30,6 @@ MAX_COMPARED = 100
 _JOB_IDS = r"^j[0-9a-f]{12}(,j[0-9a-f]{12})*$"
 
 api = APIRouter(prefix="/compare", tags=["compare"], responses=PROBLEMS, dependencies=ROUTE_CHECKS)
-pages = APIRouter(include_in_schema=False)
 
 
 class BandPublic(BaseModel):
@@ -188,11 +185,4 @@ def compare_curves_csv(
     return Response(text, media_type="text/csv", headers={"Content-Disposition": disposition})
 
 
-@pages.get("/compare", response_class=HTMLResponse)
-def compare_page(request: Request, settings: SettingsDep) -> Response:
-    return _page(request, settings, "compare.html")
-
-
-router = APIRouter()
-router.include_router(api)
-router.include_router(pages)
+router = api

@@ -70,6 +70,11 @@ def job_page(job_id: JobId, request: Request, settings: SettingsDep) -> Response
     return _page(request, settings, "job.html")
 
 
+@router.get("/compare", response_class=HTMLResponse)
+def compare_page(request: Request, settings: SettingsDep) -> Response:
+    return _page(request, settings, "compare.html")
+
+
 @router.post("/logout", status_code=204)
 def logout(request: Request) -> Response:
     """Ends the browser's session (its cookie); only the dashboard's own page may ask."""

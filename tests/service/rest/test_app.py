@@ -113,6 +113,7 @@ def test_one_router_per_resource_in_the_documented_order(tmp_path):
         [("GET", "/jobs/{job_id}/metrics")],
         [("GET", "/jobs/{job_id}/events")],
         [("GET", "/jobs/{job_id}/plot.png")],
+        [("GET", "/jobs/{job_id}/roa.png")],
         [("GET", "/jobs/{job_id}/log")],
         [
             ("POST", "/jobs/{job_id}/stop"),
@@ -121,7 +122,8 @@ def test_one_router_per_resource_in_the_documented_order(tmp_path):
         ],
         [("GET", "/jobs/{job_id}/worker-token"), ("GET", "/workers")],
         [("GET", "/healthz")],
-        [("GET", "/"), ("GET", "/job/{job_id}"), ("POST", "/logout")],
+        [("GET", "/compare/curves"), ("GET", "/compare/curves.csv")],
+        [("GET", "/"), ("GET", "/job/{job_id}"), ("GET", "/compare"), ("POST", "/logout")],
     ]
     paths = list(create_app(_settings(tmp_path)).openapi()["paths"])
     assert paths == [
@@ -130,10 +132,13 @@ def test_one_router_per_resource_in_the_documented_order(tmp_path):
         "/jobs/{job_id}/metrics",
         "/jobs/{job_id}/events",
         "/jobs/{job_id}/plot.png",
+        "/jobs/{job_id}/roa.png",
         "/jobs/{job_id}/log",
         "/jobs/{job_id}/stop",
         "/jobs/{job_id}/resume",
         "/jobs/{job_id}/worker-token",
         "/workers",
         "/healthz",
+        "/compare/curves",
+        "/compare/curves.csv",
     ]
