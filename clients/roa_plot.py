@@ -81,7 +81,7 @@ def plot_roa_slice(
     ax.set_ylabel("pole angle (rad)")
     title = f"RoA estimate, slice at zero rates; conservatism {report.conservatism:.2f}"
     if predicted_report is not None:
-        title += f" (level set), {predicted_report.conservatism:.2f} (looked ahead)"
+        title += f" (level set),\n{predicted_report.conservatism:.2f} (looked ahead)"
     ax.set_title(title, fontsize=10)
     ax.legend(loc="upper right", fontsize=8)
     ax.grid(alpha=0.3)
