@@ -10,7 +10,8 @@ import argparse
 import sys
 
 from agent.training import TrainingDiverged
-from clients.cli import experiment, guide, jobs, plot, remote, roa, serve, train
+from clients.cli import eval as policy_eval
+from clients.cli import experiment, export, guide, jobs, plot, remote, roa, serve, train
 from clients.cli.errors import USER_ERRORS, failure_of
 from clients.client import ServiceError
 
@@ -19,7 +20,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="shepherd", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     # Each group adds its commands, in the order `shepherd --help` lists them.
-    for group in (train, remote, guide, roa, experiment, serve, jobs, plot):
+    for group in (train, remote, guide, roa, experiment, serve, jobs, plot, export, policy_eval):
         group.add_commands(sub)
     return parser
 

@@ -19,6 +19,7 @@ from service.rest.routes import (
     logs,
     metrics,
     plot,
+    video,
     workers,
 )
 
@@ -27,6 +28,7 @@ ROUTERS: tuple[APIRouter, ...] = (
     metrics.router,
     events.router,
     plot.router,
+    video.router,
     logs.router,
     lifecycle.router,
     workers.router,

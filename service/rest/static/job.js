@@ -122,9 +122,30 @@ async function act(verb) {
   }
 }
 
+// The last checkpoint's policy on test pair 0, rendered by the service on demand (seconds).
+async function showVideo() {
+  const note = document.getElementById("video-note");
+  note.textContent = "rendering…";
+  try {
+    const response = await fetch(`/jobs/${jobId}/video`, { credentials: "same-origin" });
+    if (!response.ok) throw new Error((await response.json()).detail || `HTTP ${response.status}`);
+    const reader = new FileReader();  // a data: URL, which the page's policy lets images load
+    reader.onload = () => {
+      const img = document.getElementById("video");
+      img.src = reader.result;
+      img.hidden = false;
+      note.textContent = "the last checkpoint, without exploration noise; orange frames: the guide acted";
+    };
+    reader.readAsDataURL(await response.blob());
+  } catch (e) {
+    note.textContent = e.message;
+  }
+}
+
 async function start() {
   document.getElementById("stop").addEventListener("click", () => act("stop"));
   document.getElementById("resume").addEventListener("click", () => act("resume"));
+  document.getElementById("video-show").addEventListener("click", showVideo);
   await refreshJob();
   if (!job) return;
   document.getElementById("config").textContent = JSON.stringify(job.spec, null, 2);
