@@ -4,7 +4,9 @@ MuJoCo draws without a display through EGL or OSMesa (``MUJOCO_GL``); on Debian 
 come with ``libegl1 libegl-mesa0 libgl1-mesa-dri`` or ``libosmesa6``. Which one works is
 found by drawing one picture in a child process, because a process that has loaded
 PyOpenGL for one platform cannot switch to another: ``offscreen_backend`` picks it once
-per process and sets ``MUJOCO_GL`` (a value the user set is taken as it is). Any task
+per process and sets ``MUJOCO_GL`` (a value the user set is taken as it is). The viewer
+(gymnasium's ``OffScreenViewer``) reads ``MUJOCO_GL`` when it is made, so the choice may
+come after MuJoCo is imported, as it is by the task registry. Any task
 whose environment holds a ``mujoco.MjModel`` and ``MjData`` (the Fetch tasks,
 CartPoleGoal) can be filmed; the camera is the environment's own default where it names
 one.
@@ -74,8 +76,10 @@ def probe_backend(backend: str, timeout_s: float = 60.0) -> str | None:
 @cache
 def offscreen_backend() -> str:
     """The ``MUJOCO_GL`` backend this process draws with, set in its environment."""
-    chosen = os.environ.get("MUJOCO_GL")
+    chosen = os.environ.get("MUJOCO_GL", "").strip().lower()
     if chosen:
+        if chosen not in (*BACKENDS, "glfw"):
+            raise RenderUnavailable(f"MUJOCO_GL={chosen} is not one of egl, osmesa, glfw")
         return chosen
     failures = []
     for backend in BACKENDS:

@@ -133,7 +133,7 @@ def evaluate(
 def render(loaded: LoadedPolicy, out: Path, pair: int, supervisor: bool | None, size: int) -> str:
     """Film test pair ``pair`` as an animated GIF at ``out``; returns what was written."""
     from agent.rollout import run_episode
-    from controllers.offscreen import FilmedTask, write_gif
+    from controllers.offscreen import FilmedTask, RenderUnavailable, write_gif
     from controllers.tasks import GymTask, fixed_test_seeds
 
     if pair < 0:
@@ -142,7 +142,10 @@ def render(loaded: LoadedPolicy, out: Path, pair: int, supervisor: bool | None, 
         raise ConfigError("--size must be between 16 and 1024 pixels")
     task = GymTask(loaded.policy.task)
     guard = _supervisor(loaded, task, supervisor)
-    filmed = FilmedTask(task, size, size)
+    try:
+        filmed = FilmedTask(task, size, size)
+    except RenderUnavailable as exc:
+        raise ConfigError(str(exc)) from None
     try:
         seed = fixed_test_seeds(pair + 1)[pair]
         e = run_episode(

@@ -1,11 +1,14 @@
 """``GET /jobs/{id}/video`` on a real server with a real finished job: rendered on the first
 request in a child process, then served from the run directory; read auth like the job's
-other routes; 409 before a checkpoint; and the job page's button that asks for it."""
+other routes; 409 before a checkpoint, 503 with the reason where nothing draws; and the job
+page's button in a real Chromium."""
 
 from __future__ import annotations
 
+import shutil
 from collections.abc import Iterator
 from io import BytesIO
+from pathlib import Path
 
 import pytest
 from PIL import Image
@@ -14,34 +17,40 @@ from service.runner import run_dir_of
 from tests.clients.test_export_eval import rendering_unavailable
 from tests.service.live import TOKEN, ThreadServer, tiny_spec, wait_for
 
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ThreadServer]:
+def jobs(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[ThreadServer, str, str]]:
+    """The server, a job that trained to its end, and one stopped before it started."""
     data = tmp_path_factory.mktemp("video") / "data"
-    with ThreadServer(data, max_jobs=1) as s:
-        yield s
-
-
-def test_video_of_a_finished_job(server: ThreadServer) -> None:
-    with server.client() as http:
-        done = http.post("/jobs", json=tiny_spec()).json()
+    with ThreadServer(data, max_jobs=1) as server, server.client() as http:
+        done = http.post("/jobs", json=tiny_spec()).json()["id"]
         # Queued behind the first (one job at a time) and stopped there: never checkpointed.
-        never = http.post("/jobs", json=tiny_spec(seed=1)).json()
-        assert http.post(f"/jobs/{never['id']}/stop").json()["status"] == "stopped"
+        never = http.post("/jobs", json=tiny_spec(seed=1)).json()["id"]
+        assert http.post(f"/jobs/{never}/stop").json()["status"] == "stopped"
 
         def ended() -> bool:
-            return http.get(f"/jobs/{done['id']}").json()["status"] in ("succeeded", "failed")
+            return http.get(f"/jobs/{done}").json()["status"] in ("succeeded", "failed")
 
         wait_for("the job to end", ended, 240)
-        assert http.get(f"/jobs/{done['id']}").json()["status"] == "succeeded"
-        refused = http.get(f"/jobs/{never['id']}/video")
+        assert http.get(f"/jobs/{done}").json()["status"] == "succeeded"
+        yield server, done, never
+
+
+def test_video_is_rendered_once_per_checkpoint_and_served(
+    jobs: tuple[ThreadServer, str, str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    server, done, never = jobs
+    with server.client() as http:
+        refused = http.get(f"/jobs/{never}/video")
         assert refused.status_code == 409 and "has no checkpoint yet" in refused.json()["detail"]
         assert http.get("/jobs/j000000000000/video").status_code == 404
         with server.client(token=None) as anonymous:
-            assert anonymous.get(f"/jobs/{done['id']}/video").status_code == 401
+            assert anonymous.get(f"/jobs/{done}/video").status_code == 401
 
         why = rendering_unavailable()
-        first = http.get(f"/jobs/{done['id']}/video", timeout=300)
+        first = http.get(f"/jobs/{done}/video", timeout=300)
         if why is not None:
             assert first.status_code == 503 and "offscreen" in first.json()["detail"]
             pytest.skip(why)
@@ -50,17 +59,53 @@ def test_video_of_a_finished_job(server: ThreadServer) -> None:
         with Image.open(BytesIO(first.content)) as gif:
             assert gif.format == "GIF" and gif.is_animated and gif.n_frames == 51
 
-        run_dir = run_dir_of(server.settings.data_dir, done["id"])
+        run_dir = run_dir_of(server.settings.data_dir, done)
         kept = run_dir / "video.gif"
         # Kept, marked with the checkpoint it shows; asked again, it is served, not redrawn
         # (a redraw replaces the file).
         assert kept.stat().st_mtime_ns == (run_dir / "checkpoint.pt").stat().st_mtime_ns
         inode = kept.stat().st_ino
-        again = http.get(f"/jobs/{done['id']}/video", timeout=10)
+        again = http.get(f"/jobs/{done}/video", timeout=10)
         assert again.content == first.content and kept.stat().st_ino == inode
 
-    with server.client(token=None) as browser:
-        assert browser.get(f"/job/{done['id']}?token={TOKEN}").status_code == 303  # logged in
-        page = browser.get(f"/job/{done['id']}").text
-        assert 'id="video-show"' in page and 'id="video"' in page
-        assert browser.get(f"/jobs/{done['id']}/video").content == first.content  # the cookie
+        # A backend that cannot draw offscreen: the child's reason, and nothing kept.
+        kept.rename(run_dir / "video.kept")
+        monkeypatch.setenv("MUJOCO_GL", "glfw")
+        failed = http.get(f"/jobs/{done}/video", timeout=300)
+        assert failed.status_code == 503
+        assert failed.json()["detail"].startswith("video: MUJOCO_GL=glfw cannot draw")
+        assert not kept.exists() and not (run_dir / "video.failure.json").exists()
+        (run_dir / "video.kept").rename(kept)
+
+
+@pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="needs Chromium (.ci/run installs it)")
+def test_job_page_shows_the_video_on_request(jobs: tuple[ThreadServer, str, str]) -> None:
+    why = rendering_unavailable()
+    if why is not None:
+        pytest.skip(why)
+    from playwright.sync_api import sync_playwright
+
+    server, done, never = jobs
+    with sync_playwright() as p:
+        chromium = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+        page = chromium.new_page()
+        errors: list[str] = []
+        page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(f"{server.url}/job/{done}?token={TOKEN}")
+        assert page.is_hidden("#video")
+        page.click("#video-show")
+        page.wait_for_function(
+            "() => { const v = document.getElementById('video');"
+            " return !v.hidden && v.complete && v.naturalWidth === 256; }",
+            timeout=300_000,
+        )
+        assert "orange frames: the guide acted" in page.inner_text("#video-note")
+        assert errors == []
+        page.goto(f"{server.url}/job/{never}")
+        page.click("#video-show")
+        note = page.locator("#video-note")
+        note.filter(has_text="has no checkpoint yet").wait_for(timeout=30_000)
+        # The browser reports the refused request itself; nothing else may be in the console.
+        assert errors and all("status of 409" in e for e in errors), errors
+        chromium.close()
