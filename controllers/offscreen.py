@@ -116,7 +116,13 @@ class FilmedTask:
         except Exception as exc:  # the GL library's own errors
             raise RenderUnavailable(f"MUJOCO_GL={backend} cannot draw: {exc}") from None
         camera = getattr(getattr(env, "mujoco_renderer", None), "default_cam_config", None)
-        for key, value in (camera or {}).items():
+        if camera is None:  # the whole model, a little from above (CartPoleGoal)
+            camera = {"distance": 1.5 * model.stat.extent, "elevation": -10.0}
+            camera["lookat"] = model.stat.center
+        if model.nlight == 0:  # a model without lights is lit by the headlight alone
+            model.vis.headlight.ambient[:] = 0.5
+            model.vis.headlight.diffuse[:] = 0.6
+        for key, value in camera.items():
             if key == "lookat":
                 self._viewer.cam.lookat[:] = value
             else:
