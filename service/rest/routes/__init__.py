@@ -21,6 +21,7 @@ from service.rest.routes import (
     metrics,
     plot,
     roa,
+    video,
     workers,
 )
 
@@ -30,6 +31,7 @@ ROUTERS: tuple[APIRouter, ...] = (
     events.router,
     plot.router,
     roa.router,
+    video.router,
     logs.router,
     lifecycle.router,
     workers.router,

@@ -114,6 +114,7 @@ def test_one_router_per_resource_in_the_documented_order(tmp_path):
         [("GET", "/jobs/{job_id}/events")],
         [("GET", "/jobs/{job_id}/plot.png")],
         [("GET", "/jobs/{job_id}/roa.png")],
+        [("GET", "/jobs/{job_id}/video")],
         [("GET", "/jobs/{job_id}/log")],
         [
             ("POST", "/jobs/{job_id}/stop"),
@@ -133,6 +134,7 @@ def test_one_router_per_resource_in_the_documented_order(tmp_path):
         "/jobs/{job_id}/events",
         "/jobs/{job_id}/plot.png",
         "/jobs/{job_id}/roa.png",
+        "/jobs/{job_id}/video",
         "/jobs/{job_id}/log",
         "/jobs/{job_id}/stop",
         "/jobs/{job_id}/resume",
