@@ -20,6 +20,7 @@ from agent.config import TrainConfig
 from agent.episode import Episode
 from agent.networks import TwinCritic
 from agent.normalizer import Normalizer
+from agent.progress import FITTING_QG, ProgressFn, no_progress
 from agent.replay import HerReplayBuffer
 from agent.td3 import TensorBatch, critic_loss, guide_q_target, polyak_update, return_bounds
 from controllers.protocols import Actor, TaskShape
@@ -120,8 +121,10 @@ def fit_guide_q(
     episodes: list[Episode],
     gradient_steps: int,
     seed: int,
+    on_progress: ProgressFn = no_progress,
 ) -> tuple[GuideQ, list[float]]:
-    """Policy evaluation of ``guide`` on ``episodes``; returns Q^G and its loss curve."""
+    """Policy evaluation of ``guide`` on ``episodes``; returns Q^G and its loss curve.
+    ``on_progress`` hears of every gradient step (``FITTING_QG``)."""
     torch.set_flush_denormal(True)  # as for the learner: denormal Adam state is slow on CPUs
     torch.manual_seed(seed)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x0960]))
@@ -144,6 +147,7 @@ def fit_guide_q(
     targets: list[torch.Tensor] = list(target.parameters())
     losses: list[float] = []
     chunk = 1000  # sample and normalise a thousand minibatches at a time
+    on_progress(FITTING_QG, 0, gradient_steps)
     for start in range(0, gradient_steps, chunk):
         n = min(chunk, gradient_steps - start)
         b = buffer.sample(cfg.td3.batch_size, rng, n_batches=n)
@@ -169,6 +173,7 @@ def fit_guide_q(
             polyak_update(targets, online, cfg.td3.tau)
             if k % 100 == 0:
                 losses.append(float(loss.detach()))
+            on_progress(FITTING_QG, start + k + 1, gradient_steps)
     return qg, losses
 
 

@@ -8,11 +8,18 @@ and nothing in ``controllers`` imports ``supervisor``). Adding a task is one ent
 ``BUILTIN_TASKS``, or one ``register_task`` call from outside. A gymnasium id with no
 entry still trains: with no built-in guide, no unsafe predicate beyond what its
 environment reports, and no model.
+
+A task may also be named by import path, as ``gymnasium.make`` takes it:
+``my_tasks:ReachTarget-v0`` imports ``my_tasks`` (which registers ``ReachTarget-v0`` with
+gymnasium, and may ``register_task`` its family) and then means ``ReachTarget-v0``. The
+whole string is the task's id everywhere (configs, run directories, workers), so that
+every process that makes the task imports the module first.
 """
 
 from __future__ import annotations
 
 import contextlib
+import importlib
 import io
 import threading
 import warnings
@@ -28,9 +35,42 @@ from controllers.protocols import GuideFn
 from controllers.safety import UnsafeFn
 
 
+class TaskModuleError(ImportError):
+    """The module of a task named by import path cannot be imported."""
+
+
+def split_task_id(env_id: str) -> tuple[str | None, str]:
+    """``my_tasks:ReachTarget-v0`` to ``("my_tasks", "ReachTarget-v0")``; an id without a
+    module to ``(None, env_id)``."""
+    module, colon, name = env_id.partition(":")
+    return (module, name) if colon else (None, env_id)
+
+
+def gym_id(env_id: str) -> str:
+    """The gymnasium id of a task id: without its module, if it names one."""
+    return split_task_id(env_id)[1]
+
+
+def import_task_module(env_id: str) -> None:
+    """Import the module a task id names (a no-op for an id without one, or a module
+    already imported); TaskModuleError in one line if it cannot be imported."""
+    module, _ = split_task_id(env_id)
+    if module is None:
+        return
+    if not module or not all(part.isidentifier() for part in module.split(".")):
+        raise TaskModuleError(f"'{module}' is not a module name (package or package.module)")
+    try:
+        importlib.import_module(module)
+    except Exception as exc:  # its own code runs here: any error is the module's
+        raise TaskModuleError(
+            f"cannot import task module '{module}': {type(exc).__name__}: {exc}"
+        ) from None
+
+
 def family_of(env_id: str) -> str:
-    """``FetchPush-v4`` to ``FetchPush``: the key of every task lookup."""
-    return env_id.rsplit("-v", 1)[0]
+    """``FetchPush-v4`` (or ``my_tasks:FetchPush-v4``) to ``FetchPush``: the key of every
+    task lookup."""
+    return gym_id(env_id).rsplit("-v", 1)[0]
 
 
 @dataclass(frozen=True)
@@ -148,7 +188,10 @@ def unregister_task(family: str) -> None:
 
 
 def task_family(env_id: str) -> TaskFamily | None:
-    """The registry entry of ``env_id``'s family; None for a task Shepherd has none for."""
+    """The registry entry of ``env_id``'s family; None for a task Shepherd has none for.
+    A task named by import path is looked up once its module is imported (it may
+    register its family)."""
+    import_task_module(env_id)
     return _TASKS.get(family_of(env_id))
 
 
@@ -165,12 +208,13 @@ def _register_once(entry: TaskFamily) -> None:
 
 
 def make_known(env_id: str) -> None:
-    """Run the registration of ``env_id``'s family; of every family when the id is still
-    unknown after that, so that close matches can name every task."""
+    """Import the module ``env_id`` names, if any (TaskModuleError); run the registration
+    of its family; of every family when the id is still unknown after that, so that close
+    matches can name every task."""
     entry = task_family(env_id)
     if entry is not None:
         _register_once(entry)
-    if env_id not in gym.registry:
+    if gym_id(env_id) not in gym.registry:
         for other in task_families():
             _register_once(other)
 

@@ -4,7 +4,16 @@ Any goal-conditioned gymnasium task (a Dict observation with ``observation``,
 ``achieved_goal`` and ``desired_goal``, and ``compute_reward``) trains with HER; a
 plain Box-observation task trains without it (its goal arrays have width 0). What
 Shepherd knows of a task beyond its id (its guide, unsafe predicates, model) is in
-``controllers.registry``.
+``controllers.registry``; a task named by import path (``my_tasks:ReachTarget-v0``)
+imports its module first.
+
+What Shepherd needs of an environment, each checked when a task is made, with a one-line
+``UnknownTaskError`` naming what is missing: a bounded Box action space; a Box
+observation, or a Dict one of 1-D Boxes under ``observation``, ``achieved_goal`` and
+``desired_goal`` with a ``compute_reward(achieved_goal, desired_goal, info)`` that takes
+batches of goals (HER relabels with it) and an ``info["is_success"]`` from ``step`` (the
+test success rate); and a ``reset(seed=...)`` that gives the same initial state for the
+same seed (the fixed test pairs are seeds).
 """
 
 from __future__ import annotations
@@ -17,7 +26,7 @@ import gymnasium as gym
 import numpy as np
 
 from controllers.protocols import StepResult, TaskShape
-from controllers.registry import make_known, unsafe_predicates
+from controllers.registry import TaskModuleError, gym_id, make_known, unsafe_predicates
 
 TEST_SET_SIZE = 100
 TEST_SET_BASE_SEED = 2_000_000_000
@@ -65,6 +74,13 @@ class GymTask:
         if not (np.all(np.isfinite(self._low)) and np.all(np.isfinite(self._high))):
             raise UnknownTaskError(f"task '{env_id}' has an unbounded action space")
         self.act_dim = int(np.prod(action_space.shape))
+        if self.goal_conditioned and not callable(
+            getattr(self.env.unwrapped, "compute_reward", None)
+        ):
+            raise UnknownTaskError(
+                f"task '{env_id}' has goal-conditioned observations but its environment has no "
+                "compute_reward(achieved_goal, desired_goal, info), which HER relabels with"
+            )
         self._unsafe = tuple(unsafe_predicates(env_id).items())
         self._first_obs = np.zeros(0, np.float32)
 
@@ -102,6 +118,11 @@ class GymTask:
         return np.asarray(compute_reward(achieved_goal, goal, None), np.float32)
 
     def info(self) -> TaskInfo:
+        """The task's shape, once what training needs of it is seen to hold (the checks
+        that must step or reset the environment, made here, once per run)."""
+        _check_reproducible(self)
+        if self.goal_conditioned:
+            _check_goal_task(self)
         obs, _, dg = self.reset(TEST_SET_BASE_SEED)
         reward_fn = self.compute_reward if self.goal_conditioned else None
         # Goal tasks in the Fetch convention pay -1 until the goal is reached, then 0;
@@ -113,6 +134,50 @@ class GymTask:
             shape=TaskShape(len(obs), len(dg), self.act_dim, reward_fn, reward_range),
             goal_conditioned=self.goal_conditioned,
             max_episode_steps=spec.max_episode_steps if spec is not None else None,
+        )
+
+
+def _check_reproducible(task: GymTask) -> None:
+    first = task.reset(TEST_SET_BASE_SEED)
+    again = task.reset(TEST_SET_BASE_SEED)
+    if not all(np.array_equal(a, b) for a, b in zip(first, again, strict=True)):
+        raise UnknownTaskError(
+            f"task '{task.env_id}' gives two initial states for one reset(seed=...); its "
+            "fixed test pairs need reset to honour the seed"
+        )
+
+
+def _check_goal_task(task: GymTask) -> None:
+    """``compute_reward`` takes batches (one reward per goal), and ``step`` reports
+    ``is_success``."""
+    _, ag, dg = task.reset(TEST_SET_BASE_SEED)
+    batch = 4
+    try:
+        rewards = task.compute_reward(np.repeat(ag[None], batch, 0), np.repeat(dg[None], batch, 0))
+    except Exception as exc:  # the environment's own code
+        raise UnknownTaskError(
+            f"task '{task.env_id}': compute_reward fails on a batch of {batch} goals "
+            f"({type(exc).__name__}: {exc}); HER calls it with arrays of shape (N, goal_dim)"
+        ) from None
+    if rewards.shape != (batch,):
+        raise UnknownTaskError(
+            f"task '{task.env_id}': compute_reward gave shape {rewards.shape} for {batch} "
+            f"goals, not ({batch},); HER calls it with arrays of shape (N, goal_dim)"
+        )
+    # On an environment of its own: the run's episodes must not start after this step.
+    probe = make_env(task.env_id)
+    try:
+        probe.reset(seed=TEST_SET_BASE_SEED)
+        middle = (task._low + task._high) / 2
+        info = probe.step(middle.astype(probe.action_space.dtype))[-1]
+    except Exception as exc:  # the environment's own code
+        raise UnknownTaskError(f"task '{task.env_id}': step() fails: {exc}") from None
+    finally:
+        probe.close()
+    if "is_success" not in info:
+        raise UnknownTaskError(
+            f"task '{task.env_id}' reports no info['is_success'] from step(), which the test "
+            "success rate is measured by"
         )
 
 
@@ -131,20 +196,39 @@ def make_env(env_id: str, max_episode_steps: int | None = None) -> gym.Env:
 
     ``max_episode_steps`` replaces the task's own time limit (None keeps it).
     """
-    make_known(env_id)
-    if env_id not in gym.registry:
-        close = difflib.get_close_matches(env_id, list(gym.registry), n=3)
-        hint = f"; did you mean {', '.join(close)}?" if close else ""
-        raise UnknownTaskError(f"unknown task '{env_id}'{hint}")
     try:
-        env = gym.make(env_id, disable_env_checker=True, max_episode_steps=max_episode_steps)
+        make_known(env_id)
+    except TaskModuleError as exc:
+        raise UnknownTaskError(f"task '{env_id}': {exc}") from None
+    name = gym_id(env_id)
+    if name not in gym.registry:
+        close = difflib.get_close_matches(name, list(gym.registry), n=3)
+        hint = f"; did you mean {', '.join(close)}?" if close else ""
+        where = "" if name == env_id else f" (its module registers no gymnasium id '{name}')"
+        raise UnknownTaskError(f"unknown task '{env_id}'{where}{hint}")
+    try:
+        env = gym.make(name, disable_env_checker=True, max_episode_steps=max_episode_steps)
     except Exception as exc:  # a registered id whose dependencies are missing, for example
         raise UnknownTaskError(f"task '{env_id}' could not be created: {exc}") from None
-    space = env.observation_space
-    if isinstance(space, gym.spaces.Dict) and not set(GOAL_KEYS) <= set(space.spaces):
-        raise UnknownTaskError(
-            f"task '{env_id}' has a Dict observation without the keys {', '.join(GOAL_KEYS)}"
-        )
-    if not isinstance(space, gym.spaces.Dict | gym.spaces.Box):
-        raise UnknownTaskError(f"task '{env_id}' has a {type(space).__name__} observation space")
+    _check_observation_space(env_id, env.observation_space)
     return env
+
+
+def _check_observation_space(env_id: str, space: gym.Space) -> None:
+    if isinstance(space, gym.spaces.Dict):
+        if not set(GOAL_KEYS) <= set(space.spaces):
+            raise UnknownTaskError(
+                f"task '{env_id}' has a Dict observation without the keys {', '.join(GOAL_KEYS)}"
+            )
+        flat = [k for k in GOAL_KEYS if not _is_vector(space.spaces[k])]
+        if flat:
+            raise UnknownTaskError(
+                f"task '{env_id}': observation['{flat[0]}'] is not a 1-D Box; Shepherd reads "
+                "observations and goals as vectors"
+            )
+    elif not isinstance(space, gym.spaces.Box):
+        raise UnknownTaskError(f"task '{env_id}' has a {type(space).__name__} observation space")
+
+
+def _is_vector(space: gym.Space) -> bool:
+    return isinstance(space, gym.spaces.Box) and len(space.shape) == 1

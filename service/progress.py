@@ -1,16 +1,25 @@
-"""A job's progress, read from the metrics its training process writes.
+"""A job's progress, read from the metrics its training process writes, and the phase
+it is in, from the record it keeps of it (``PhaseRecord``).
 
 The training process appends to ``metrics.jsonl`` while the service reads it, so a
 reader here keeps only complete lines: the last one may be half written. A resumed run
 first cuts the file back to its checkpoint and then writes the same rows again, so row
 ``n`` (counted from 1) means the same row before and after a resume.
+
+Before its first round a job spends minutes on steps that write no metrics (Q^G's guide
+rollouts, fit and measurement; the supervisor's RoA calibration): its process reports
+each as a phase (``agent.progress``) to a small JSON file, replaced whole a few times a
+second (``PhaseFile``), which the service reads with ``read_phase``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
+import os
 import threading
+import time
 from collections import OrderedDict
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -93,12 +102,28 @@ class Progress:
     live_workers: int
     """What collects the job's episodes now: its live simulator workers (local and remote),
     or 1 for a running job that collects in its own process; 0 when it is not running."""
+    phase: str | None = None
+    """The step its process is in (``agent.progress``): ``guide rollouts``, ``fitting
+    Q^G``, ``measuring Q^G``, ``RoA calibration``, ``RoA fit``, ``training``; None before
+    its process first reported one."""
+    phase_done: int | None = None
+    """How far the phase is, in its own unit (env steps, gradient steps, episodes)."""
+    phase_total: int | None = None
+    """Where the phase ends, in the same unit; None when not known ahead."""
+    phase_rate: float | None = None
+    """``phase_done`` per second since the phase began."""
+    phase_eta_seconds: float | None = None
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
 
 
-def progress_of(rows: list[dict[str, Any]], total_steps: int, live_workers: int) -> Progress:
+def progress_of(
+    rows: list[dict[str, Any]],
+    total_steps: int,
+    live_workers: int,
+    phase: PhaseRecord | None = None,
+) -> Progress:
     train = [r for r in rows if r.get("kind") == "train"]
     evals = [r for r in rows if r.get("kind") == "eval" and r.get("success_rate") is not None]
     last = train[-1] if train else {}
@@ -107,7 +132,9 @@ def progress_of(rows: list[dict[str, Any]], total_steps: int, live_workers: int)
     rate = done / wall if done and wall > 0 else None
     remaining = max(total_steps - done, 0)
     eta = remaining / rate if rate else None
-    optional = {k: (float(last[k]) if last.get(k) is not None else None) for k in OPTIONAL_KEYS}
+    optional: dict[str, Any] = {
+        k: (float(last[k]) if last.get(k) is not None else None) for k in OPTIONAL_KEYS
+    }
     return Progress(
         env_steps=done,
         total_steps=total_steps,
@@ -118,7 +145,88 @@ def progress_of(rows: list[dict[str, Any]], total_steps: int, live_workers: int)
         success_rate_at=int(evals[-1]["env_steps"]) if evals else None,
         live_workers=live_workers,
         **optional,
+        **({} if phase is None else phase.progress_fields()),
     )
+
+
+@dataclass(frozen=True)
+class PhaseRecord:
+    """The phase a job process is in, as it last wrote it."""
+
+    phase: str
+    done: int
+    total: int | None
+    started_at: float
+    """Wall time (``time.time``) when the process began the phase."""
+    updated_at: float
+    """When it wrote this record."""
+
+    def rate(self) -> float | None:
+        elapsed = self.updated_at - self.started_at
+        return self.done / elapsed if self.done and elapsed > 0 else None
+
+    def progress_fields(self) -> dict[str, Any]:
+        """The ``phase*`` fields of ``Progress``."""
+        rate = self.rate()
+        left = None if self.total is None else max(self.total - self.done, 0)
+        eta = left / rate if rate and left is not None else None
+        return {
+            "phase": self.phase,
+            "phase_done": self.done,
+            "phase_total": self.total,
+            "phase_rate": None if rate is None else round(rate, 2),
+            "phase_eta_seconds": None if eta is None else round(eta, 1),
+        }
+
+    @classmethod
+    def from_json(cls, data: Any) -> PhaseRecord | None:
+        """The record, or None for anything that is not one (a file of another version)."""
+        if not isinstance(data, dict):
+            return None
+        try:
+            total = data["total"]
+            return cls(
+                phase=str(data["phase"]),
+                done=int(data["done"]),
+                total=None if total is None else int(total),
+                started_at=float(data["started_at"]),
+                updated_at=float(data["updated_at"]),
+            )
+        except (KeyError, TypeError, ValueError):
+            return None
+
+
+def read_phase(path: Path) -> PhaseRecord | None:
+    """The phase recorded at ``path``; None when there is none (or it cannot be read)."""
+    try:
+        return PhaseRecord.from_json(json.loads(path.read_bytes()))
+    except (OSError, ValueError):
+        return None
+
+
+class PhaseFile:
+    """A ``ProgressFn`` (``agent.progress``) that keeps the latest phase at ``path``,
+    replaced whole so that a reader never sees half a record. Wrap it in
+    ``agent.progress.throttled``: each call writes a file."""
+
+    def __init__(self, path: Path, clock: Any = time.time) -> None:
+        self.path = path
+        self._clock = clock
+        self._phase: str | None = None
+        self._started_at = 0.0
+
+    def __call__(self, phase: str, done: int, total: int | None) -> None:
+        now = self._clock()
+        if phase != self._phase:
+            self._phase, self._started_at = phase, now
+        record = {"phase": phase, "done": done, "total": total,
+                  "started_at": self._started_at, "updated_at": now}  # fmt: skip
+        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
+        # A full disk must not end the training it reports on.
+        with contextlib.suppress(OSError):
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            tmp.write_text(json.dumps(record))
+            os.replace(tmp, self.path)
 
 
 def page_rows(

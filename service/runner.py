@@ -7,7 +7,9 @@ when its run directory already holds a run. A job with workers gets ``--workers 
 ``--connect`` to the service's router, when it runs one for remote workers); its process
 writes its workers to ``RUN_DIR/workers/status.json``, which ``live()`` reads. A child
 that fails says why in ``RUN_DIR/failure.json`` (``--failure-file``), which the runner
-reads for the job's reason.
+reads for the job's reason. It reports the phase it is in (Q^G's fit, the RoA
+calibration, training) to ``runs/JOB.progress.json`` (``--progress-file``), which
+``phase()`` reads for the job's progress.
 
 Durability: children die with the service (``PR_SET_PDEATHSIG`` on Linux), so a
 killed service leaves no training process behind; a restarted service first makes
@@ -34,6 +36,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from agent.run_dir import FAILURE_FILE, RunFailure
+from service.progress import PhaseRecord, read_phase
 from service.store import Job, JobStore
 from service.transport.router import SupervisedRouter
 from service.transport.worker_status import read_status, status_path
@@ -65,6 +68,13 @@ def run_dir_of(data_dir: Path, job_id: str) -> Path:
 
 def log_of(data_dir: Path, job_id: str) -> Path:
     return data_dir / "runs" / f"{job_id}.log"
+
+
+def progress_file_of(data_dir: Path, job_id: str) -> Path:
+    """Where the job's process keeps the phase it is in (``service.progress.PhaseFile``):
+    beside its log, since the supervisor's calibration runs before its run directory is
+    written."""
+    return data_dir / "runs" / f"{job_id}.progress.json"
 
 
 def job_failure_reason(run_dir: Path, log: Path, returncode: int) -> str:
@@ -144,6 +154,7 @@ class JobProcesses:
         failure = run_dir / FAILURE_FILE
         cmd = [sys.executable, "-m", "clients.cli", "train", "--no-progress"]
         cmd += ["--failure-file", str(failure)]
+        cmd += ["--progress-file", str(progress_file_of(self.settings.data_dir, job.id))]
         if job.workers:
             # Not part of the spec: where episodes are simulated does not change them, so
             # a resume gets the same flags and its stored config still agrees.
@@ -160,6 +171,8 @@ class JobProcesses:
     def start(self, job: Job) -> _Child:
         """The job's process, its spec written; OSError if it cannot start."""
         cmd, stdin = self.command(job)
+        # The phase an earlier attempt reached is not where this one is.
+        progress_file_of(self.settings.data_dir, job.id).unlink(missing_ok=True)
         log_path = log_of(self.settings.data_dir, job.id)
         log_path.parent.mkdir(parents=True, exist_ok=True)
         out = open(log_path, "ab")  # noqa: SIM115 (closed when the child ends)
@@ -278,6 +291,11 @@ class JobRunner:
         if child.workers == 0:
             return 1
         return sum(bool(w.get("live")) for w in self.processes.simulators(child))
+
+    def phase(self, job_id: str) -> PhaseRecord | None:
+        """The phase the job's process last reported (its last attempt's, once it ended);
+        None before it reported one."""
+        return read_phase(progress_file_of(self.settings.data_dir, job_id))
 
     # -- the loop ------------------------------------------------------------------
 

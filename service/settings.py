@@ -43,6 +43,12 @@ class ServiceSettings(BaseModel):
         "(guidance.guide); importing runs the module's code in the service, so none are "
         "allowed unless listed. Built-in guides need no listing.",
     )
+    task_modules: tuple[str, ...] = Field(
+        (),
+        description="Packages or modules whose tasks a job may name by import path "
+        "(task: package.module:EnvId-v0); importing runs the module's code in the service, so "
+        "none are allowed unless listed. Gymnasium ids and built-in tasks need no listing.",
+    )
     poll_seconds: float = Field(
         0.5, gt=0.0, le=10.0, description="How often the job runner looks at its processes."
     )
@@ -62,7 +68,7 @@ class ServiceSettings(BaseModel):
         "remote simulator workers; every job with workers reaches them through it.",
     )
 
-    @field_validator("guide_modules")
+    @field_validator("guide_modules", "task_modules")
     @classmethod
     def _module_names(cls, names: tuple[str, ...]) -> tuple[str, ...]:
         for name in names:

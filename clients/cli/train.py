@@ -3,6 +3,10 @@
 A run that ends with an error says why in ``RUN_DIR/failure.json`` (``RunFailure``) once
 it has started there; a launcher (the service) that passes ``--failure-file`` gets the
 record there whatever the stage, a request refused before the run started included.
+
+The long steps before training (Q^G's rollouts, fit and measurement; the supervisor's
+RoA calibration) each show a bar as training does (``PhaseBars``); a launcher that
+passes ``--progress-file`` gets the phase there too (``service.progress.PhaseFile``).
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from agent.config import ConfigError, TrainConfig
+from agent.progress import TRAINING, UNITS, ProgressFn, tee, throttled
 from agent.run_dir import RunFailure
 from agent.training import Progress, Trainer
 from clients.cli.errors import failure_of
@@ -40,6 +45,47 @@ class _FailureReport:
         if self.path is not None:
             with contextlib.suppress(OSError):  # the error itself still ends the command
                 failure.write(self.path)
+
+
+class PhaseBars:
+    """A ``ProgressFn`` that shows each phase before training as a tqdm bar (count, rate,
+    ETA), closing it when the next begins. Training has its own bar, with its metrics."""
+
+    def __init__(self, disable: bool) -> None:
+        self.disable = disable
+        self._phase: str | None = None
+        self._bar: Any = None
+
+    def __call__(self, phase: str, done: int, total: int | None) -> None:
+        if phase == TRAINING:
+            return
+        if phase != self._phase:
+            from tqdm import tqdm
+
+            self.close()
+            self._phase = phase
+            unit = UNITS.get(phase, "it")
+            self._bar = tqdm(total=total, desc=phase, unit=unit, dynamic_ncols=True,
+                             disable=self.disable)  # fmt: skip
+        if done != self._bar.n:
+            self._bar.update(done - self._bar.n)
+        if total is not None and done >= total:
+            # Closed now, so that its time is its own and not that of the step after it.
+            self.close()
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+        self._phase, self._bar = None, None
+
+
+def _phase_sink(args: argparse.Namespace, bars: PhaseBars) -> ProgressFn:
+    """Where the command reports its phases: its bars, and the launcher's file."""
+    if not args.progress_file:
+        return bars
+    from service.progress import PhaseFile
+
+    return tee(bars, throttled(PhaseFile(Path(args.progress_file))))
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -77,9 +123,15 @@ def _train(args: argparse.Namespace, failure: _FailureReport) -> int:
         run_dir = Path(args.run_dir or f"runs/{cfg.task}-{cfg.method}-s{cfg.seed}-{stamp}")
 
     workers = _worker_options(args)
-    trainer, resumed = start_run(
-        run_dir, cfg, resume=args.resume is not None, overrides=overrides, workers=workers
-    )
+    bars = PhaseBars(disable=args.no_progress)
+    on_phase = _phase_sink(args, bars)
+    try:
+        trainer, resumed = start_run(
+            run_dir, cfg, resume=args.resume is not None, overrides=overrides,
+            workers=workers, on_phase=on_phase,
+        )  # fmt: skip
+    finally:
+        bars.close()
     failure.run_started(trainer.run.failure_path)
     publisher = None
     try:
@@ -90,7 +142,7 @@ def _train(args: argparse.Namespace, failure: _FailureReport) -> int:
 
             # For the service, which shows a job's workers without joining its Zenoh session.
             publisher = StatusPublisher(trainer.collector, status_path(run_dir)).start()
-        return _train_with_progress(trainer, resumed, run_dir, quiet=args.no_progress)
+        return _train_with_progress(trainer, resumed, run_dir, args.no_progress, on_phase)
     finally:
         report = getattr(trainer.collector, "report", None)
         trainer.close()
@@ -139,7 +191,9 @@ def _print_fit_reports(cfg: TrainConfig, run_dir: Path) -> None:
         print(roa_report(json.loads(roa_path.read_text())).describe())
 
 
-def _train_with_progress(trainer: Trainer, resumed: bool, run_dir: Path, quiet: bool) -> int:
+def _train_with_progress(
+    trainer: Trainer, resumed: bool, run_dir: Path, quiet: bool, on_phase: ProgressFn
+) -> int:
     from tqdm import tqdm
 
     from clients.plotting import load_eval_curves, plot_safety, plot_success
@@ -168,6 +222,7 @@ def _train_with_progress(trainer: Trainer, resumed: bool, run_dir: Path, quiet: 
         report = getattr(trainer.collector, "report", None)
 
         def show(p: Progress) -> None:
+            on_phase(TRAINING, p.env_steps, p.total_steps)
             bar.update(p.env_steps - bar.n)
             success = "-" if p.last_success_rate is None else f"{p.last_success_rate:.2f}"
             workers = "" if report is None else f", {len(report().live_workers)} workers"
@@ -177,6 +232,7 @@ def _train_with_progress(trainer: Trainer, resumed: bool, run_dir: Path, quiet: 
             )
 
         trainer.on_progress = show
+        on_phase(TRAINING, trainer.counters.env_steps, cfg.steps)
         last = trainer.train()
     plot = plot_success(load_eval_curves([run_dir]), run_dir / "success.png")
     safety = plot_safety([run_dir], run_dir / "safety.png")
@@ -235,4 +291,6 @@ def add_commands(sub: Any) -> None:
     # For a launcher (the service's job runner), not for people: where the failure
     # record goes, a request refused before the run started included.
     train.add_argument("--failure-file", help=argparse.SUPPRESS)
+    # Likewise: where the phase of the run is kept while it runs (service.progress.PhaseFile).
+    train.add_argument("--progress-file", help=argparse.SUPPRESS)
     train.set_defaults(func=cmd_train)

@@ -17,6 +17,7 @@ import torch
 from agent.config import ConfigError, TrainConfig
 from agent.guidance import filter_of
 from agent.guide_q import GuideQ
+from agent.progress import ProgressFn, no_progress
 from agent.run_dir import RunDirectory, RunDirError
 from agent.training import Progress, Trainer
 from controllers.guides import Guide, Proficiency, resolve_guide
@@ -70,14 +71,19 @@ def resolve_resume(stored: TrainConfig, requested: dict[str, Any]) -> TrainConfi
 
 
 def _guide_q_for(
-    run: RunDirectory, cfg: TrainConfig, task: GymTask, shape: TaskShape, guide: Guide | None
+    run: RunDirectory,
+    cfg: TrainConfig,
+    task: GymTask,
+    shape: TaskShape,
+    guide: Guide | None,
+    on_phase: ProgressFn,
 ) -> GuideQ:
     """The run's own copy of Q^G, or one from the cache (fitted there if need be)."""
     path = run.path / "guide_q.pt"
     if path.exists():
         return GuideQ.from_state_dict(torch.load(path, weights_only=False), cfg, shape)
     assert guide is not None
-    guide_q, report = load_or_fit(cfg, task, shape, guide)
+    guide_q, report = load_or_fit(cfg, task, shape, guide, on_phase)
     torch.save(guide_q.state_dict(), path)
     (run.path / "guide_q.json").write_text(json.dumps(report.to_json(), indent=2))
     return guide_q
@@ -93,14 +99,14 @@ class SupervisorParts:
 
 
 def _supervisor_for(
-    run_path: Path | None, cfg: TrainConfig, task: GymTask, shape: TaskShape
+    run_path: Path | None, cfg: TrainConfig, task: GymTask, shape: TaskShape, on_phase: ProgressFn
 ) -> SupervisorParts:
     """The run's supervisor: the task's built-in guide, undegraded (the one the estimate
     is of), behind the run's own copy of the estimate or one from the cache."""
     sc = cfg.supervisor
     guide = resolve_guide(cfg.task)
     kind = estimator_kind(sc.estimator)
-    fitted = kind.load_or_fit(JobFitContext(cfg, task, shape, guide), sc, run_path)
+    fitted = kind.load_or_fit(JobFitContext(cfg, task, shape, guide, on_phase), sc, run_path)
     takeover = fitted.default_takeover_margin if sc.takeover_margin is None else sc.takeover_margin
     if takeover >= sc.release_margin:
         raise ConfigError(
@@ -161,9 +167,11 @@ def start_run(
     overrides: dict[str, Any] | None = None,
     on_progress: Callable[[Progress], None] | None = None,
     workers: WorkerOptions | None = None,
+    on_phase: ProgressFn = no_progress,
 ) -> tuple[Trainer, bool]:
     """Build the trainer of a new or resumed run. Nothing is written before every check
-    has passed, so a bad request leaves an existing run directory as it was.
+    has passed, so a bad request leaves an existing run directory as it was. The fits
+    before training (Q^G, the RoA estimate) report their phases to ``on_phase``.
 
     With ``workers``, episodes are collected by simulator workers over Zenoh (local
     processes, remote machines, or both); the results are those of local collection."""
@@ -185,7 +193,7 @@ def start_run(
     parts = None
     if cfg.supervisor.enabled:
         # Built before the run directory is written: a task without a model fails here.
-        parts = _supervisor_for(run.path if resume else None, cfg, task, info.shape)
+        parts = _supervisor_for(run.path if resume else None, cfg, task, info.shape, on_phase)
     if not resume:
         run = RunDirectory.create(run_dir, cfg)
     elif cfg != run.load_config():
@@ -193,7 +201,9 @@ def start_run(
     if parts is not None:
         parts.fitted.keep(run.path)
     supervisor = None if parts is None else parts.supervisor
-    guide_q = _guide_q_for(run, cfg, task, info.shape, guide) if cfg.uses_guide_q else None
+    guide_q = (
+        _guide_q_for(run, cfg, task, info.shape, guide, on_phase) if cfg.uses_guide_q else None
+    )
     # Started last, so that no check above can leave a collector process behind.
     collector = _collector_for(cfg, task, info, run, workers, supervisor)
     try:

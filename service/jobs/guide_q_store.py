@@ -21,6 +21,7 @@ import torch
 
 from agent.config import ExplorationConfig, TrainConfig
 from agent.guide_q import GuideQ, GuideQQuality, fit_guide_q, guide_q_quality, value_horizon
+from agent.progress import GUIDE_ROLLOUTS, MEASURING_QG, ProgressFn, no_progress
 from agent.rollout import episode_seeds, run_episode
 from controllers.guides import Guide
 from controllers.protocols import TaskShape
@@ -121,22 +122,30 @@ def cache_key(cfg: TrainConfig, guide: Guide) -> str:
     return hashlib.sha256(json.dumps(depends_on, sort_keys=True).encode()).hexdigest()[:20]
 
 
-def _gather(task: GymTask, guide: Guide, cfg: TrainConfig) -> list:
+def _gather(task: GymTask, guide: Guide, cfg: TrainConfig, on_progress: ProgressFn) -> list:
     g = cfg.guidance
     noise = ExplorationConfig(noise_std=g.qg_noise_std, random_eps=g.qg_random_eps)
     episodes: list = []
     steps = 0
+    on_progress(GUIDE_ROLLOUTS, 0, g.qg_collect_steps)
     while steps < g.qg_collect_steps:
         reset_seed, rng = episode_seeds(cfg.seed + QG_SEED_OFFSET, len(episodes))
         e = run_episode(task, guide, episode_id=len(episodes), reset_seed=reset_seed,
                         exploration=noise, rng=rng)  # fmt: skip
         episodes.append(e)
         steps += len(e)
+        # The last episode may run past the target: the bar stops at its end.
+        on_progress(GUIDE_ROLLOUTS, min(steps, g.qg_collect_steps), g.qg_collect_steps)
     return episodes
 
 
 def _quality(
-    task: GymTask, shape: TaskShape, guide: Guide, qg: GuideQ, cfg: TrainConfig
+    task: GymTask,
+    shape: TaskShape,
+    guide: Guide,
+    qg: GuideQ,
+    cfg: TrainConfig,
+    on_progress: ProgressFn = no_progress,
 ) -> dict[str, Any]:
     """The guide's test success, and V^G(s0) against its return over the horizon Q^G
     predicts: the report's ``guide_test_success``, ``v0_horizon`` and ``quality``.
@@ -147,15 +156,25 @@ def _quality(
     -18 per unsolved pair (gamma 0.98, Fetch's 50 steps) that Q^G does not have.
     """
     seeds = fixed_test_seeds(cfg.schedule.test_set_size)
-    test = [run_episode(task, guide, episode_id=-1 - i, reset_seed=s) for i, s in enumerate(seeds)]
     limit = task.env.spec.max_episode_steps if task.env.spec is not None else None
     bound = max(map(abs, shape.reward_range)) if shape.reward_range else 1.0
     horizon = value_horizon(cfg.td3.gamma, bound or 1.0)
+    runs_past_limit = limit is not None and limit < horizon
+    episodes = len(seeds) * (2 if runs_past_limit else 1)
+    on_progress(MEASURING_QG, 0, episodes)
+
+    def measured(on: GymTask, offset: int) -> list:
+        out = []
+        for i, s in enumerate(seeds):
+            out.append(run_episode(on, guide, episode_id=-1 - i, reset_seed=s))
+            on_progress(MEASURING_QG, offset + i + 1, episodes)
+        return out
+
+    test = measured(task, 0)
     long = test  # no time limit, or one past the horizon: the test episodes are long enough
-    if limit is not None and limit < horizon:
+    if runs_past_limit:
         long_task = GymTask(cfg.task, max_episode_steps=horizon)
-        long = [run_episode(long_task, guide, episode_id=-1 - i, reset_seed=s)
-                for i, s in enumerate(seeds)]  # fmt: skip
+        long = measured(long_task, len(seeds))
         long_task.env.close()
     quality = guide_q_quality(qg, guide, long, cfg.td3.gamma)
     return {
@@ -173,25 +192,33 @@ def _store(path: Path, qg: GuideQ, report: GuideQReport) -> None:
 
 
 def load_or_fit(
-    cfg: TrainConfig, task: GymTask, shape: TaskShape, guide: Guide
+    cfg: TrainConfig,
+    task: GymTask,
+    shape: TaskShape,
+    guide: Guide,
+    on_progress: ProgressFn = no_progress,
 ) -> tuple[GuideQ, GuideQReport]:
     """Q^G for this job and a report of what it cost and how good it is (a run keeps it
-    as ``guide_q.json``)."""
+    as ``guide_q.json``). ``on_progress`` hears of each phase of a fit: the guide's
+    rollouts, the gradient steps, the quality measurement."""
     path = cache_dir() / f"{cache_key(cfg, guide)}.pt"
     if path.exists():
         stored = torch.load(path, weights_only=False)
         qg = GuideQ.from_state_dict(stored["guide_q"], cfg, shape)
         report = GuideQReport.from_json(stored["report"])
         if "v0_horizon" not in stored["report"]:  # stored before the returns ran past the limit
-            report = replace(report, **_quality(task, shape, guide, qg, cfg))
+            report = replace(report, **_quality(task, shape, guide, qg, cfg, on_progress))
             _store(path, qg, report)
         return qg, replace(report, cache="hit", cache_path=str(path))
     started = time.perf_counter()
-    episodes = _gather(task, guide, cfg)
+    episodes = _gather(task, guide, cfg, on_progress)
     gathered = time.perf_counter()
-    qg, losses = fit_guide_q(cfg, shape, guide, episodes, cfg.guidance.qg_gradient_steps, cfg.seed)
+    g = cfg.guidance
+    qg, losses = fit_guide_q(
+        cfg, shape, guide, episodes, g.qg_gradient_steps, cfg.seed, on_progress
+    )
     fitted = time.perf_counter()
-    quality = _quality(task, shape, guide, qg, cfg)
+    quality = _quality(task, shape, guide, qg, cfg, on_progress)
     report = GuideQReport(
         env_steps=int(sum(len(e) for e in episodes)),
         gather_seconds=round(gathered - started, 1),

@@ -17,6 +17,7 @@ import torch
 
 from agent.config import TrainConfig
 from agent.guide_q import GuideQ
+from agent.progress import ROA_CALIBRATION, ProgressFn, no_progress
 from agent.rollout import episode_seeds, run_episode
 from agent.supervisor_config import ModelSupervisorConfig
 from controllers.guides import Guide
@@ -66,13 +67,21 @@ class PerturbThenGuide:
 
 
 def perturbed_states(
-    task: GymTask, guide: Actor, seed: int, episodes: int, perturb_steps: int, first: int = 0
+    task: GymTask,
+    guide: Actor,
+    seed: int,
+    episodes: int,
+    perturb_steps: int,
+    first: int = 0,
+    on_progress: ProgressFn = no_progress,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(obs, goal, recovered)``, one state per episode ``first .. first + episodes - 1``:
     each guide rollout starts with up to ``perturb_steps`` random actions, and the state
     at the handover is labelled recovered when the episode ends in success without
-    entering the unsafe set from there on. Episode ``i`` depends on ``seed`` and ``i`` only."""
+    entering the unsafe set from there on. Episode ``i`` depends on ``seed`` and ``i`` only.
+    ``on_progress`` hears of each episode (``ROA_CALIBRATION``)."""
     states, goals, labels = [], [], []
+    on_progress(ROA_CALIBRATION, 0, episodes)
     for i in range(first, first + episodes):
         reset_seed, rng = episode_seeds(seed + CALIBRATION_SEED_OFFSET, i)
         k = int(rng.integers(0, perturb_steps + 1))
@@ -81,17 +90,20 @@ def perturbed_states(
         states.append(e.obs[k])
         goals.append(e.desired_goal[k])
         labels.append(e.success == 1.0 and not e.unsafe[k:].any())
+        on_progress(ROA_CALIBRATION, i - first + 1, episodes)
     return np.stack(states), np.stack(goals), np.array(labels, bool)
 
 
 @dataclass(frozen=True)
 class JobFitContext:
-    """A job's ``FitContext``: its task, seed and Q^G settings, and the built-in guide."""
+    """A job's ``FitContext``: its task, seed and Q^G settings, the built-in guide, and
+    where the fit's progress goes."""
 
     cfg: TrainConfig
     task: GymTask
     shape: TaskShape
     guide: Guide
+    progress: ProgressFn = no_progress
 
     @property
     def env_id(self) -> str:
@@ -108,13 +120,16 @@ class JobFitContext:
     def labelled_states(
         self, episodes: int, perturb_steps: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        return perturbed_states(self.task, self.guide, self.cfg.seed, episodes, perturb_steps)
+        return perturbed_states(
+            self.task, self.guide, self.cfg.seed, episodes, perturb_steps,
+            on_progress=self.progress,
+        )  # fmt: skip
 
     def guide_value(self, run_copy: Path | None) -> GuideQ:
         if run_copy is not None and run_copy.exists():
             stored = torch.load(run_copy, weights_only=False)
             return GuideQ.from_state_dict(stored, self.cfg, self.shape)
-        guide_q, _ = load_or_fit(self.cfg, self.task, self.shape, self.guide)
+        guide_q, _ = load_or_fit(self.cfg, self.task, self.shape, self.guide, self.progress)
         return guide_q
 
     def guide_value_key(self) -> str:

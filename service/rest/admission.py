@@ -1,6 +1,6 @@
 """What a job must pass before it is stored: what ``shepherd train`` would refuse before
 training (an unknown task, a guide that does not resolve), and the service's own rule on
-which modules a guide may be imported from."""
+which modules a task or a guide may be imported from."""
 
 from __future__ import annotations
 
@@ -10,28 +10,55 @@ from functools import cache
 from agent.config import TrainConfig
 from agent.guidance import filter_of
 from controllers.guides import GuideError, Proficiency, resolve_guide
+from controllers.registry import split_task_id
 from controllers.tasks import GymTask, UnknownTaskError
 from service.rest.errors import Problem
 
 
 @cache
 def _known_task(env_id: str) -> None:
-    # Raises UnknownTaskError naming close matches, or what makes the task untrainable;
-    # cached once good, so a task's environment is built once per service.
-    GymTask(env_id).env.close()
+    # Raises UnknownTaskError naming close matches, or what makes the task untrainable
+    # (info() checks what only resets and steps show); cached once good, so a task's
+    # environment is built once per service.
+    task = GymTask(env_id)
+    try:
+        task.info()
+    finally:
+        task.env.close()
+
+
+def module_allowed(module: str, allowed: Sequence[str]) -> bool:
+    """Whether ``module`` is one of ``allowed`` or inside one."""
+    return any(module == name or module.startswith(name + ".") for name in allowed)
 
 
 def guide_module_allowed(guide: str, allowed: Sequence[str]) -> bool:
     """Whether the module of ``package.module:name`` is one of ``allowed`` or inside one."""
-    module = guide.partition(":")[0]
-    return any(module == name or module.startswith(name + ".") for name in allowed)
+    return module_allowed(guide.partition(":")[0], allowed)
 
 
-def check_runnable(cfg: TrainConfig, guide_modules: Sequence[str] = ()) -> None:
+def check_task_module(task: str, task_modules: Sequence[str]) -> None:
+    """A task named by import path (``package.module:EnvId-v0``) is imported only from
+    ``task_modules``."""
+    module, _ = split_task_id(task)
+    if module is not None and not module_allowed(module, task_modules):
+        allowed = ", ".join(task_modules) or "none"
+        raise Problem(
+            422,
+            f"task: '{task}' is not in a module this service imports tasks from (allowed: "
+            f"{allowed}; the setting task_modules: start it with shepherd serve --task-module "
+            "PACKAGE)",
+        )
+
+
+def check_runnable(
+    cfg: TrainConfig, guide_modules: Sequence[str] = (), task_modules: Sequence[str] = ()
+) -> None:
     """What ``shepherd train`` would refuse before training: an unknown task, a guide that
-    does not resolve. Raised here, the job is never stored. A guide named by import path
-    is imported only from ``guide_modules``: the import runs that module's code in the
-    service, with the service's rights."""
+    does not resolve. Raised here, the job is never stored. A task or a guide named by
+    import path is imported only from ``task_modules`` or ``guide_modules``: the import
+    runs that module's code in the service, with the service's rights."""
+    check_task_module(cfg.task, task_modules)
     try:
         _known_task(cfg.task)
     except UnknownTaskError as exc:

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from agent.progress import ROA_FIT
 from agent.supervisor_config import ClassifierSupervisorConfig, SupervisorConfig
 from controllers.guides import Guide
 from supervisor.classifier import (
@@ -135,12 +136,14 @@ def calibrate_classifier(
     order = np.random.default_rng([ctx.seed, CALIBRATION_SEED_OFFSET]).permutation(len(labels))
     n_eval = round(EVALUATION_SHARE * len(labels))
     held, train = order[:n_eval], order[n_eval:]
+    ctx.progress(ROA_FIT, 0, 1)
     try:
         estimate, fit = fit_classifier(obs[train], goal[train], labels[train],
                                        precision=sc.value_precision, seed=ctx.seed,
                                        settings=classifier_settings(sc))  # fmt: skip
     except ValueError as exc:
         raise EstimateError(f"classifier estimate for {ctx.env_id}: {exc}") from None
+    ctx.progress(ROA_FIT, 1, 1)
     report = ClassifierReport(
         calibration=fit.calibration,
         fit_states=fit.fit_states,

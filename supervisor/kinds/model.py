@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from agent.progress import ROA_CALIBRATION, ROA_FIT, ProgressFn, no_progress
 from agent.supervisor_config import ModelSupervisorConfig, SupervisorConfig
 from controllers.guides import Guide
 from supervisor.estimate import LevelSetEstimate, RoAEstimate
@@ -60,9 +61,10 @@ def cache_key(env_id: str, fingerprint: str, settings: LyapunovSettings) -> str:
 
 
 def load_or_estimate(
-    env_id: str, cfg: ModelSupervisorConfig, cache: Folder
+    env_id: str, cfg: ModelSupervisorConfig, cache: Folder, on_progress: ProgressFn = no_progress
 ) -> tuple[LevelSetEstimate, LevelSetReport]:
-    """The task's certified level set and its report, from ``cache`` or estimated there."""
+    """The task's certified level set and its report, from ``cache`` or estimated there
+    (one ``ROA_CALIBRATION`` fit for ``on_progress``)."""
     from supervisor.models import model_problem
 
     problem = model_problem(env_id)  # NoModelError for tasks without a model
@@ -73,16 +75,23 @@ def load_or_estimate(
     if stored is not None:
         report = LevelSetReport.from_json({**stored["report"], "cache": "hit", "cache_path": path})
         return LevelSetEstimate.from_json(stored["estimate"]), report
+    on_progress(ROA_CALIBRATION, 0, 1)
     estimate, fit = estimate_level_set(problem, settings)
+    on_progress(ROA_CALIBRATION, 1, 1)
     cache.write_json(name, {"estimate": estimate.to_json(), "report": asdict(fit)})
     return estimate, LevelSetReport(fit, "miss", path)
 
 
 def load_or_measure_predicted(
-    env_id: str, cfg: ModelSupervisorConfig, level_set: LevelSetEstimate, cache: Folder
+    env_id: str,
+    cfg: ModelSupervisorConfig,
+    level_set: LevelSetEstimate,
+    cache: Folder,
+    on_progress: ProgressFn = no_progress,
 ) -> tuple[PredictedLevelSet, LookaheadReport]:
     """The level set looked ahead ``cfg.lookahead`` steps, and its report against the
-    simulator (``measure_predicted``), cached beside the level set it extends."""
+    simulator (``measure_predicted``, one ``ROA_FIT`` for ``on_progress``), cached beside
+    the level set it extends."""
     from supervisor.models import model_problem
 
     problem = model_problem(env_id)
@@ -92,7 +101,9 @@ def load_or_measure_predicted(
     stored = cache.read_json(name)
     if stored is not None:
         return predicted, LookaheadReport.from_json({**stored, "cache": "hit"})
+    on_progress(ROA_FIT, 0, 1)
     measured = measure_predicted(problem, predicted, samples=cfg.conservatism_samples)
+    on_progress(ROA_FIT, 1, 1)
     cache.write_json(name, measured)
     return predicted, LookaheadReport.from_json({**measured, "cache": "miss"})
 
@@ -108,7 +119,9 @@ class ModelKind:
         assert isinstance(settings, ModelSupervisorConfig)
         record = stored_record(run_dir)
         if record is None:
-            level_set, level_report = load_or_estimate(ctx.env_id, settings, ctx.cache)
+            level_set, level_report = load_or_estimate(
+                ctx.env_id, settings, ctx.cache, ctx.progress
+            )
             report = ModelReport(level_set.to_json(), level_report)
         else:
             report = ModelReport.from_json(record)
@@ -124,7 +137,7 @@ class ModelKind:
             estimate = PredictedLevelSet.of(model_problem(ctx.env_id), estimate, settings.lookahead)
         else:
             estimate, lookahead = load_or_measure_predicted(
-                ctx.env_id, settings, estimate, ctx.cache
+                ctx.env_id, settings, estimate, ctx.cache, ctx.progress
             )
             report = ModelReport(report.estimate, report.level_set, lookahead)
         # The level set's certified margin is of the level set alone, judged by the state.

@@ -20,6 +20,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from agent.progress import ProgressFn
 from agent.supervisor_config import SupervisorConfig, register_supervisor_settings
 from controllers.guides import Guide
 from controllers.registry import unsafe_predicates
@@ -95,6 +96,12 @@ class FitContext(Protocol):
         ...
 
     def keep_guide_value(self, value: Any, path: Path) -> None: ...
+
+    @property
+    def progress(self) -> ProgressFn:
+        """Where a fit reports its phases (``agent.progress``): ``labelled_states`` and
+        ``guide_value`` report their own; an estimator reports the fits it runs itself."""
+        ...
 
 
 @dataclass(frozen=True)
