@@ -74,9 +74,11 @@ def _supervisor(loaded: LoadedPolicy, task: GymTask, wanted: bool | None) -> Sup
             f"--supervisor on: '{loaded.run_dir}' was trained without the supervisor and "
             "holds no fitted estimate"
         )
+    from agent.progress import no_progress
     from service.jobs.compose import _supervisor_for
 
-    return _supervisor_for(loaded.run_dir, cfg, task, task.info().shape).supervisor
+    # The run's stored estimate is read back, so there is no fit to show progress of.
+    return _supervisor_for(loaded.run_dir, cfg, task, task.info().shape, no_progress).supervisor
 
 
 def _episodes_wanted(loaded: LoadedPolicy, episodes: int | None) -> int:

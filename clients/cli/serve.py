@@ -23,6 +23,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         "port": args.port,
         "open_reads": args.open_reads,
         "guide_modules": tuple(args.guide_module),
+        "task_modules": tuple(args.task_module),
         "workers": args.workers,
         "worker_listen": tuple(args.worker_listen),
     }
@@ -78,6 +79,14 @@ def add_commands(sub: Any) -> None:
         metavar="PACKAGE",
         help="jobs may name guides by import path from this package or module (repeatable; "
         "default none: the import runs its code in the service)",
+    )
+    serve.add_argument(
+        "--task-module",
+        action="append",
+        default=[],
+        metavar="PACKAGE",
+        help="jobs may name tasks by import path (PACKAGE.module:EnvId-v0) from this package "
+        "or module (repeatable; default none: the import runs its code in the service)",
     )
     serve.add_argument(
         "--token-file",

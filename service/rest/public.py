@@ -24,8 +24,9 @@ def metrics_rows(request: Request, job_id: str) -> list[dict[str, Any]]:
 
 def public(request: Request, job: Job) -> JobPublic:
     rows = metrics_rows(request, job.id)
+    runner = request.app.state.runner
     progress = progress_of(
-        rows, int(job.spec["steps"]), request.app.state.runner.live_workers(job.id)
+        rows, int(job.spec["steps"]), runner.live_workers(job.id), runner.phase(job.id)
     )
     return JobPublic(
         id=job.id,
