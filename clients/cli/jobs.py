@@ -102,8 +102,7 @@ def _watch(client: Any, job_id: str | None) -> int:
             jobs = [client.job(i) for i in ids]
             for j in jobs:
                 p = j["progress"]
-                success = "" if p["success_rate"] is None else f" success {p['success_rate']:.2f}"
-                bars.update(ids[j["id"]], completed=p["env_steps"], state=j["status"] + success)
+                bars.update(ids[j["id"]], completed=p["env_steps"], state=_watch_state(j))
             if all(j["status"] not in ACTIVE for j in jobs):
                 break
             time.sleep(1.0)
@@ -112,9 +111,26 @@ def _watch(client: Any, job_id: str | None) -> int:
     return 1 if any(j["status"] == "failed" for j in jobs) else 0
 
 
+def _watch_state(job: dict[str, Any]) -> str:
+    """The status, and the phase before training (a Q^G fit, an RoA calibration) or the
+    latest test success."""
+    p = job["progress"]
+    state = job["status"]
+    if p.get("phase") not in (None, "training"):
+        of = "" if p.get("phase_total") is None else f"/{p['phase_total']}"
+        state += f" {p['phase']} {p.get('phase_done') or 0}{of}"
+    elif p["success_rate"] is not None:
+        state += f" success {p['success_rate']:.2f}"
+    return state
+
+
 ACTIVE = ("queued", "running", "stopping")
 STATUSES = ("queued", "running", "stopping", "succeeded", "failed", "stopped")
 DETAIL_KEYS = (
+    "phase",
+    "phase_done",
+    "phase_total",
+    "phase_eta_seconds",
     "steps_per_second",
     "eta_seconds",
     "success_rate_at",
