@@ -46,7 +46,9 @@ class SupervisorConfig(BaseModel):
         "for tasks without one, the guide's value V^G = Q^G(s, a_G) above a threshold "
         "calibrated on guide rollouts from perturbed states (Q^G fitted as for qfilter). "
         "'classifier': for tasks without one, P(guide recovers | s, g) from a small MLP "
-        "fitted on such rollouts, above a threshold chosen the same way.",
+        "fitted on such rollouts, above a threshold chosen the same way. 'risk': a learned "
+        "critic Q_risk(s, a) of the chance that doing the learner's action and then "
+        "following the guide ends unsafe; the guide takes over when it exceeds eps.",
     )
     takeover_margin: float | None = Field(
         None,
@@ -210,6 +212,81 @@ class ClassifierSupervisorConfig(PerturbedRolloutsConfig):
     def _widths_positive(self) -> ClassifierSupervisorConfig:
         if any(w <= 0 for w in self.classifier_hidden):
             raise ValueError("classifier_hidden: every layer width must be positive")
+        return self
+
+
+@register_supervisor_settings
+class RiskSupervisorConfig(SupervisorConfig):
+    """'risk': Q_risk(s, a), the discounted probability that an unsafe predicate fires when
+    doing a and then following the guide, fitted by policy evaluation of the guide on
+    perturbed guide rollouts and updated online from every training transition (Recovery
+    RL, Thananjeyan et al. 2021). The guide takes over when Q_risk(s, a) > eps."""
+
+    estimator: Literal["risk"] = "risk"
+    risk_collect_steps: int = Field(
+        10_000,
+        ge=100,
+        description="'risk': env steps of perturbed guide rollouts to fit the critic on (one "
+        "to three minutes on a Fetch task on this project's two busy cores). Each rollout is "
+        "the guide, with random, noisy or held random actions for up to risk_perturb_steps "
+        "steps from a random step up to risk_perturb_start, so that the violations bad "
+        "actions cause are in the data.",
+    )
+    risk_gradient_steps: int = Field(
+        3_000, ge=0, description="'risk': gradient steps of the critic's first fit."
+    )
+    risk_eval_episodes: int = Field(
+        100,
+        ge=10,
+        description="'risk': held-out perturbed rollouts that eps is chosen on, by the "
+        "precision and recall of Q_risk(s, a) > eps against the violations that followed.",
+    )
+    risk_perturb_steps: int = Field(
+        20, ge=1, description="'risk': the longest perturbation of a rollout (steps)."
+    )
+    risk_perturb_start: int = Field(
+        40, ge=0, description="'risk': the latest step a rollout's perturbation starts at."
+    )
+    risk_noise_std: float = Field(
+        0.5,
+        ge=0.0,
+        description="'risk': the std of the Gaussian noise on the guide's action (a third of "
+        "the perturbations) and on a held random action (another third); the last third act "
+        "uniformly at random.",
+    )
+    risk_gamma: float = Field(
+        0.9, gt=0.0, lt=1.0, description="'risk': the discount of the risk (gamma_risk)."
+    )
+    risk_hidden: tuple[int, ...] = Field(
+        (128, 128), min_length=1, description="'risk': hidden widths of both heads' MLPs."
+    )
+    risk_batch_size: int = Field(256, ge=1, description="'risk': minibatch size.")
+    risk_recall: float | None = Field(
+        None,
+        gt=0.0,
+        le=1.0,
+        description="'risk': None: eps with the best F-score on the held-out rollouts; a "
+        "share: the largest eps that flags at least that share of their violations.",
+    )
+    risk_online_steps: int = Field(
+        100,
+        ge=0,
+        description="'risk': gradient steps of the critic per training round, on its buffer "
+        "of the fit rollouts and every training transition (0: no online updates). They "
+        "reach the supervisor of a run that collects in its own process; simulator workers "
+        "and an overlapped collector judge with the first fit's weights.",
+    )
+    risk_buffer: int = Field(
+        200_000, ge=1000, description="'risk': transitions the online buffer keeps."
+    )
+
+    def judges_action_by_default(self) -> bool:
+        return True
+
+    @model_validator(mode="after")
+    def _risk_widths_positive(self) -> RiskSupervisorConfig:
+        if any(w <= 0 for w in self.risk_hidden):
+            raise ValueError("risk_hidden: every layer width must be positive")
         return self
 
 

@@ -12,7 +12,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -48,6 +48,20 @@ class PendingEpisodes(Protocol):
     def result(self) -> list[Episode]:
         """Block until the episodes are here (collectors bound every wait)."""
         ...
+
+
+@runtime_checkable
+class LearnsOnline(Protocol):
+    """A supervisor's estimate that learns from the run's own episodes (the risk critic):
+    called after each round's updates, checkpointed with the run."""
+
+    def update_online(self, episodes: list[Episode], env_steps: int) -> dict[str, float]:
+        """Learn from the round's training episodes; metrics for the round's row."""
+        ...
+
+    def online_state(self) -> dict[str, Any]: ...
+
+    def load_online_state(self, state: dict[str, Any]) -> None: ...
 
 
 class Collector(Protocol):
@@ -159,8 +173,11 @@ class Trainer:
         on_progress: Callable[[Progress], None] | None = None,
         guide: Actor | None = None,
         guide_q: GuideQ | None = None,
+        online: LearnsOnline | None = None,
     ) -> None:
         self.cfg = cfg
+        self.online = online
+        """The supervisor's estimate, where it learns from the run's episodes."""
         self.collector = collector
         self.run = run
         self.on_progress = on_progress
@@ -185,6 +202,8 @@ class Trainer:
             raise RunDirError(
                 f"checkpoint in '{self.run.path}' does not fit this run: {exc}"
             ) from None
+        if self.online is not None and "online" in state:
+            self.online.load_online_state(state["online"])
         self.counters = Counters(**state["counters"])
         self.last_success = state.get("last_success")
         in_flight = state.get("in_flight")
@@ -198,14 +217,15 @@ class Trainer:
 
     def checkpoint(self) -> None:
         started = time.perf_counter()
-        self.run.save_checkpoint(
-            {
-                "learner": self.learner.state_dict(),
-                "counters": vars(self.counters).copy(),
-                "last_success": self.last_success,
-                "in_flight": None if self.in_flight is None else self.in_flight.to_arrays(),
-            }
-        )
+        state = {
+            "learner": self.learner.state_dict(),
+            "counters": vars(self.counters).copy(),
+            "last_success": self.last_success,
+            "in_flight": None if self.in_flight is None else self.in_flight.to_arrays(),
+        }
+        if self.online is not None:
+            state["online"] = self.online.online_state()
+        self.run.save_checkpoint(state)
         self.counters.wall_time += time.perf_counter() - started
 
     def train(self) -> dict[str, Any] | None:
@@ -299,6 +319,9 @@ class Trainer:
         started = time.perf_counter()
         losses = self.learner.train(gradient_steps, c.env_steps)
         train_seconds = time.perf_counter() - started
+        # After the learner's updates: the estimate judges the next round with what it
+        # learnt from this one.
+        online = {} if self.online is None else self.online.update_online(episodes, c.env_steps)
         successes = [e.success for e in episodes if not math.isnan(e.success)]
         return {
             "kind": "train",
@@ -313,6 +336,7 @@ class Trainer:
             "buffer_size": self.learner.buffer.size,
             **supervision_stats(episodes),
             **losses,
+            **online,
         }
 
     def close(self) -> None:

@@ -18,7 +18,7 @@ from agent.config import ConfigError, TrainConfig
 from agent.guidance import filter_of
 from agent.guide_q import GuideQ
 from agent.run_dir import RunDirectory, RunDirError
-from agent.training import Progress, Trainer
+from agent.training import LearnsOnline, Progress, Trainer
 from controllers.guides import Guide, Proficiency, resolve_guide
 from controllers.protocols import TaskShape
 from controllers.tasks import GymTask
@@ -196,8 +196,13 @@ def start_run(
     guide_q = _guide_q_for(run, cfg, task, info.shape, guide) if cfg.uses_guide_q else None
     # Started last, so that no check above can leave a collector process behind.
     collector = _collector_for(cfg, task, info, run, workers, supervisor)
+    online = None
+    if parts is not None and isinstance(parts.fitted.estimate, LearnsOnline):
+        # Updated weights reach the supervisor of this process only: simulator workers
+        # and an overlapped collector judge with the estimate they were sent at the start.
+        online = parts.fitted.estimate if workers is None and not cfg.schedule.overlap else None
     try:
-        trainer = Trainer(cfg, info.shape, collector, run, on_progress, guide, guide_q)
+        trainer = Trainer(cfg, info.shape, collector, run, on_progress, guide, guide_q, online)
         resumed = trainer.resume() if resume else False
     except BaseException:
         collector.close()

@@ -12,9 +12,10 @@ from supervisor.kinds.registry import (
     register_estimator,
     roa_report,
 )
+from supervisor.kinds.risk import RISK
 from supervisor.kinds.value import VALUE
 
-for _kind in (MODEL, VALUE, CLASSIFIER):
+for _kind in (MODEL, VALUE, CLASSIFIER, RISK):
     register_estimator(_kind)
 
 __all__ = [
