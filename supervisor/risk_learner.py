@@ -182,13 +182,21 @@ class RiskLearner:
 def fit_risk(
     data: Transitions, guide: Actor, settings: RiskSettings, gradient_steps: int, seed: int
 ) -> tuple[RiskLearner, list[float]]:
-    """Policy evaluation of ``guide`` for the cost on ``data``; the learner and its losses."""
-    torch.manual_seed(seed)
-    rng = np.random.default_rng([seed, ONLINE_SEED])
-    learner = RiskLearner.for_data(data, settings)
-    buffer = RiskBuffer(len(data), data.obs.shape[1], data.goal.shape[1], data.action.shape[1])
-    buffer.add(data)
-    return learner, learner.train(buffer, guide, gradient_steps, rng)
+    """Policy evaluation of ``guide`` for the cost on ``data``; the learner and its losses.
+
+    On one thread: for networks this small a second one only waits on the first (on this
+    project's two busy cores, 200 steps took 48 s with two threads, 3.4 s with one)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        torch.manual_seed(seed)
+        rng = np.random.default_rng([seed, ONLINE_SEED])
+        learner = RiskLearner.for_data(data, settings)
+        buffer = RiskBuffer(len(data), *(a.shape[1] for a in (data.obs, data.goal, data.action)))
+        buffer.add(data)
+        return learner, learner.train(buffer, guide, gradient_steps, rng)
+    finally:
+        torch.set_num_threads(threads)
 
 
 class OnlineRisk:
