@@ -15,6 +15,7 @@ from typing import Any
 import torch
 
 from agent.config import ConfigError, TrainConfig
+from agent.episode import Episode
 from agent.guidance import filter_of
 from agent.guide_q import GuideQ
 from agent.run_dir import RunDirectory, RunDirError
@@ -153,6 +154,46 @@ def _collector_for(
     )
 
 
+@dataclass
+class PublishedOnline:
+    """An estimate that learns online, on simulator workers: after each update (and a
+    resume) its new description goes to the collector, which sends it with the next
+    rounds, as it sends a new policy."""
+
+    estimate: LearnsOnline
+    supervisor: GuideSupervisor
+    collector: ZenohCollector
+    env_id: str
+
+    def update_online(self, episodes: list[Episode], env_steps: int) -> dict[str, float]:
+        row = self.estimate.update_online(episodes, env_steps)
+        self.collector.update_supervisor(spec_of(self.supervisor, self.env_id))
+        return row
+
+    def online_state(self) -> dict[str, Any]:
+        return self.estimate.online_state()
+
+    def load_online_state(self, state: dict[str, Any]) -> None:
+        self.estimate.load_online_state(state)
+        self.collector.update_supervisor(spec_of(self.supervisor, self.env_id))
+
+
+def _online_for(
+    parts: SupervisorParts | None,
+    collector: LocalCollector | ProcessCollector | ZenohCollector,
+    env_id: str,
+) -> LearnsOnline | None:
+    """The run's estimate where it learns online and its updates reach the supervisor: in
+    this process, or on workers by the rounds' descriptions. An overlapped collector's
+    child judges with the estimate it was given at its start: no updates."""
+    estimate = None if parts is None else parts.fitted.estimate
+    if parts is None or not isinstance(estimate, LearnsOnline):
+        return None
+    if isinstance(collector, ZenohCollector):
+        return PublishedOnline(estimate, parts.supervisor, collector, env_id)
+    return estimate if isinstance(collector, LocalCollector) else None
+
+
 def start_run(
     run_dir: Path,
     cfg: TrainConfig | None = None,
@@ -196,11 +237,7 @@ def start_run(
     guide_q = _guide_q_for(run, cfg, task, info.shape, guide) if cfg.uses_guide_q else None
     # Started last, so that no check above can leave a collector process behind.
     collector = _collector_for(cfg, task, info, run, workers, supervisor)
-    online = None
-    if parts is not None and isinstance(parts.fitted.estimate, LearnsOnline):
-        # Updated weights reach the supervisor of this process only: simulator workers
-        # and an overlapped collector judge with the estimate they were sent at the start.
-        online = parts.fitted.estimate if workers is None and not cfg.schedule.overlap else None
+    online = _online_for(parts, collector, cfg.task)
     try:
         trainer = Trainer(cfg, info.shape, collector, run, on_progress, guide, guide_q, online)
         resumed = trainer.resume() if resume else False

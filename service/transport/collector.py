@@ -166,6 +166,7 @@ class ZenohCollector:
         self.pool = WorkerPool(
             self.token_file, endpoints, options.lease_s, self.work_dir, options.local
         )
+        self._supervisor: SupervisorSpec | None = None  # None: the job's, in the link's terms
         self._tickets: dict[int, _Ticket] = {}
         self._next_request = 0
         self._lock = threading.Lock()
@@ -254,7 +255,12 @@ class ZenohCollector:
             self._next_request += 1
             return self._next_request
 
+    def update_supervisor(self, spec: SupervisorSpec) -> None:
+        """The supervisor of the rounds asked for from now on (an estimate updated online)."""
+        self._supervisor = spec
+
     def _post(self, round_: Round) -> _Ticket:
+        round_.supervisor = self._supervisor  # sent with each worker's first assignment of it
         ticket = _Ticket(round_)
         with self._lock:
             self._tickets[round_.request_id] = ticket

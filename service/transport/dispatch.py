@@ -24,6 +24,7 @@ import bisect
 from collections import Counter, deque
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from functools import cached_property
 
 from agent.episode import Episode
 from agent.policy import PolicySnapshot
@@ -37,6 +38,7 @@ from service.transport.messages import (
     Message,
     policy_digest,
 )
+from service.transport.supervisor_spec import SupervisorSpec
 from service.transport.wire import ProtocolError
 from service.transport.worker_status import WorkerSummary
 
@@ -57,6 +59,12 @@ class Round:
     in_flight: dict[int, str] = field(default_factory=dict)
     received: dict[int, Episode] = field(default_factory=dict)
     steps_received: int = 0
+    supervisor: SupervisorSpec | None = None
+    """Its episodes' supervisor where it is not the job's (an estimate learning online)."""
+
+    @cached_property
+    def supervisor_digest(self) -> str | None:
+        return None if self.supervisor is None else self.supervisor.digest()
 
     def issue(self, mean_len: float) -> None:
         """New training ids, as many as the round still needs by the mean episode length."""
@@ -418,7 +426,8 @@ class Dispatcher:
             worker.last_progress = now  # its stall clock starts with its work
         with_policy = round_.digest not in worker.digests
         supervised = round_.kind == "train" or self.supervise_evaluation
-        supervisor_digest = self.supervisor_digest if supervised else None
+        own = round_.supervisor_digest or self.supervisor_digest
+        supervisor_digest = own if supervised else None
         with_supervisor = (
             supervisor_digest is not None and supervisor_digest not in worker.supervisors
         )

@@ -60,7 +60,7 @@ class JobTerms:
             policy=round_.policy if d.with_policy else None,
             lease_s=self.lease_s,
             supervisor_digest=d.supervisor_digest,
-            supervisor=self.supervisor if d.with_supervisor else None,
+            supervisor=(round_.supervisor or self.supervisor) if d.with_supervisor else None,
         )
 
 

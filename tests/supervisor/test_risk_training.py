@@ -83,6 +83,36 @@ def test_a_risk_supervised_run_updates_its_critic_online_and_resumes_from_its_ow
     assert rows(run, "train")[-1]["risk_buffer_costs"] >= train_rows[-1]["risk_buffer_costs"]
 
 
+TIMING = {"wall_time", "steps_per_second", "train_seconds", "risk_seconds"}
+
+
+def learning_rows(run: Path) -> list[dict]:
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
+
+
+def test_a_risk_run_on_a_worker_equals_the_local_run(tmp_path: Path) -> None:
+    """The online updates reach the worker with the rounds after them: every metric of a
+    run on one worker equals the local run's (the critic's losses and risks included)."""
+    settings = {**SMALL_FIT, "schedule.train_every": 100, "schedule.learning_starts": 100,
+                "schedule.gradient_steps": 20, "schedule.test_set_size": 3,
+                "td3.hidden": "[16]", "td3.batch_size": 32}  # fmt: skip
+    argv = ["train", "--task", TASK, "--supervisor", "on", "--steps", "300",
+            "--eval-every", "300", "--no-progress"]  # fmt: skip
+    for key, value in settings.items():
+        if key != "supervisor.enabled":
+            text = json.dumps(value) if isinstance(value, list) else str(value)
+            argv += ["--set", f"{key}={text}"]
+    assert main([*argv, "--run-dir", str(tmp_path / "local")]) == 0
+    assert main([*argv, "--workers", "1", "--run-dir", str(tmp_path / "remote")]) == 0
+    local, remote = learning_rows(tmp_path / "local"), learning_rows(tmp_path / "remote")
+    assert remote == local
+    train_rows = [r for r in local if r["kind"] == "train"]
+    assert len(train_rows) == 3 and all("risk_loss" in r for r in train_rows)
+    # The critic did change between rounds: its mean risk is not the same each round.
+    assert len({r["risk_mean"] for r in train_rows}) == 3
+
+
 @pytest.mark.slow
 def test_a_short_risk_supervised_fetch_run_has_no_more_violations_than_unsupervised(
     tmp_path: Path,

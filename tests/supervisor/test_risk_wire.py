@@ -13,6 +13,8 @@ from agent.config import ExplorationConfig
 from controllers.guides import resolve_guide
 from controllers.tasks import GymTask
 from service.jobs.collection import LocalCollector
+from service.transport.checks import EpisodeDims
+from service.transport.collector import WorkerOptions, ZenohCollector
 from service.transport.supervisor_spec import build_supervisor, spec_of
 from service.transport.wire import ProtocolError, decode, encode
 from supervisor.risk import RiskEstimate, RiskNet
@@ -113,3 +115,42 @@ def test_a_malformed_risk_spec_is_refused_and_named():
         frame = encode(WORK_KEY, SECRET, JOB, assign(dataclasses.replace(spec, arrays=bad)))
         with pytest.raises(ProtocolError, match=message):
             decode(WORK_KEY, SECRET, JOB, frame)
+
+
+def test_online_updates_reach_a_worker_with_the_next_round(tmp_path):
+    """A round on the worker after ``update_supervisor`` runs under the new weights: it
+    equals local collection with them, and differs from the same round under the old."""
+    task = GymTask(TASK)
+    shape = task.info().shape
+    snapshot = untrained_policy(TASK)
+    supervisor = risk_supervisor()
+    estimate = supervisor.estimate
+    assert isinstance(estimate, RiskEstimate)
+    old_net = estimate.net
+    # A more cautious critic: every risk higher, as an update after violations makes it.
+    raised = RiskNet(old_net.mean, old_net.std, old_net.weights,
+                     tuple(b + 1.0 for b in old_net.biases))  # fmt: skip
+    local = LocalCollector(task, 3, ExplorationConfig(), 2, supervisor, True)
+    expected_first = local.collect(snapshot, 10, 100)
+    estimate.net = raised
+    expected_second = local.collect(snapshot, 20, 100)
+    estimate.net = old_net
+    under_old = local.collect(snapshot, 20, 100)
+    z = ZenohCollector(
+        TASK, 3, ExplorationConfig(), EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
+        WorkerOptions(local=1, timeout_s=60), test_set_size=2, work_dir=tmp_path,
+        supervisor=spec_of(supervisor, TASK),
+    )  # fmt: skip
+    try:
+        first = z.collect(snapshot, 10, 100)
+        estimate.net = raised
+        z.update_supervisor(spec_of(supervisor, TASK))
+        second = z.collect(snapshot, 20, 100)
+        report = z.report()
+    finally:
+        z.close()
+    assert report.rejected == {} and report.lost_workers == {}
+    assert_same_supervised(first, expected_first)
+    assert_same_supervised(second, expected_second)
+    acted = [np.concatenate([e.guide_acted for e in eps]) for eps in (second, under_old)]
+    assert acted[0].sum() > acted[1].sum()
