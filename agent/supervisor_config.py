@@ -272,9 +272,9 @@ class RiskSupervisorConfig(SupervisorConfig):
         100,
         ge=0,
         description="'risk': gradient steps of the critic per training round, on its buffer "
-        "of the fit rollouts and every training transition (0: no online updates). They "
-        "reach the supervisor of a run that collects in its own process; simulator workers "
-        "and an overlapped collector judge with the first fit's weights.",
+        "of the fit rollouts and every training transition (0: no online updates). The new "
+        "weights judge the next round, in this process or on simulator workers; an "
+        "overlapped collector without workers (--overlap) keeps the first fit's.",
     )
     risk_buffer: int = Field(
         200_000, ge=1000, description="'risk': transitions the online buffer keeps."
