@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -129,9 +130,15 @@ class RiskLearner:
         )
 
     def train(
-        self, data: RiskBuffer, guide: Actor, steps: int, rng: np.random.Generator
+        self,
+        data: RiskBuffer,
+        guide: Actor,
+        steps: int,
+        rng: np.random.Generator,
+        on_steps: Callable[[int], object] | None = None,
     ) -> list[float]:
-        """``steps`` updates on minibatches of ``data``; every hundredth loss."""
+        """``steps`` updates on minibatches of ``data``; every hundredth loss. ``on_steps``
+        hears how many were done, a chunk at a time (a progress bar)."""
         losses: list[float] = []
         bs = self.settings.batch_size
         for start in range(0, steps, SAMPLE_CHUNK):
@@ -146,6 +153,8 @@ class RiskLearner:
                 loss = self.step(x[k], nx[k], cost[k], terminal[k])
                 if (start + k) % 100 == 0:
                     losses.append(loss)
+            if on_steps is not None:
+                on_steps(n)
         return losses
 
     def step(
@@ -180,7 +189,12 @@ class RiskLearner:
 
 
 def fit_risk(
-    data: Transitions, guide: Actor, settings: RiskSettings, gradient_steps: int, seed: int
+    data: Transitions,
+    guide: Actor,
+    settings: RiskSettings,
+    gradient_steps: int,
+    seed: int,
+    on_steps: Callable[[int], object] | None = None,
 ) -> tuple[RiskLearner, list[float]]:
     """Policy evaluation of ``guide`` for the cost on ``data``; the learner and its losses.
 
@@ -194,7 +208,7 @@ def fit_risk(
         learner = RiskLearner.for_data(data, settings)
         buffer = RiskBuffer(len(data), *(a.shape[1] for a in (data.obs, data.goal, data.action)))
         buffer.add(data)
-        return learner, learner.train(buffer, guide, gradient_steps, rng)
+        return learner, learner.train(buffer, guide, gradient_steps, rng, on_steps)
     finally:
         torch.set_num_threads(threads)
 

@@ -14,6 +14,7 @@ reproducible wherever they run.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -100,21 +101,40 @@ def perturbed_rollout(
 
 
 def rollouts_for_steps(
-    env: ArrayEnv, guide: Actor, seed: int, min_steps: int, plan: RolloutPlan
+    env: ArrayEnv,
+    guide: Actor,
+    seed: int,
+    min_steps: int,
+    plan: RolloutPlan,
+    on_steps: Callable[[int], object] | None = None,
 ) -> list[Episode]:
-    """Rollouts ``0, 1, ...`` until they hold at least ``min_steps`` env steps."""
+    """Rollouts ``0, 1, ...`` until they hold at least ``min_steps`` env steps;
+    ``on_steps`` hears each one's length (a progress bar)."""
     episodes: list[Episode] = []
     steps = 0
     while steps < min_steps:
         episode, _ = perturbed_rollout(env, guide, seed, len(episodes), plan)
         episodes.append(episode)
         steps += len(episode)
+        if on_steps is not None:
+            on_steps(len(episode))
     return episodes
 
 
 def held_out_rollouts(
-    env: ArrayEnv, guide: Actor, seed: int, count: int, plan: RolloutPlan
+    env: ArrayEnv,
+    guide: Actor,
+    seed: int,
+    count: int,
+    plan: RolloutPlan,
+    on_steps: Callable[[int], object] | None = None,
 ) -> tuple[list[Episode], list[int]]:
     """``count`` rollouts numbered from ``HELD_OUT_FIRST``, and where the guide took over."""
-    pairs = [perturbed_rollout(env, guide, seed, HELD_OUT_FIRST + i, plan) for i in range(count)]
-    return [e for e, _ in pairs], [k for _, k in pairs]
+    episodes, guide_from = [], []
+    for i in range(count):
+        episode, k = perturbed_rollout(env, guide, seed, HELD_OUT_FIRST + i, plan)
+        episodes.append(episode)
+        guide_from.append(k)
+        if on_steps is not None:
+            on_steps(1)
+    return episodes, guide_from

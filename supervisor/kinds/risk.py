@@ -121,11 +121,17 @@ def fit_and_choose(
     env = GymTask(ctx.env_id)
     plan = RolloutPlan(sc.risk_perturb_start, sc.risk_perturb_steps, sc.risk_noise_std)
     started = time.perf_counter()
-    episodes = rollouts_for_steps(env, ctx.guide, ctx.seed, sc.risk_collect_steps, plan)
-    held, guide_from = held_out_rollouts(env, ctx.guide, ctx.seed, sc.risk_eval_episodes, plan)
+    with _bar("risk critic: perturbed guide rollouts", sc.risk_collect_steps, "step") as bar:
+        episodes = rollouts_for_steps(env, ctx.guide, ctx.seed, sc.risk_collect_steps, plan,
+                                      bar.update)  # fmt: skip
+    with _bar("risk critic: held-out rollouts", sc.risk_eval_episodes, "episode") as bar:
+        held, guide_from = held_out_rollouts(env, ctx.guide, ctx.seed, sc.risk_eval_episodes,
+                                             plan, bar.update)  # fmt: skip
     gathered = time.perf_counter()
     data = Transitions.of_episodes(episodes)
-    learner, losses = fit_risk(data, ctx.guide, _learning(sc), sc.risk_gradient_steps, ctx.seed)
+    with _bar("risk critic: fit", sc.risk_gradient_steps, "step") as bar:
+        learner, losses = fit_risk(data, ctx.guide, _learning(sc), sc.risk_gradient_steps,
+                                   ctx.seed, bar.update)  # fmt: skip
     net = learner.net()
     pairs, violation = pairs_of(held, guide_from)
     try:
@@ -149,6 +155,13 @@ def fit_and_choose(
         cache_path="",
     )
     return net, data, report
+
+
+def _bar(desc: str, total: int, unit: str) -> Any:
+    """A progress bar on a terminal; nothing in a job's log or a test."""
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit=unit, leave=False, disable=None)
 
 
 def load_or_fit_risk(
