@@ -11,7 +11,7 @@ from __future__ import annotations
 import copy
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -105,8 +105,9 @@ class RiskLearner:
 
     @classmethod
     def of_net(cls, net: RiskNet, settings: RiskSettings) -> RiskLearner:
-        """A learner that continues from ``net`` (its target a copy of it)."""
-        made = cls(net.mean, net.std, settings)
+        """A learner that continues from ``net`` (its target a copy of it), of its sizes."""
+        hidden = tuple(int(w.shape[2]) for w in net.weights[:-1])
+        made = cls(net.mean, net.std, replace(settings, hidden=hidden))
         state = {f"weights.{i}": torch.from_numpy(w.astype(np.float32))
                  for i, w in enumerate(net.weights)}  # fmt: skip
         state.update({f"biases.{i}": torch.from_numpy(b.astype(np.float32))
