@@ -30,6 +30,12 @@ recovers (counted in episodes), or the model's certified level set (one fit)."""
 ROA_FIT = "RoA fit"
 """What an estimate fits after its calibration data: the classifier's network, the
 model's lookahead check (one fit each)."""
+RISK_ROLLOUTS = "risk rollouts"
+"""The risk critic's data: perturbed guide rollouts, counted in env steps."""
+RISK_HELD_OUT = "risk held-out rollouts"
+"""Rollouts kept out of the risk critic's fit to choose its threshold, in episodes."""
+FITTING_RISK = "fitting the risk critic"
+"""The risk critic's policy evaluation, counted in gradient steps."""
 TRAINING = "training"
 """The training rounds, counted in env steps."""
 
@@ -39,6 +45,9 @@ UNITS = {
     MEASURING_QG: "episode",
     ROA_CALIBRATION: "episode",
     ROA_FIT: "fit",
+    RISK_ROLLOUTS: "step",
+    RISK_HELD_OUT: "episode",
+    FITTING_RISK: "grad step",
     TRAINING: "step",
 }
 """What each phase counts, for displays; a phase not listed counts items."""

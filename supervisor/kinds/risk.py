@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from agent.progress import FITTING_RISK, RISK_HELD_OUT, RISK_ROLLOUTS, ProgressFn
 from agent.supervisor_config import RiskSupervisorConfig, SupervisorConfig
 from controllers.guides import Guide
 from supervisor.estimate import RoAEstimate
@@ -121,17 +122,17 @@ def fit_and_choose(
     env = GymTask(ctx.env_id)
     plan = RolloutPlan(sc.risk_perturb_start, sc.risk_perturb_steps, sc.risk_noise_std)
     started = time.perf_counter()
-    with _bar("risk critic: perturbed guide rollouts", sc.risk_collect_steps, "step") as bar:
-        episodes = rollouts_for_steps(env, ctx.guide, ctx.seed, sc.risk_collect_steps, plan,
-                                      bar.update)  # fmt: skip
-    with _bar("risk critic: held-out rollouts", sc.risk_eval_episodes, "episode") as bar:
-        held, guide_from = held_out_rollouts(env, ctx.guide, ctx.seed, sc.risk_eval_episodes,
-                                             plan, bar.update)  # fmt: skip
+    bar = _Counted(ctx.progress, RISK_ROLLOUTS, sc.risk_collect_steps)
+    episodes = rollouts_for_steps(env, ctx.guide, ctx.seed, sc.risk_collect_steps, plan,
+                                  bar.update)  # fmt: skip
+    bar = _Counted(ctx.progress, RISK_HELD_OUT, sc.risk_eval_episodes)
+    held, guide_from = held_out_rollouts(env, ctx.guide, ctx.seed, sc.risk_eval_episodes,
+                                         plan, bar.update)  # fmt: skip
     gathered = time.perf_counter()
     data = Transitions.of_episodes(episodes)
-    with _bar("risk critic: fit", sc.risk_gradient_steps, "step") as bar:
-        learner, losses = fit_risk(data, ctx.guide, _learning(sc), sc.risk_gradient_steps,
-                                   ctx.seed, bar.update)  # fmt: skip
+    bar = _Counted(ctx.progress, FITTING_RISK, sc.risk_gradient_steps)
+    learner, losses = fit_risk(data, ctx.guide, _learning(sc), sc.risk_gradient_steps,
+                               ctx.seed, bar.update)  # fmt: skip
     net = learner.net()
     pairs, violation = pairs_of(held, guide_from)
     try:
@@ -157,11 +158,17 @@ def fit_and_choose(
     return net, data, report
 
 
-def _bar(desc: str, total: int, unit: str) -> Any:
-    """A progress bar on a terminal; nothing in a job's log or a test."""
-    from tqdm import tqdm
+class _Counted:
+    """Counts a fit's steps into its phase (``agent.progress``): the CLI draws a bar of
+    it, the service a phase in the job's progress."""
 
-    return tqdm(total=total, desc=desc, unit=unit, leave=False, disable=None)
+    def __init__(self, progress: ProgressFn, phase: str, total: int) -> None:
+        self.progress, self.phase, self.total, self.done = progress, phase, total, 0
+        progress(phase, 0, total)
+
+    def update(self, n: int) -> None:
+        self.done += n
+        self.progress(self.phase, min(self.done, self.total), self.total)
 
 
 def load_or_fit_risk(

@@ -84,7 +84,7 @@ def test_an_estimator_is_registered_once_with_settings_of_its_own_name():
 
     with pytest.raises(ValueError, match="estimator 'model' is registered already"):
         register_estimator(Again())  # type: ignore[arg-type]
-    assert list(ESTIMATORS) == ["model", "value", "classifier"]
+    assert list(ESTIMATORS) == ["model", "value", "classifier", "risk"]
 
 
 def test_cache_keys_are_those_the_estimates_were_cached_under_before(monkeypatch):
