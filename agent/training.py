@@ -161,6 +161,15 @@ def takeover_states(episodes: list[Episode]) -> list[list[float]]:
     ]
 
 
+def use_threads(torch_threads: int) -> None:
+    """Set torch's thread count for this process (0: leave torch's own choice). Called
+    before the fits that precede training as well (Q^G, the supervisor's estimate): with
+    two threads on a loaded two-core machine, OpenMP's waiting made a fit many times
+    slower than with one."""
+    if torch_threads:
+        torch.set_num_threads(torch_threads)
+
+
 class Trainer:
     """One run, from a fresh run directory or resumed from its checkpoint."""
 
@@ -181,8 +190,7 @@ class Trainer:
         self.collector = collector
         self.run = run
         self.on_progress = on_progress
-        if cfg.torch_threads:
-            torch.set_num_threads(cfg.torch_threads)
+        use_threads(cfg.torch_threads)
         self.learner = Learner(cfg, task, guide, guide_q)
         sched = cfg.schedule
         self.counters = Counters(next_eval=sched.eval_every, next_checkpoint=sched.checkpoint_every)

@@ -20,7 +20,7 @@ from agent.guidance import filter_of
 from agent.guide_q import GuideQ
 from agent.progress import ProgressFn, no_progress
 from agent.run_dir import RunDirectory, RunDirError
-from agent.training import LearnsOnline, Progress, Trainer
+from agent.training import LearnsOnline, Progress, Trainer, use_threads
 from controllers.guides import Guide, Proficiency, resolve_guide
 from controllers.protocols import TaskShape
 from controllers.tasks import GymTask
@@ -223,6 +223,7 @@ def start_run(
         if cfg is None:
             raise ConfigError("a new run needs a config")
         run = RunDirectory(run_dir)
+    use_threads(cfg.torch_threads)  # the fits below run on the run's own thread count too
     task = GymTask(cfg.task)
     info = task.info()
     guide = None
