@@ -8,7 +8,7 @@ with a message that names the field.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import (
     BaseModel,
@@ -206,6 +206,13 @@ class TrainConfig(_Frozen):
         description="Threads torch may use for training; 0 lets torch decide. One is fastest "
         "for 400-300 networks at batch 100 on a 2-core machine (bench/throughput.py: 143 env "
         "steps/s with 1 thread, 77 with 2).",
+    )
+    td3_update: Literal["eager", "compiled"] = Field(
+        "eager",
+        description="How the TD3 update runs: 'eager' (torch ops one by one) or 'compiled' "
+        "(forward, backward, Adam and polyak as one torch.compile graph; the same maths, "
+        "compiled once per process on the first updates). It does not change what is "
+        "learned beyond rounding, so Q^G's cache key leaves it out.",
     )
     td3: TD3Config = Field(default_factory=TD3Config)
     replay: ReplayConfig = Field(default_factory=ReplayConfig)

@@ -40,7 +40,9 @@ class Learner:
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 0x5EED]))
         bounds = return_bounds(task.reward_range, cfg.td3.gamma)
-        self.td3 = TD3Learner(cfg.td3, task.obs_dim + task.goal_dim, task.act_dim, bounds)
+        self.td3 = TD3Learner(
+            cfg.td3, task.obs_dim + task.goal_dim, task.act_dim, bounds, cfg.td3_update
+        )
         rc = cfg.replay
         self.obs_norm = Normalizer(task.obs_dim, rc.normalizer_eps, rc.normalizer_clip)
         self.goal_norm = Normalizer(task.goal_dim, rc.normalizer_eps, rc.normalizer_clip)
@@ -54,6 +56,12 @@ class Learner:
             self.td3.critic_target.load_state_dict(guide_q.critic.state_dict())
             self.obs_norm.load_state_dict(guide_q.obs_norm.state_dict())
             self.goal_norm.load_state_dict(guide_q.goal_norm.state_dict())
+        if self.td3.compiled is not None:
+            # Compile now, once per process, rather than inside the first round's timing.
+            uses_bc = self.guide is not None and self.bc_filter.bc_weight(cfg.guidance, 0) > 0
+            self.td3.compiled.warm_up(
+                cfg.td3.batch_size, self.bc_filter if uses_bc else None, self.guide_q is not None
+            )
 
     def add_episodes(self, episodes: list[Episode]) -> None:
         for episode in episodes:

@@ -11,12 +11,16 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol
 
 import torch
 
 from agent.config import TD3Config
 from agent.guidance import BCFilter
 from agent.networks import Actor, TwinCritic
+
+if TYPE_CHECKING:
+    from agent.compiled_update import CompiledUpdate
 
 
 @dataclass(frozen=True)
@@ -113,11 +117,18 @@ def critic_loss(
     return loss, {"critic_loss": loss.detach(), "q_mean": q[0].detach().mean()}
 
 
+class FirstCritic(Protocol):
+    """What a reference may ask of the learner's critics: ``TwinCritic``, or the compiled
+    update's view of the same weights (``agent.compiled_update.StackedCritic``)."""
+
+    def q1(self, x: torch.Tensor) -> torch.Tensor: ...
+
+
 @dataclass(frozen=True)
 class BCInputs:
     """What a BC filter's reference may read (see ``agent.guidance.Reference``)."""
 
-    critic: TwinCritic
+    critic: FirstCritic
     """The learner's critics."""
     x: torch.Tensor
     guide_action: torch.Tensor
@@ -193,7 +204,12 @@ class TD3Learner:
         in_dim: int,
         act_dim: int,
         target_bounds: tuple[float, float] | None,
+        update: str = "eager",
     ) -> None:
+        """``update`` is ``TrainConfig.td3_update``: 'eager', or 'compiled' for
+        ``agent.compiled_update``; both train the same tensors the same way."""
+        if update not in ("eager", "compiled"):
+            raise ValueError(f"td3_update must be 'eager' or 'compiled', not '{update}'")
         self.cfg = cfg
         self.target_bounds = target_bounds
         self.actor = Actor(in_dim, act_dim, cfg.hidden)
@@ -211,6 +227,11 @@ class TD3Learner:
             *self.actor_target.parameters(),
             *self.critic_target.parameters(),
         ]
+        self.compiled: CompiledUpdate | None = None
+        if update == "compiled":
+            from agent.compiled_update import CompiledUpdate
+
+            self.compiled = CompiledUpdate(self)
 
     def update(
         self, batch: TensorBatch, bc_weight: float = 0.0, bc_filter: BCFilter | None = None
@@ -218,6 +239,12 @@ class TD3Learner:
         """One gradient step of the critics; every ``policy_delay`` steps, one of the actor
         (with the BC term when ``bc_weight > 0``) and a polyak step of both targets.
         Returns detached metric tensors."""
+        if self.compiled is not None:
+            # The eager update's one random draw, in its order: the smoothing noise.
+            noise = torch.randn(batch.action.shape) * self.cfg.target_noise
+            self.updates += 1
+            with_actor = self.updates % self.cfg.policy_delay == 0
+            return self.compiled(batch, noise, with_actor, bc_weight, bc_filter)
         cfg = self.cfg
         y = td3_target(
             self.actor_target,

@@ -1,0 +1,233 @@
+"""The compiled TD3 update against the eager one: same weights and batches in, the same
+networks, targets and Adam state out, for every registered BC filter; checkpoints resume
+across the two.
+
+Every test uses FetchReach's shapes with ``tiny_config``'s networks (in 13, act 4,
+hidden 32-32, batch 32), so the graphs compile once for the whole file.
+"""
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+from agent.config import ConfigError, TrainConfig
+from agent.episode import Episode
+from agent.guidance import BCFilter, filter_of, method_names
+from agent.learner import Learner
+from agent.td3 import TD3Learner, TensorBatch
+from controllers.guides import resolve_guide
+from controllers.tasks import GymTask
+from service.jobs.compose import start_run
+from service.jobs.guide_q_store import cache_key
+from tests.conftest import tiny_config
+
+IN, ACT, BATCH = 13, 4, 32
+TOLERANCE = 1e-5
+"""After 20 steps the two differ by a few 1e-7 (rounding in another order)."""
+
+
+def twins(**td3) -> tuple[TD3Learner, TD3Learner]:
+    """An eager and a compiled learner with the same weights."""
+    cfg = tiny_config(**{f"td3.{k}": v for k, v in td3.items()}).td3
+    torch.manual_seed(0)
+    eager = TD3Learner(cfg, IN, ACT, (-50.0, 0.0))
+    compiled = TD3Learner(cfg, IN, ACT, (-50.0, 0.0), update="compiled")
+    compiled.load_state_dict(eager.state_dict())
+    return eager, compiled
+
+
+def batches(n: int, bc_filter: BCFilter, seed: int = 1) -> list[TensorBatch]:
+    g = torch.Generator().manual_seed(seed)
+
+    def uniform(*shape: int) -> torch.Tensor:
+        return torch.rand(*shape, generator=g) * 2 - 1
+
+    return [
+        TensorBatch(
+            x=torch.randn(BATCH, IN, generator=g),
+            action=uniform(BATCH, ACT),
+            reward=-torch.rand(BATCH, generator=g).round(),
+            next_x=torch.randn(BATCH, IN, generator=g),
+            terminated=torch.zeros(BATCH),
+            guide_action=uniform(BATCH, ACT) if bc_filter.needs_guide else None,
+            # Q^G's values around Q1(s, pi(s)) at the start, so the indicator is mixed.
+            q_guide=uniform(BATCH) if bc_filter.needs_guide_q else None,
+        )
+        for _ in range(n)
+    ]
+
+
+def train(
+    learner: TD3Learner, data: list[TensorBatch], bc_filter: BCFilter, seed: int
+) -> list[dict[str, torch.Tensor]]:
+    torch.manual_seed(seed)  # the target smoothing noise
+    weight = 2.0 if bc_filter.needs_guide else 0.0
+    return [learner.update(b, weight, bc_filter) for b in data]
+
+
+def max_difference(a: TD3Learner, b: TD3Learner) -> dict[str, float]:
+    """The largest absolute difference of every network's parameters and Adam's moments."""
+    out = {}
+    for name in ("actor", "critic", "actor_target", "critic_target"):
+        pairs = zip(getattr(a, name).parameters(), getattr(b, name).parameters(), strict=True)
+        out[name] = max(float((p - q).detach().abs().max()) for p, q in pairs)
+    for name in ("actor_opt", "critic_opt"):
+        sa, sb = getattr(a, name).state_dict()["state"], getattr(b, name).state_dict()["state"]
+        assert sa.keys() == sb.keys()
+        for i in sa:
+            assert sa[i]["step"].dtype == sb[i]["step"].dtype
+            assert float(sa[i]["step"]) == float(sb[i]["step"])
+        out[name] = max(
+            float((sa[i][k] - sb[i][k]).abs().max()) for i in sa for k in ("exp_avg", "exp_avg_sq")
+        )
+    return out
+
+
+@pytest.mark.parametrize("method", method_names())
+def test_compiled_update_matches_eager_for_20_steps(method):
+    bc_filter = filter_of(method)
+    eager, compiled = twins()
+    start = copy.deepcopy(eager.actor.state_dict())
+    data = batches(20, bc_filter)
+    m_eager = train(eager, data, bc_filter, seed=5)
+    m_compiled = train(compiled, data, bc_filter, seed=5)
+    differences = max_difference(eager, compiled)
+    assert max(differences.values()) < TOLERANCE, differences
+    assert compiled.updates == eager.updates == 20
+    moved = max(float((p - start[k]).abs().max()) for k, p in compiled.actor.state_dict().items())
+    assert moved > 1e-3  # the networks did train: the agreement is not of two idle ones
+    for step_eager, step_compiled in zip(m_eager, m_compiled, strict=True):
+        assert step_eager.keys() == step_compiled.keys()
+        for name, value in step_eager.items():
+            torch.testing.assert_close(step_compiled[name], value, rtol=1e-4, atol=1e-5)
+    if bc_filter.needs_guide:
+        fractions = [float(m["qfilter_fraction"]) for m in m_compiled if "qfilter_fraction" in m]
+        assert len(fractions) == 10 and np.mean(fractions) > 0.0
+
+
+def test_a_zero_bc_weight_leaves_the_bc_term_out_as_eager_does():
+    bc_filter = filter_of("linear")
+    eager, compiled = twins()
+    data = batches(4, bc_filter)
+    for learner in (eager, compiled):
+        torch.manual_seed(3)
+        metrics = [learner.update(b, 0.0, bc_filter) for b in data]
+        assert "bc_loss" not in metrics[1] and "actor_loss" in metrics[1]
+    assert max(max_difference(eager, compiled).values()) < TOLERANCE
+
+
+@pytest.mark.parametrize("first", ["eager", "compiled"])
+def test_a_checkpoint_resumes_with_the_other_update(first):
+    """Ten steps with one update, a checkpoint, ten with the other: the same as twenty
+    with the eager update alone."""
+    bc_filter = filter_of("qfilter")
+    eager, compiled = twins()
+    reference = copy.deepcopy(eager)
+    data = batches(20, bc_filter, seed=7)
+    train(reference, data, bc_filter, seed=11)
+    before, after = (eager, compiled) if first == "eager" else (compiled, eager)
+    train(before, data[:10], bc_filter, seed=11)
+    rng = torch.get_rng_state()
+    state = before.state_dict()
+    assert state.keys() == reference.state_dict().keys()
+    after.load_state_dict(copy.deepcopy(state))
+    torch.set_rng_state(rng)
+    weight = 2.0
+    for b in data[10:]:
+        after.update(b, weight, bc_filter)
+    assert after.updates == 20
+    assert max(max_difference(reference, after).values()) < TOLERANCE
+
+
+def test_warm_up_compiles_without_touching_weights_optimiser_or_rng():
+    bc_filter = filter_of("qfilter")
+    _, compiled = twins()
+    assert compiled.compiled is not None
+    weights = copy.deepcopy(compiled.state_dict())
+    rng = torch.get_rng_state()
+    compiled.compiled.warm_up(BATCH, bc_filter, guide_q=True)
+    assert torch.equal(torch.get_rng_state(), rng)
+    for name in ("actor", "critic", "actor_target", "critic_target"):
+        for key, value in getattr(compiled, name).state_dict().items():
+            assert torch.equal(value, weights[name][key]), (name, key)
+    for state in compiled.critic_opt.state.values():
+        assert float(state["step"]) == 0.0 and not state["exp_avg"].any()
+    graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
+    train(compiled, batches(4, bc_filter), bc_filter, seed=0)
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs  # no recompile
+
+
+def reach_episodes(n: int, rng: np.random.Generator) -> list[Episode]:
+    """Random episodes in FetchReach's shapes (obs 10, goals 3, actions 4)."""
+    reward_fn = GymTask("FetchReach-v4").info().shape.reward_fn
+    assert reward_fn is not None
+    episodes = []
+    for i in range(n):
+        ag = rng.normal(size=(11, 3)).astype(np.float32)
+        dg = np.tile(rng.normal(size=3), (10, 1)).astype(np.float32)
+        episodes.append(
+            Episode(
+                episode_id=i,
+                policy_version=0,
+                obs=np.concatenate([ag, rng.normal(size=(11, 7))], 1).astype(np.float32),
+                achieved_goal=ag,
+                desired_goal=dg,
+                actions=rng.uniform(-1, 1, (10, 4)).astype(np.float32),
+                rewards=np.asarray(reward_fn(ag[1:], dg), np.float32),
+                terminated=False,
+                success=0.0,
+            )
+        )
+    return episodes
+
+
+def test_learners_with_either_update_train_alike_and_resume_each_other():
+    shape = GymTask("FetchReach-v4").info().shape
+    guide = resolve_guide("FetchReach-v4")
+    episodes = reach_episodes(8, np.random.default_rng(0))
+    learners = {}
+    for update in ("eager", "compiled"):
+        learner = Learner(tiny_config(method="linear", td3_update=update), shape, guide)
+        learner.add_episodes(episodes)
+        learner.train(20, env_steps=100)
+        learners[update] = learner
+    eager, compiled = learners["eager"], learners["compiled"]
+    assert max(max_difference(eager.td3, compiled.td3).values()) < TOLERANCE
+    resumed = Learner(tiny_config(method="linear"), shape, guide)
+    resumed.load_state_dict(compiled.state_dict())
+    rng = torch.get_rng_state()  # both draw their noise from torch's one generator
+    a = eager.train(20, env_steps=200)
+    torch.set_rng_state(rng)
+    b = resumed.train(20, env_steps=200)
+    assert a.keys() == b.keys()
+    assert a["critic_loss"] == pytest.approx(b["critic_loss"], rel=1e-4)
+    assert max(max_difference(eager.td3, resumed.td3).values()) < TOLERANCE
+
+
+def test_a_compiled_run_trains_and_resumes(tmp_path, monkeypatch):
+    monkeypatch.setenv("SHEPHERD_CACHE", str(tmp_path / "cache"))
+    cfg = tiny_config(td3_update="compiled", steps=200)
+    trainer, resumed = start_run(tmp_path / "run", cfg)
+    try:
+        assert not resumed and trainer.learner.td3.compiled is not None
+        assert trainer.train() is not None
+    finally:
+        trainer.close()
+    trainer, resumed = start_run(tmp_path / "run", None, resume=True, overrides={"steps": 400})
+    try:
+        assert resumed and trainer.counters.env_steps == 200
+        last = trainer.train()
+        assert last is not None and last["env_steps"] == 400
+        assert trainer.learner.td3.updates == 80  # 4 rounds of 20, the first two restored
+    finally:
+        trainer.close()
+
+
+def test_the_setting_is_checked_and_leaves_q_g_cache_key_alone():
+    with pytest.raises(ConfigError, match="td3_update"):
+        TrainConfig.build({"td3_update": "fast"})
+    cfg = TrainConfig.build({"task": "FetchPush-v4", "method": "qfilter"})
+    guide = resolve_guide("FetchPush-v4")
+    assert cache_key(cfg.with_overrides({"td3_update": "compiled"}), guide) == cache_key(cfg, guide)
