@@ -9,6 +9,8 @@ each in its own process, at 1 torch thread:
   (``torch.set_flush_denormal(True)``) and fused Adam
   (``policy_kwargs={"optimizer_kwargs": {"fused": True}}``);
 - ``shepherd``: synchronous (the paper's schedule), one process;
+- ``shepherd_compiled``: the same with ``td3_update=compiled`` (the update as one
+  ``torch.compile`` graph; compiled when the learner is built, outside the clock);
 - ``shepherd_qfilter``: the same with the paper's guidance (the guide's action for every
   sample of every batch, Q^G's forward pass), for the guidance overhead;
 - ``shepherd_overlap``: ``--overlap``: a second process collects the next round on the other
@@ -32,8 +34,12 @@ alone on batches from the long run's buffer, as a fraction of that peak.
 
 Its last lines are exactly ``sync_vs_sb3=X``, ``sync_vs_sb3_tuned=Y``, ``peak_fraction=Z``
 and ``overlap_vs_sync=W`` (the overlapped env-step rate over the synchronous learner's
-gradient-step rate: 1 means collection is fully hidden behind training). The qfilter
-overhead is printed above them. Needs ``pip install -e ".[bench]"`` (stable-baselines3).
+gradient-step rate: 1 means collection is fully hidden behind training). Above them:
+``guidance_overhead=Z``, qfilter's training-round time over none's minus 1 (the median of
+the long runs' per-round ``train_seconds``, the learner's own clock around a round's
+sampling, guide actions, Q^G and updates), and ``compiled_vs_sync=V`` and
+``peak_fraction_compiled=P`` for the compiled update. Needs ``pip install -e ".[bench]"``
+(stable-baselines3).
 """
 
 from __future__ import annotations
@@ -49,7 +55,14 @@ import time
 from pathlib import Path
 
 TASK = "FetchPush-v4"
-CONFIGS = ("sb3", "sb3_tuned", "shepherd", "shepherd_qfilter", "shepherd_overlap")
+CONFIGS = (
+    "sb3",
+    "sb3_tuned",
+    "shepherd",
+    "shepherd_compiled",
+    "shepherd_qfilter",
+    "shepherd_overlap",
+)
 
 
 def td3_step_flops(obs_dim: int, goal_dim: int, act_dim: int, hidden=(400, 300), batch=100):
@@ -93,12 +106,13 @@ def run_sb3(steps: int, seed: int, tuned: bool) -> dict:
     return {"env_steps": steps, "seconds": time.perf_counter() - started}
 
 
-def run_shepherd(steps: int, seed: int, method: str, overlap: bool) -> dict:
+def run_shepherd(steps: int, seed: int, method: str, overlap: bool, update: str = "eager") -> dict:
     from agent.config import TrainConfig
     from service.jobs.compose import start_run
 
     cfg = TrainConfig.build({
         "task": TASK, "method": method, "seed": seed, "steps": steps, "torch_threads": 1,
+        "td3_update": update,
         "schedule": {"overlap": overlap, "test_set_size": 1, "eval_every": 10**9,
                      "checkpoint_every": 10**9},
     })  # fmt: skip
@@ -109,9 +123,16 @@ def run_shepherd(steps: int, seed: int, method: str, overlap: bool) -> dict:
             trainer.train()
             seconds = time.perf_counter() - started
             grad = gradient_step_rate(trainer.learner)
+            rounds = [r["train_seconds"] for r in trainer.run.read_metrics()
+                      if r["kind"] == "train" and r["gradient_steps"] > 0]  # fmt: skip
         finally:
             trainer.close()
-    return {"env_steps": steps, "seconds": seconds, "grad_steps_per_s": grad}
+    return {
+        "env_steps": steps,
+        "seconds": seconds,
+        "grad_steps_per_s": grad,
+        "train_round_s": statistics.median(rounds) if rounds else float("nan"),
+    }
 
 
 def gradient_step_rate(learner, steps: int = 1000) -> float:
@@ -134,6 +155,9 @@ RUNNERS = {
     "sb3": lambda steps, seed: run_sb3(steps, seed, tuned=False),
     "sb3_tuned": lambda steps, seed: run_sb3(steps, seed, tuned=True),
     "shepherd": lambda steps, seed: run_shepherd(steps, seed, "none", overlap=False),
+    "shepherd_compiled": lambda steps, seed: run_shepherd(
+        steps, seed, "none", overlap=False, update="compiled"
+    ),
     "shepherd_qfilter": lambda steps, seed: run_shepherd(steps, seed, "qfilter", overlap=False),
     "shepherd_overlap": lambda steps, seed: run_shepherd(steps, seed, "none", overlap=True),
 }
@@ -152,8 +176,9 @@ def measure(which: str, short: int, long: int, seed: int) -> dict:
     """Env steps per second over the span between a short and a long run."""
     a, b = child(which, short, seed), child(which, long, seed)
     result = {"env_steps_per_s": (long - short) / (b["seconds"] - a["seconds"])}
-    if "grad_steps_per_s" in b:
-        result["grad_steps_per_s"] = b["grad_steps_per_s"]
+    for key in ("grad_steps_per_s", "train_round_s"):
+        if key in b:
+            result[key] = b[key]
     return result
 
 
@@ -169,11 +194,18 @@ def report(rates: dict[str, dict], peak: float, flops: float) -> None:
         if which == "shepherd_overlap":
             line += "  [2 cores; collects with the actor one round staler than the paper]"
         print(line, flush=True)
-    sync = rates.get("shepherd", {})
-    if "shepherd_qfilter" in rates:
-        overhead = rate("shepherd") / rate("shepherd_qfilter") - 1.0
-        print(f"guidance overhead (qfilter against none, per env step): {overhead:+.1%}")
-    grad = sync.get("grad_steps_per_s", float("nan"))
+
+    def field(which: str, key: str) -> float:
+        return rates.get(which, {}).get(key, float("nan"))
+
+    grad = field("shepherd", "grad_steps_per_s")
+    per_round = {w: field(w, "train_round_s") for w in ("shepherd", "shepherd_qfilter")}
+    print(f"training round (median, learner's clock): none {per_round['shepherd']:.2f} s, "
+          f"qfilter {per_round['shepherd_qfilter']:.2f} s")  # fmt: skip
+    print(f"guidance_overhead={per_round['shepherd_qfilter'] / per_round['shepherd'] - 1.0:.3f}")
+    print(f"compiled_vs_sync={rate('shepherd_compiled') / rate('shepherd'):.2f}")
+    compiled_grad = field("shepherd_compiled", "grad_steps_per_s")
+    print(f"peak_fraction_compiled={compiled_grad * flops / 1e9 / peak:.2f}")
     print(f"sync_vs_sb3={rate('shepherd') / rate('sb3'):.2f}")
     print(f"sync_vs_sb3_tuned={rate('shepherd') / rate('sb3_tuned'):.2f}")
     print(f"peak_fraction={grad * flops / 1e9 / peak:.2f}")

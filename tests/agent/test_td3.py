@@ -255,3 +255,8 @@ def test_polyak_update_moves_each_target_tau_of_the_way_to_its_online_tensor():
     torch.testing.assert_close(targets[0], torch.tensor([0.25, 7.5]))
     torch.testing.assert_close(targets[1], torch.tensor([[5.0]]))
     torch.testing.assert_close(online[0], torch.tensor([1.0, 0.0]))  # the online side stays
+
+
+def test_an_unknown_update_kind_is_refused_by_name():
+    with pytest.raises(ValueError, match="td3_update must be 'eager' or 'compiled', not 'fast'"):
+        TD3Learner(TD3Config(hidden=(4,)), in_dim=3, act_dim=2, target_bounds=None, update="fast")
