@@ -108,6 +108,43 @@ def polyak_update(targets: list[torch.Tensor], online: list[torch.Tensor], tau: 
         torch._foreach_lerp_(targets, online, tau)
 
 
+def adam_step(opt: torch.optim.Adam) -> None:
+    """``opt.step()`` for a fused Adam with one parameter group, without the per-call
+    bookkeeping of ``torch.optim`` (hooks, profiler ranges, state checks), which costs
+    about as much as the kernel at these sizes: the same two kernels with the same
+    arguments, so bit for bit the same step. Falls back to ``opt.step()`` until every
+    parameter has its state (the first step creates it) and for settings it does not
+    cover."""
+    group = opt.param_groups[0]
+    params = group["params"]
+    plain = group["fused"] and not (group["amsgrad"] or group["maximize"] or group["capturable"])
+    if len(opt.param_groups) != 1 or not plain or len(opt.state) != len(params):
+        opt.step()
+        return
+    states = [opt.state[p] for p in params]
+    steps = [st["step"] for st in states]
+    beta1, beta2 = group["betas"]
+    with torch.no_grad():
+        torch._foreach_add_(steps, 1)
+        torch._fused_adam_(
+            params,
+            [p.grad for p in params],
+            [st["exp_avg"] for st in states],
+            [st["exp_avg_sq"] for st in states],
+            [],
+            steps,
+            amsgrad=False,
+            lr=group["lr"],
+            beta1=beta1,
+            beta2=beta2,
+            weight_decay=group["weight_decay"],
+            eps=group["eps"],
+            maximize=False,
+            grad_scale=None,
+            found_inf=None,
+        )
+
+
 def critic_loss(
     critic: TwinCritic, batch: TensorBatch, target: torch.Tensor
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -258,7 +295,7 @@ class TD3Learner:
         loss, metrics = critic_loss(self.critic, batch, y)
         self.critic_opt.zero_grad(set_to_none=True)
         loss.backward()
-        self.critic_opt.step()
+        adam_step(self.critic_opt)
         self.updates += 1
         if self.updates % cfg.policy_delay == 0:
             a_loss, a_metrics = actor_loss(
@@ -273,7 +310,7 @@ class TD3Learner:
             )
             self.actor_opt.zero_grad(set_to_none=True)
             a_loss.backward()
-            self.actor_opt.step()
+            adam_step(self.actor_opt)
             metrics.update(a_metrics)
             polyak_update(self._targets, self._online, cfg.tau)
         return metrics

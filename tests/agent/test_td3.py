@@ -12,6 +12,7 @@ from agent.td3 import (
     TD3Learner,
     TensorBatch,
     actor_loss,
+    adam_step,
     critic_loss,
     guide_q_target,
     polyak_update,
@@ -260,3 +261,27 @@ def test_polyak_update_moves_each_target_tau_of_the_way_to_its_online_tensor():
 def test_an_unknown_update_kind_is_refused_by_name():
     with pytest.raises(ValueError, match="td3_update must be 'eager' or 'compiled', not 'fast'"):
         TD3Learner(TD3Config(hidden=(4,)), in_dim=3, act_dim=2, target_bounds=None, update="fast")
+
+
+def test_adam_step_is_torchs_fused_adam_bit_for_bit():
+    """Three steps each, the same gradients: the first creates the state through
+    ``opt.step()``, the later ones take the direct path."""
+    torch.manual_seed(4)
+    nets = [TwinCritic(5, (7,)), None]
+    nets[1] = copy.deepcopy(nets[0])
+    opts = [torch.optim.Adam(n.parameters(), lr=1e-2, fused=True) for n in nets]
+    x = torch.randn(9, 5)
+    initial = nets[0].weights[0].detach().clone()
+    for _ in range(3):
+        for net, opt, step in zip(nets, opts, (lambda o: o.step(), adam_step), strict=True):
+            opt.zero_grad(set_to_none=True)
+            net(x).pow(2).sum().backward()
+            step(opt)
+    for p, q in zip(nets[0].parameters(), nets[1].parameters(), strict=True):
+        assert torch.equal(p, q)
+    for a, b in zip(opts[0].state.values(), opts[1].state.values(), strict=True):
+        assert float(a["step"]) == float(b["step"]) == 3.0
+        assert torch.equal(a["exp_avg"], b["exp_avg"]) and torch.equal(
+            a["exp_avg_sq"], b["exp_avg_sq"]
+        )
+    assert not torch.equal(nets[1].weights[0], initial)  # the direct path did step
