@@ -145,6 +145,13 @@ def adam_step(opt: torch.optim.Adam) -> None:
         )
 
 
+def clear_grads(opt: torch.optim.Optimizer) -> None:
+    """``opt.zero_grad(set_to_none=True)`` without its profiler range and hooks."""
+    for group in opt.param_groups:
+        for p in group["params"]:
+            p.grad = None
+
+
 def critic_loss(
     critic: TwinCritic, batch: TensorBatch, target: torch.Tensor
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -293,7 +300,7 @@ class TD3Learner:
             bounds=self.target_bounds if cfg.clip_target else None,
         )
         loss, metrics = critic_loss(self.critic, batch, y)
-        self.critic_opt.zero_grad(set_to_none=True)
+        clear_grads(self.critic_opt)
         loss.backward()
         adam_step(self.critic_opt)
         self.updates += 1
@@ -308,7 +315,7 @@ class TD3Learner:
                 bc_filter=bc_filter,
                 q_guide=batch.q_guide,
             )
-            self.actor_opt.zero_grad(set_to_none=True)
+            clear_grads(self.actor_opt)
             a_loss.backward()
             adam_step(self.actor_opt)
             metrics.update(a_metrics)
