@@ -4,9 +4,10 @@ The paper's networks on FetchPush-v4's shapes (observation 25 + goal 3 in, 4 act
 400-300 hidden, batch 100, the config's TD3 defaults), fed seeded random batches. Both
 updates start from the same weights; first they run 20 steps on the same batches and the
 largest difference of any parameter, target or Adam moment is printed. Then each times
-``--steps`` updates with ``time.perf_counter``, the two sides interleaved ``--repeats``
-times (so drift in the machine's load hits both alike), and the medians are reported. The
-FLOP rate is against this CPU's fp32 peak, measured here (``throughput.peak_gflops``).
+``--steps`` updates with ``time.perf_counter`` (and the process's CPU time beside it), the
+two sides interleaved ``--repeats`` times (so drift in the machine's load hits both
+alike), and the medians are reported. The FLOP rate is against this CPU's fp32 peak,
+measured here (``throughput.peak_gflops``).
 
     python bench/update_step.py                    # 1000 steps x 5 repeats, method none
     python bench/update_step.py --method qfilter   # with the BC term against Q^G's values
@@ -54,13 +55,16 @@ def batches(n: int, batch: int, bc_filter: BCFilter) -> list[TensorBatch]:
     ]
 
 
-def run(learner: TD3Learner, data: list[TensorBatch], steps: int, bc_filter: BCFilter) -> float:
-    """Seconds for ``steps`` updates, cycling through ``data``."""
+def run(
+    learner: TD3Learner, data: list[TensorBatch], steps: int, bc_filter: BCFilter
+) -> tuple[float, float]:
+    """Wall-clock and CPU seconds of this process for ``steps`` updates, cycling
+    through ``data``."""
     weight = 2.0 if bc_filter.needs_guide else 0.0
-    started = time.perf_counter()
+    wall, cpu = time.perf_counter(), time.process_time()
     for k in range(steps):
         learner.update(data[k % len(data)], weight, bc_filter)
-    return time.perf_counter() - started
+    return time.perf_counter() - wall, time.process_time() - cpu
 
 
 def largest_difference(a: TD3Learner, b: TD3Learner) -> float:
@@ -106,16 +110,23 @@ def main() -> None:
     flops = td3_step_flops(OBS, GOAL, ACT, cfg.hidden, cfg.batch_size)
     peak = peak_gflops()
     rates: dict[str, list[float]] = {"eager": [], "compiled": []}
+    cpu_rates: dict[str, list[float]] = {"eager": [], "compiled": []}
     for _ in range(args.repeats):
         for name, learner in (("eager", eager), ("compiled", compiled)):
-            rates[name].append(args.steps / run(learner, data, args.steps, bc_filter))
+            wall, cpu = run(learner, data, args.steps, bc_filter)
+            rates[name].append(args.steps / wall)
+            cpu_rates[name].append(args.steps / cpu)
     eager_rate, compiled_rate = (statistics.median(rates[k]) for k in ("eager", "compiled"))
+    eager_cpu, compiled_cpu = (statistics.median(cpu_rates[k]) for k in ("eager", "compiled"))
     print(f"method {args.method}, 400-300, batch {cfg.batch_size}, 1 thread; {args.steps} steps "
           f"x {args.repeats} interleaved repeats; one step = {flops / 1e9:.3f} GFLOP; fp32 peak "
           f"at 1 thread {peak:.1f} GFLOP/s")  # fmt: skip
     for name, rate in (("eager", eager_rate), ("compiled", compiled_rate)):
         runs = ", ".join(f"{r:.1f}" for r in rates[name])
         print(f"{name:9s} steps/s={rate:7.1f} ({rate * flops / 1e9:5.1f} GFLOP/s)  runs: {runs}")
+    # On a shared machine the wall clock also counts time spent waiting for a core.
+    print(f"per CPU second of this process: eager {eager_cpu:.1f} steps/s, compiled "
+          f"{compiled_cpu:.1f}: {compiled_cpu / eager_cpu:.2f}x")  # fmt: skip
     print(f"compiled_vs_eager={compiled_rate / eager_rate:.2f}")
     print(f"peak_fraction={compiled_rate * flops / 1e9 / peak:.2f}")
 
