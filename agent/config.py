@@ -211,8 +211,9 @@ class TrainConfig(_Frozen):
         "eager",
         description="How the TD3 update runs: 'eager' (torch ops one by one) or 'compiled' "
         "(forward, backward, Adam and polyak as one torch.compile graph; the same maths, "
-        "compiled once per process on the first updates). It does not change what is "
-        "learned beyond rounding, so Q^G's cache key leaves it out.",
+        "compiled once per process, when the learner is built: 20 s to 2 min on a 2-core "
+        "machine). It changes rounding only, not what is learned, so Q^G's cache key "
+        "leaves it out; eager keeps seeded runs repeating their metrics exactly.",
     )
     td3: TD3Config = Field(default_factory=TD3Config)
     replay: ReplayConfig = Field(default_factory=ReplayConfig)
