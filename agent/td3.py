@@ -11,12 +11,16 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol
 
 import torch
 
 from agent.config import TD3Config
 from agent.guidance import BCFilter
 from agent.networks import Actor, TwinCritic
+
+if TYPE_CHECKING:
+    from agent.compiled_update import CompiledUpdate
 
 
 @dataclass(frozen=True)
@@ -104,6 +108,50 @@ def polyak_update(targets: list[torch.Tensor], online: list[torch.Tensor], tau: 
         torch._foreach_lerp_(targets, online, tau)
 
 
+def adam_step(opt: torch.optim.Adam) -> None:
+    """``opt.step()`` for a fused Adam with one parameter group, without the per-call
+    bookkeeping of ``torch.optim`` (hooks, profiler ranges, state checks), which costs
+    about as much as the kernel at these sizes: the same two kernels with the same
+    arguments, so bit for bit the same step. Falls back to ``opt.step()`` until every
+    parameter has its state (the first step creates it) and for settings it does not
+    cover."""
+    group = opt.param_groups[0]
+    params = group["params"]
+    plain = group["fused"] and not (group["amsgrad"] or group["maximize"] or group["capturable"])
+    if len(opt.param_groups) != 1 or not plain or len(opt.state) != len(params):
+        opt.step()
+        return
+    states = [opt.state[p] for p in params]
+    steps = [st["step"] for st in states]
+    beta1, beta2 = group["betas"]
+    with torch.no_grad():
+        torch._foreach_add_(steps, 1)
+        torch._fused_adam_(
+            params,
+            [p.grad for p in params],
+            [st["exp_avg"] for st in states],
+            [st["exp_avg_sq"] for st in states],
+            [],
+            steps,
+            amsgrad=False,
+            lr=group["lr"],
+            beta1=beta1,
+            beta2=beta2,
+            weight_decay=group["weight_decay"],
+            eps=group["eps"],
+            maximize=False,
+            grad_scale=None,
+            found_inf=None,
+        )
+
+
+def clear_grads(opt: torch.optim.Optimizer) -> None:
+    """``opt.zero_grad(set_to_none=True)`` without its profiler range and hooks."""
+    for group in opt.param_groups:
+        for p in group["params"]:
+            p.grad = None
+
+
 def critic_loss(
     critic: TwinCritic, batch: TensorBatch, target: torch.Tensor
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -113,11 +161,18 @@ def critic_loss(
     return loss, {"critic_loss": loss.detach(), "q_mean": q[0].detach().mean()}
 
 
+class FirstCritic(Protocol):
+    """What a reference may ask of the learner's critics: ``TwinCritic``, or the compiled
+    update's view of the same weights (``agent.compiled_update.StackedCritic``)."""
+
+    def q1(self, x: torch.Tensor) -> torch.Tensor: ...
+
+
 @dataclass(frozen=True)
 class BCInputs:
     """What a BC filter's reference may read (see ``agent.guidance.Reference``)."""
 
-    critic: TwinCritic
+    critic: FirstCritic
     """The learner's critics."""
     x: torch.Tensor
     guide_action: torch.Tensor
@@ -193,7 +248,12 @@ class TD3Learner:
         in_dim: int,
         act_dim: int,
         target_bounds: tuple[float, float] | None,
+        update: str = "eager",
     ) -> None:
+        """``update`` is ``TrainConfig.td3_update``: 'eager', or 'compiled' for
+        ``agent.compiled_update``; both train the same tensors the same way."""
+        if update not in ("eager", "compiled"):
+            raise ValueError(f"td3_update must be 'eager' or 'compiled', not '{update}'")
         self.cfg = cfg
         self.target_bounds = target_bounds
         self.actor = Actor(in_dim, act_dim, cfg.hidden)
@@ -211,6 +271,11 @@ class TD3Learner:
             *self.actor_target.parameters(),
             *self.critic_target.parameters(),
         ]
+        self.compiled: CompiledUpdate | None = None
+        if update == "compiled":
+            from agent.compiled_update import CompiledUpdate
+
+            self.compiled = CompiledUpdate(self)
 
     def update(
         self, batch: TensorBatch, bc_weight: float = 0.0, bc_filter: BCFilter | None = None
@@ -218,6 +283,12 @@ class TD3Learner:
         """One gradient step of the critics; every ``policy_delay`` steps, one of the actor
         (with the BC term when ``bc_weight > 0``) and a polyak step of both targets.
         Returns detached metric tensors."""
+        if self.compiled is not None:
+            # The eager update's one random draw, in its order: the smoothing noise.
+            noise = torch.randn(batch.action.shape) * self.cfg.target_noise
+            self.updates += 1
+            with_actor = self.updates % self.cfg.policy_delay == 0
+            return self.compiled(batch, noise, with_actor, bc_weight, bc_filter)
         cfg = self.cfg
         y = td3_target(
             self.actor_target,
@@ -229,9 +300,9 @@ class TD3Learner:
             bounds=self.target_bounds if cfg.clip_target else None,
         )
         loss, metrics = critic_loss(self.critic, batch, y)
-        self.critic_opt.zero_grad(set_to_none=True)
+        clear_grads(self.critic_opt)
         loss.backward()
-        self.critic_opt.step()
+        adam_step(self.critic_opt)
         self.updates += 1
         if self.updates % cfg.policy_delay == 0:
             a_loss, a_metrics = actor_loss(
@@ -244,9 +315,9 @@ class TD3Learner:
                 bc_filter=bc_filter,
                 q_guide=batch.q_guide,
             )
-            self.actor_opt.zero_grad(set_to_none=True)
+            clear_grads(self.actor_opt)
             a_loss.backward()
-            self.actor_opt.step()
+            adam_step(self.actor_opt)
             metrics.update(a_metrics)
             polyak_update(self._targets, self._online, cfg.tau)
         return metrics
