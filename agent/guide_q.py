@@ -22,7 +22,15 @@ from agent.networks import TwinCritic
 from agent.normalizer import Normalizer
 from agent.progress import FITTING_QG, ProgressFn, no_progress
 from agent.replay import HerReplayBuffer
-from agent.td3 import TensorBatch, critic_loss, guide_q_target, polyak_update, return_bounds
+from agent.td3 import (
+    TensorBatch,
+    adam_step,
+    clear_grads,
+    critic_loss,
+    guide_q_target,
+    polyak_update,
+    return_bounds,
+)
 from controllers.protocols import Actor, TaskShape
 
 
@@ -167,9 +175,9 @@ def fit_guide_q(
             y = guide_q_target(target, nx[k], reward[k], terminated[k], gamma=gamma, bounds=bounds)
             batch = TensorBatch(x[k], action[k], reward[k], nx[k, :, : x.shape[-1]], terminated[k])
             loss, _ = critic_loss(qg.critic, batch, y)
-            opt.zero_grad(set_to_none=True)
+            clear_grads(opt)
             loss.backward()
-            opt.step()
+            adam_step(opt)
             polyak_update(targets, online, cfg.td3.tau)
             if k % 100 == 0:
                 losses.append(float(loss.detach()))

@@ -64,7 +64,8 @@ def resolve_resume(stored: TrainConfig, requested: dict[str, Any]) -> TrainConfi
         f"{key}={after[key]!r} (the run has {before[key]!r})"
         for key in after
         # A setting only one side has is another estimator's: the estimator differs too.
-        if key != "steps" and key in before and after[key] != before[key]
+        # td3_update changes how a step is computed, not what is learned: either resumes.
+        if key not in ("steps", "td3_update") and key in before and after[key] != before[key]
     ]
     if mismatches:
         raise ResumeMismatchError("resume disagrees with the stored run: " + ", ".join(mismatches))
