@@ -50,7 +50,11 @@ class TD3Config(_Frozen):
     actor_lr: float = Field(1e-3, gt=0.0, description="Adam learning rate of the actor (paper).")
     critic_lr: float = Field(1e-3, gt=0.0, description="Adam learning rate of the critics (paper).")
     hidden: tuple[int, ...] = Field(
-        (400, 300), min_length=1, description="Hidden layer widths of actor and critics (paper)."
+        (400, 300),
+        min_length=1,
+        description="Hidden layer widths of actor and critics (paper).",
+        # What _widths_positive checks, for the JSON schema (its message stays the same).
+        json_schema_extra={"items": {"type": "integer", "minimum": 1}},
     )
     action_l2: float = Field(
         0.01, ge=0.0, description="L2 penalty on the actor's output pre-activations (paper: 0.01)."

@@ -6,7 +6,15 @@ import os
 import secrets
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SecretStr,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from agent.config import ConfigError
 from service.transport.keys import check_endpoint
@@ -14,8 +22,18 @@ from service.transport.keys import check_endpoint
 DEFAULT_URL = "http://127.0.0.1:8000"
 TOKEN_ENV = "SHEPHERD_TOKEN"
 MAX_LOCAL_WORKERS = 64
-"""The most local worker processes one job may ask for: each is a simulator process on
-the service's machine, and a typo of 1000 should not start a thousand."""
+"""The most local worker processes one job may ask for on any machine: each is a simulator
+process on the service's machine, and a typo of 1000 should not start a thousand. The
+service's own cap, ``max_workers_per_job``, is lower by default."""
+
+
+def _cores() -> int:
+    return len(os.sched_getaffinity(0))
+
+
+def default_workers_per_job() -> int:
+    """One per core, and at least 2 (the README's ``--workers 2`` runs anywhere)."""
+    return min(max(2, _cores()), MAX_LOCAL_WORKERS)
 
 
 def default_data_dir() -> Path:
@@ -31,7 +49,7 @@ class ServiceSettings(BaseModel):
     host: str = Field("127.0.0.1", min_length=1, description="Address to listen on.")
     port: int = Field(8000, ge=0, le=65535, description="Port to listen on (0: any free one).")
     max_jobs: int = Field(
-        default_factory=lambda: len(os.sched_getaffinity(0)),
+        default_factory=_cores,
         ge=0,
         description="Job processes at once (default: one per core, as each trains on one "
         "torch thread); the rest wait queued. 0 accepts jobs and starts none.",
@@ -56,6 +74,31 @@ class ServiceSettings(BaseModel):
         description="Local simulator worker processes of a job whose spec names none "
         "(0: the job process collects its own episodes).",
     )
+    max_workers_per_job: int = Field(
+        default_factory=default_workers_per_job,
+        ge=0,
+        le=MAX_LOCAL_WORKERS,
+        description="The most local simulator worker processes a job may ask for (default: "
+        "one per core, at least 2); a spec over it is refused (422).",
+    )
+    max_layer_width: int = Field(
+        4096,
+        ge=1,
+        description="The widest hidden layer a job's networks may have (td3.hidden): a job "
+        "allocates its networks, their targets and Adam's state on this machine.",
+    )
+    max_hidden_layers: int = Field(
+        8, ge=1, description="The most hidden layers a job's networks may have (td3.hidden)."
+    )
+    max_batch_size: int = Field(
+        4096, ge=1, description="The largest minibatch a job may train on (td3.batch_size)."
+    )
+    max_replay_capacity: int = Field(
+        10_000_000,
+        ge=1000,
+        description="The most transitions a job's replay buffer may hold (replay.capacity; "
+        "the paper's is 1e6).",
+    )
     worker_listen: tuple[str, ...] = Field(
         (),
         description="Zenoh endpoints (tcp/HOST:PORT) of a router the service runs for "
@@ -77,6 +120,14 @@ class ServiceSettings(BaseModel):
             check_endpoint(endpoint)  # ValueError: reported naming the field
         return endpoints
 
+    @model_validator(mode="after")
+    def _default_workers_within_cap(self) -> ServiceSettings:
+        if self.workers > self.max_workers_per_job:
+            raise ValueError(
+                f"workers: {self.workers} is over max_workers_per_job ({self.max_workers_per_job})"
+            )
+        return self
+
     @property
     def store_path(self) -> Path:
         return self.data_dir / "jobs.sqlite"
@@ -87,8 +138,12 @@ class ServiceSettings(BaseModel):
             return cls.model_validate(values)
         except ValidationError as exc:
             bad = "; ".join(
-                f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors()
-            )
+                ": ".join(
+                    [*([".".join(str(p) for p in e["loc"])] if e["loc"] else []),
+                     e["msg"].removeprefix("Value error, ")]
+                )
+                for e in exc.errors()
+            )  # fmt: skip
             raise ConfigError(f"service settings: {bad}") from None
 
 

@@ -109,6 +109,9 @@ def spec_hash(spec: dict[str, Any], workers: int = 0) -> str:
     return hashlib.sha256(json.dumps(request, sort_keys=True).encode()).hexdigest()
 
 
+_ROWS_KEPT = 4096
+"""Jobs the store keeps as last read; past that it forgets them all and reads again."""
+
 _COLUMNS = (
     "id, spec, status, reason, pid, attempts, created_at, started_at, finished_at, "
     "idempotency_key, workers"
@@ -132,12 +135,22 @@ def _job(row: tuple[Any, ...]) -> Job:
 
 
 class JobStore:
-    """Thread-safe access to the jobs table (one connection, one lock)."""
+    """Thread-safe access to the jobs table: writes on one connection under one lock; reads
+    each on a connection of their own from a pool, which WAL lets read while one writes,
+    so that a read never waits for a write's fsync."""
 
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
+        self._free: list[sqlite3.Connection] = []
+        self._pool_lock = threading.Lock()  # not the write lock: reads do not wait for writes
+        self._closed = False
+        # Jobs as last read, each with the count of this store's writes when it was read: a
+        # job asked for again before the next write is the same row (one service per data
+        # directory, so every write to the file is this store's).
+        self._writes = 0
+        self._rows: dict[str, tuple[int, Job]] = {}
         # isolation_level=None: autocommit; each statement below is its own transaction,
         # and the multi-statement ones open theirs explicitly.
         self._db = sqlite3.connect(
@@ -154,8 +167,35 @@ class JobStore:
                     self._db.execute(statement)
 
     def close(self) -> None:
+        with self._pool_lock:
+            for reader in self._free:
+                reader.close()
+            self._free.clear()
+            self._closed = True
         with self._lock:
             self._db.close()
+
+    @contextlib.contextmanager
+    def _reading(self) -> Iterator[sqlite3.Connection]:
+        """A read connection of its own for the caller (one made if none is free, kept for
+        the next read). Each read is its own transaction (autocommit), so it sees every
+        write committed before it began."""
+        with self._pool_lock:
+            db = self._free.pop() if self._free else None
+        if db is None:
+            # Made by one thread, used by others in turn: one at a time, never shared.
+            db = sqlite3.connect(
+                self.path, check_same_thread=False, isolation_level=None, timeout=10.0
+            )
+            db.execute("PRAGMA query_only=1")
+        try:
+            yield db
+        finally:
+            with self._pool_lock:
+                if self._closed:
+                    db.close()
+                else:
+                    self._free.append(db)
 
     def journal_mode(self) -> str:
         with self._lock:
@@ -175,6 +215,7 @@ class JobStore:
                     " workers) VALUES (?, ?, ?, ?, 'queued', ?, ?)",
                     (job_id, json.dumps(spec), digest, idempotency_key, time.time(), workers),
                 )
+                self._writes += 1
                 return self._get(job_id), True
             except sqlite3.IntegrityError:
                 # The key's UNIQUE constraint: whoever inserted first made the job.
@@ -194,23 +235,35 @@ class JobStore:
         return _job(row)
 
     def get(self, job_id: str) -> Job | None:
-        with self._lock:
-            try:
-                return self._get(job_id)
-            except KeyError:
-                return None
+        writes = self._writes  # before the read: a write during it makes the row stale
+        hit = self._rows.get(job_id)
+        if hit is not None and hit[0] == writes:
+            return hit[1]
+        with self._reading() as db:
+            row = db.execute(f"SELECT {_COLUMNS} FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        if row is None:
+            return None
+        job = _job(row)
+        if len(self._rows) >= _ROWS_KEPT:
+            self._rows.clear()
+        self._rows[job_id] = (writes, job)
+        return job
 
     def page(
         self, status: str | None = None, limit: int = 50, offset: int = 0
     ) -> tuple[list[Job], int]:
         """Newest first; returns one page and the number of jobs that match."""
         where, args = ("WHERE status = ?", [status]) if status else ("", [])
-        with self._lock:
-            total = self._db.execute(f"SELECT COUNT(*) FROM jobs {where}", args).fetchone()[0]
-            rows = self._db.execute(
-                f"SELECT {_COLUMNS} FROM jobs {where} ORDER BY seq DESC LIMIT ? OFFSET ?",
-                [*args, limit, offset],
-            ).fetchall()
+        with self._reading() as db:
+            db.execute("BEGIN")  # the count and the page of one snapshot
+            try:
+                total = db.execute(f"SELECT COUNT(*) FROM jobs {where}", args).fetchone()[0]
+                rows = db.execute(
+                    f"SELECT {_COLUMNS} FROM jobs {where} ORDER BY seq DESC LIMIT ? OFFSET ?",
+                    [*args, limit, offset],
+                ).fetchall()
+            finally:
+                db.execute("COMMIT")
         return [_job(r) for r in rows], int(total)
 
     def with_status(self, *statuses: str) -> list[Job]:
@@ -242,11 +295,13 @@ class JobStore:
                 f"UPDATE jobs SET {sets} WHERE id = ? AND status IN ({marks})",
                 [to, *fields.values(), job_id, *from_statuses],
             )
+            self._writes += 1
         return cur.rowcount == 1
 
     def set_pid(self, job_id: str, pid: int | None) -> None:
         with self._lock:
             self._db.execute("UPDATE jobs SET pid = ? WHERE id = ?", (pid, job_id))
+            self._writes += 1
 
     def delete(self, job_id: str) -> bool:
         """Remove a terminal job's row; False if it is not (or no longer) terminal."""
@@ -255,4 +310,5 @@ class JobStore:
             cur = self._db.execute(
                 f"DELETE FROM jobs WHERE id = ? AND status IN ({marks})", (job_id, *TERMINAL)
             )
+            self._writes += 1
         return cur.rowcount == 1

@@ -11,12 +11,16 @@ from __future__ import annotations
 import asyncio
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from typing import Any
 
 from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 
 from service.progress import MetricsReader
 from service.rest.errors import add_problem_handlers
+from service.rest.fastpath import CachedJobReads
+from service.rest.limits import document_limits
+from service.rest.public import JobViews
 from service.rest.routes import ROUTERS
 from service.runner import JobRunner, RunnerSettings
 from service.settings import ServiceSettings
@@ -34,9 +38,17 @@ def create_app(settings: ServiceSettings) -> FastAPI:
     )
     app.state.settings = settings
     add_problem_handlers(app)
+    app.add_middleware(CachedJobReads)
     for router in ROUTERS:
         app.include_router(router)
     app.mount("/static", StaticFiles(packages=[("service.rest", "static")]), name="static")
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            document_limits(FastAPI.openapi(app), settings)  # FastAPI keeps what it made
+        return app.openapi_schema  # type: ignore[return-value]
+
+    app.openapi = openapi  # type: ignore[method-assign]
     return app
 
 
@@ -70,7 +82,9 @@ async def _store_and_runner(app: FastAPI, settings: ServiceSettings) -> AsyncIte
     except BaseException:
         store.close()
         raise
-    app.state.store, app.state.runner, app.state.reader = store, runner, MetricsReader()
+    reader = MetricsReader()
+    app.state.store, app.state.runner, app.state.reader = store, runner, reader
+    app.state.views = JobViews(settings.data_dir, runner, reader)
     try:
         yield
     finally:

@@ -14,8 +14,9 @@ parameter is refused, then a caller without the token, before the body is looked
 
 from __future__ import annotations
 
+import json
 import secrets
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import Depends, Path, Request
 from fastapi.params import Depends as DependsParam
@@ -88,11 +89,30 @@ READ: list[DependsParam] = [Depends(require_read)]
 """A route that reads: the token, unless the service serves reads openly (--open-reads)."""
 
 
-async def strict_spec(request: Request) -> None:
-    """The spec as JSON means it: ``false`` is not a number and ``"5"`` not an integer.
-    (The config's own validation is lax, for ``--set`` on the command line.)"""
+def _number(text: str) -> int | float:
+    """A JSON number as JSON Schema reads it: ``5.0`` and ``5e3`` are integers."""
+    value = float(text)
+    return int(value) if value.is_integer() else value
+
+
+def integral_numbers_as_integers(body: bytes) -> bytes:
+    """The body with every integral number written as an integer, so that an integer
+    field takes ``5.0`` as the OpenAPI schema's ``integer`` does (a float field takes an
+    integer anyway). A body that is not JSON is kept, for its error."""
     try:
-        JobCreate.model_validate_json(await request.body(), strict=True)
+        value: Any = json.loads(body, parse_float=_number)
+    except (ValueError, RecursionError):
+        return body
+    return json.dumps(value).encode()
+
+
+async def strict_spec(request: Request) -> None:
+    """The spec as JSON means it: ``false`` is not a number and ``"5"`` not an integer,
+    though ``5.0`` is one, as in JSON Schema. (The config's own validation is lax, for
+    ``--set`` on the command line.)"""
+    try:
+        body = integral_numbers_as_integers(await request.body())
+        JobCreate.model_validate_json(body, strict=True)
     except ValidationError as exc:
         errors = [{**e, "loc": ("body", *e["loc"])} for e in exc.errors()]
         raise Problem(422, field_errors(errors)) from None

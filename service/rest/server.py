@@ -16,6 +16,9 @@ def serve(settings: ServiceSettings) -> None:
         host=settings.host,
         port=settings.port,
         log_level="info",
+        # A line per request would cost a page of live jobs, polled every 2 s, more than
+        # its answers; errors and the service's own messages are still logged.
+        access_log=False,
         # An open event stream would otherwise hold a graceful shutdown forever.
         timeout_graceful_shutdown=5,
     )

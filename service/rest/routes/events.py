@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import re
 from collections.abc import AsyncIterator
 from typing import Annotated
 
@@ -20,6 +21,9 @@ KEEP_ALIVE_S = 15.0
 """A comment line after this long without an event lets proxies, and a client that has
 gone, be noticed."""
 
+EVENT_ID = r"^[0-9]{0,18}$"
+"""What ``Last-Event-ID`` may be: an id this stream sent (a row number), or empty (none)."""
+
 router = APIRouter(prefix="/jobs", tags=["jobs"], responses=PROBLEMS, dependencies=ROUTE_CHECKS)
 
 
@@ -33,16 +37,19 @@ async def job_events(
     job_id: JobId,
     request: Request,
     store: StoreDep,
-    last_event_id: Annotated[str | None, Header(alias="Last-Event-ID")] = None,
+    last_event_id: Annotated[
+        str,
+        # Checked below, for the error to say what the id must be; the schema says it too.
+        Header(alias="Last-Event-ID", json_schema_extra={"pattern": EVENT_ID}),
+    ] = "",
 ) -> StreamingResponse:
     """Server-sent events: ``metrics`` (one per metrics row; its id is the row's number),
     ``status`` (on each change, with the progress) and a last ``end``. Reconnecting with
     ``Last-Event-ID`` continues after that row."""
     await asyncio.to_thread(job_or_404, store, job_id)
-    try:
-        start = max(int(last_event_id or 0), 0)
-    except ValueError:
-        raise Problem(422, "Last-Event-ID: must be an event id this stream sent") from None
+    if not re.fullmatch(EVENT_ID, last_event_id):
+        raise Problem(422, "Last-Event-ID: must be an event id this stream sent")
+    start = int(last_event_id or 0)
     return StreamingResponse(
         _event_stream(request, store, job_id, start, request.app.state.settings.poll_seconds),
         media_type="text/event-stream",

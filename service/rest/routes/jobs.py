@@ -18,8 +18,9 @@ from service.rest.deps import (
     strict_spec,
 )
 from service.rest.errors import PROBLEMS, Problem
+from service.rest.limits import check_limits
 from service.rest.models import JobCreate, JobPage, JobPublic, Status
-from service.rest.public import job_or_404, public
+from service.rest.public import job_or_404, public, public_json
 from service.store import IdempotencyConflict
 
 router = APIRouter(prefix="/jobs", tags=["jobs"], responses=PROBLEMS, dependencies=ROUTE_CHECKS)
@@ -30,7 +31,10 @@ router = APIRouter(prefix="/jobs", tags=["jobs"], responses=PROBLEMS, dependenci
     status_code=201,
     response_model=JobPublic,
     dependencies=[*WRITE, Depends(strict_spec)],
-    responses={200: {"model": JobPublic, "description": "The job this key made before"}},
+    responses={
+        200: {"model": JobPublic, "description": "The job this key made before"},
+        400: {**PROBLEMS[422], "description": "The body is not JSON"},
+    },
 )
 def submit_job(
     body: JobCreate,
@@ -51,6 +55,7 @@ def submit_job(
 ) -> JobPublic:
     """A training job; the spec is ``shepherd train --config``'s (agent/config.py), and
     ``workers`` the job's local simulator worker processes."""
+    check_limits(body, settings)
     spec = body.spec()
     check_runnable(spec, settings.guide_modules)
     workers = settings.workers if body.workers is None else body.workers
@@ -68,21 +73,26 @@ def submit_job(
     return public(request, job)
 
 
+# The reads below are coroutines: a store read and a few stat calls, with each job's
+# JSON made once per change (public.JobViews), cost less than a thread hop each.
+
+
 @router.get("", response_model=JobPage, dependencies=READ)
-def list_jobs(
+async def list_jobs(
     request: Request,
     store: StoreDep,
     status: Status | None = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
     offset: Annotated[int, Query(ge=0, le=2**62)] = 0,
-) -> JobPage:
+) -> Response:
     """Newest first."""
     page, total = store.page(status, limit, offset)
-    return JobPage(
-        items=[public(request, j) for j in page], total=total, limit=limit, offset=offset
-    )
+    items = b",".join(public_json(request, j) for j in page)
+    tail = f'],"total":{total},"limit":{limit},"offset":{offset}}}'.encode()
+    return Response(b'{"items":[' + items + tail, media_type="application/json")
 
 
 @router.get("/{job_id}", response_model=JobPublic, dependencies=READ)
-def get_job(job_id: JobId, request: Request, store: StoreDep) -> JobPublic:
-    return public(request, job_or_404(store, job_id))
+async def get_job(job_id: JobId, request: Request, store: StoreDep) -> Response:
+    body = public_json(request, job_or_404(store, job_id))
+    return Response(body, media_type="application/json")

@@ -47,6 +47,10 @@ def test_a_wrong_method_is_a_problem_that_says_what_is_allowed(tmp_path):
     client = _client(tmp_path)
     response = client.put("/jobs")
     assert response.status_code == 405
-    assert response.headers["allow"] == "POST"
+    # Every method of the path, not only the first route's: /jobs is two routes.
+    assert response.headers["allow"] == "GET, POST"
     assert response.json()["title"] == "Method Not Allowed"
+    assert client.options("/jobs").headers["allow"] == "GET, POST"
+    assert client.options("/jobs/j0123456789ab").headers["allow"] == "DELETE, GET"
     assert client.patch("/jobs/j0123456789ab/stop").headers["allow"] == "POST"
+    assert client.post("/healthz").headers["allow"] == "GET"
