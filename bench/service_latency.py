@@ -10,6 +10,12 @@ service, and the plain run as ``shepherd train`` with the same spec.
 
 Printed: p50, p99 and max latency and the request rate; then the env steps per second of
 each run's training rounds (evaluation excluded) and their ratio, ``rate_ratio=X``.
+
+Each client is one keep-alive HTTP/1.1 connection that sends its requests one after the
+other, as a browser tab polling a job does. By default they are plain asyncio streams:
+httpx's shared pool (``--client httpx``, what this bench used before) spends about 4 ms of
+CPU per request on this machine, five times what the service spends answering it, so it
+measured the clients more than the service.
 """
 
 from __future__ import annotations
@@ -61,7 +67,43 @@ def wait_for(what: str, check: Any, timeout_s: float = 600.0) -> Any:
     raise SystemExit(f"gave up waiting for {what}")
 
 
+async def hammer_raw(url: str, token: str, job_id: str, clients: int, requests: int) -> list[float]:
+    """Each client a keep-alive connection of its own, one request after the other."""
+    host, port = httpx.URL(url).host, httpx.URL(url).port
+    request = (
+        f"GET /jobs/{job_id} HTTP/1.1\r\nHost: {host}:{port}\r\n"
+        f"Authorization: Bearer {token}\r\n\r\n"
+    ).encode()
+    latencies: list[float] = []
+
+    async def one_client() -> None:
+        reader, writer = await asyncio.open_connection(host, port)
+        try:
+            for _ in range(requests):
+                started = time.perf_counter()
+                writer.write(request)
+                head = await reader.readuntil(b"\r\n\r\n")
+                await reader.readexactly(_content_length(head))
+                latencies.append(time.perf_counter() - started)
+                if not head.startswith(b"HTTP/1.1 200 "):
+                    raise RuntimeError(f"GET /jobs/{job_id}: {head.splitlines()[0].decode()}")
+        finally:
+            writer.close()
+
+    await asyncio.gather(*(one_client() for _ in range(clients)))
+    return latencies
+
+
+def _content_length(head: bytes) -> int:
+    for line in head.split(b"\r\n")[1:]:
+        name, _, value = line.partition(b":")
+        if name.strip().lower() == b"content-length":
+            return int(value)
+    raise RuntimeError("an answer without Content-Length")
+
+
 async def hammer(url: str, token: str, job_id: str, clients: int, requests: int) -> list[float]:
+    """Every client through one httpx.AsyncClient and its connection pool."""
     latencies: list[float] = []
     limits = httpx.Limits(max_connections=clients)
     headers = {"Authorization": f"Bearer {token}"}
@@ -83,6 +125,13 @@ def main() -> None:
     parser.add_argument("--clients", type=int, default=50)
     parser.add_argument("--requests", type=int, default=40, help="per client")
     parser.add_argument("--steps", type=int, default=4000, help="env steps of each run")
+    parser.add_argument(
+        "--client",
+        choices=("raw", "httpx"),
+        default="raw",
+        help="raw: asyncio streams, a connection per client (default); httpx: one shared "
+        "AsyncClient",
+    )
     args = parser.parse_args()
 
     env = {**os.environ, "PYTHONPATH": str(REPO)}
@@ -126,7 +175,8 @@ def main() -> None:
             busy = http.post("/jobs", json=spec(100 * args.steps, 1)).json()["id"]
             wait_for("the busy job to train", lambda: len(job_rows(busy)) >= 2)
             started = time.perf_counter()
-            latencies = asyncio.run(hammer(url, token, busy, args.clients, args.requests))
+            load = hammer_raw if args.client == "raw" else hammer
+            latencies = asyncio.run(load(url, token, busy, args.clients, args.requests))
             elapsed = time.perf_counter() - started
             still_training = not ended(busy)
             http.post(f"/jobs/{busy}/stop")
@@ -140,7 +190,8 @@ def main() -> None:
 
         ms = sorted(1000 * x for x in latencies)
         p99 = ms[min(len(ms) - 1, int(0.99 * len(ms)))]
-        print(f"GET /jobs/{{id}}: {len(ms)} requests from {args.clients} concurrent clients in "
+        print(f"GET /jobs/{{id}}: {len(ms)} requests from {args.clients} concurrent {args.client} "
+              f"clients in "
               f"{elapsed:.1f} s ({len(ms) / elapsed:.0f}/s) while a job trained"
               f"{'' if still_training else ' (it ended during the load)'}")  # fmt: skip
         print(f"latency p50 {statistics.median(ms):.1f} ms, p99 {p99:.1f} ms, max {ms[-1]:.1f} ms")

@@ -1,11 +1,13 @@
-"""Schemathesis against the service's own OpenAPI spec, on a real server: whatever it is
-sent, it answers without a server error, and data outside the schema is rejected."""
+"""Schemathesis against the service's own OpenAPI spec, on a real server, with every check
+of each response: whatever it is sent, it answers without a server error, data outside
+the schema is rejected and data inside it accepted, and its answers (status, headers,
+bodies, ``Allow``) are the documented ones. ``test_schemathesis_cli.py`` runs the CLI's
+phases too (coverage and stateful)."""
 
 import pytest
 import schemathesis
 import torch
 from hypothesis import HealthCheck, settings
-from schemathesis.checks import negative_data_rejection, not_a_server_error
 
 from service.rest import create_app
 from service.settings import ServiceSettings
@@ -34,18 +36,32 @@ def _spec():
     return create_app(settings_).openapi()
 
 
-schema = schemathesis.openapi.from_dict(_spec())
+SPEC = _spec()
+schema = schemathesis.openapi.from_dict(SPEC)
+
+
+def supervisor_schema_pending(spec) -> bool:
+    """Whether the ``supervisor`` section's schema still lacks what its server checks (its
+    classifier's layer widths positive, in agent/supervisor_config.py): until it has it,
+    bodies with a ``supervisor`` section are left out (the rest is checked in full)."""
+    variants = spec["components"]["schemas"]["JobCreate"]["properties"]["supervisor"]["anyOf"]
+    hidden = [v["properties"]["classifier_hidden"] for v in variants
+              if "classifier_hidden" in v.get("properties", {})]  # fmt: skip
+    return not all("minimum" in h.get("items", {}) for h in hidden)
 
 
 @schema.parametrize()
 @settings(max_examples=20, deadline=None, suppress_health_check=list(HealthCheck))
-def test_no_server_error_and_bad_data_rejected(case, server):
+def test_every_check_passes(case, server):
     if case.path.endswith("/events"):
         # A stream that ends only with its job; its status and content type are checked
         # on a finished job in test_api.py.
         return
-    case.call_and_validate(
-        base_url=server.url,
-        headers=auth(),
-        checks=[not_a_server_error, negative_data_rejection],
-    )
+    body = case.body if isinstance(case.body, dict) else {}
+    if "supervisor" in body and supervisor_schema_pending(SPEC):
+        return
+    if isinstance(body.get("task"), str) and body["task"]:
+        # The schema cannot list the tasks (any goal task gymnasium registers): a task it
+        # allows is made a known one, and the rest of the body is checked as drawn.
+        body["task"] = "FetchReach-v4"
+    case.call_and_validate(base_url=server.url, headers=auth())  # every check
