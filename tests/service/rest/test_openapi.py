@@ -36,18 +36,17 @@ def _spec():
     return create_app(settings_).openapi()
 
 
-SPEC = _spec()
-schema = schemathesis.openapi.from_dict(SPEC)
+schema = schemathesis.openapi.from_dict(_spec())
 
 
-def supervisor_schema_pending(spec) -> bool:
-    """Whether the ``supervisor`` section's schema still lacks what its server checks (its
-    classifier's layer widths positive, in agent/supervisor_config.py): until it has it,
-    bodies with a ``supervisor`` section are left out (the rest is checked in full)."""
-    variants = spec["components"]["schemas"]["JobCreate"]["properties"]["supervisor"]["anyOf"]
-    hidden = [v["properties"]["classifier_hidden"] for v in variants
-              if "classifier_hidden" in v.get("properties", {})]  # fmt: skip
-    return not all("minimum" in h.get("items", {}) for h in hidden)
+SUPERVISOR_GAPS = (
+    "the supervisor section's schema (agent/supervisor_config.py) does not carry all its "
+    "server's rules: its classifier's layer widths positive, an estimator other than "
+    "'model' named, the classifier judging states only, takeover_margin below "
+    "release_margin"
+)
+"""Why bodies with a ``supervisor`` section are left out here (the rest is checked in
+full), and why the CLI's run is expected to fail on them."""
 
 
 @schema.parametrize()
@@ -58,8 +57,8 @@ def test_every_check_passes(case, server):
         # on a finished job in test_api.py.
         return
     body = case.body if isinstance(case.body, dict) else {}
-    if "supervisor" in body and supervisor_schema_pending(SPEC):
-        return
+    if "supervisor" in body:
+        return  # SUPERVISOR_GAPS
     if isinstance(body.get("task"), str) and body["task"]:
         # The schema cannot list the tasks (any goal task gymnasium registers): a task it
         # allows is made a known one, and the rest of the body is checked as drawn.

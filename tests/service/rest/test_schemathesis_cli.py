@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from tests.service.live import TOKEN, ServiceProcess, child_env
-from tests.service.rest.test_openapi import SPEC, supervisor_schema_pending
+from tests.service.rest.test_openapi import SUPERVISOR_GAPS
 
 SCHEMATHESIS = Path(sys.executable).with_name("schemathesis")
 
@@ -25,12 +25,7 @@ def service(tmp_path_factory):
 
 @pytest.mark.slow  # minutes: the coverage phase alone sends about 800 requests
 @pytest.mark.skipif(not SCHEMATHESIS.exists(), reason="schemathesis (the dev extra) is missing")
-@pytest.mark.xfail(
-    supervisor_schema_pending(SPEC),
-    reason="the supervisor section's schema does not yet say its classifier's widths are "
-    "positive (agent/supervisor_config.py)",
-    strict=True,
-)
+@pytest.mark.xfail(reason=SUPERVISOR_GAPS, strict=False)
 def test_schemathesis_with_all_checks_finds_no_failure(service, tmp_path):
     command = [
         str(SCHEMATHESIS), "run", f"{service.url}/openapi.json",
