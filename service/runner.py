@@ -138,6 +138,8 @@ class RunnerSettings:
     worker_listen: tuple[str, ...] = ()
     """Where the service's router takes remote workers; empty: no router, and a job's
     workers are its local ones only."""
+    max_workers_total: int | None = None
+    """The most local simulator workers of all running jobs together; None: no cap."""
 
 
 class JobProcesses:
@@ -321,9 +323,16 @@ class JobRunner:
             self.router.check()
         if len(self._children) < self.settings.max_jobs:
             for job in self.store.with_status("queued"):
-                if len(self._children) >= self.settings.max_jobs:
-                    break
+                if len(self._children) >= self.settings.max_jobs or not self._workers_fit(job):
+                    break  # queued jobs start in order: a later one does not overtake
                 self._launch(job)
+
+    def _workers_fit(self, job: Job) -> bool:
+        """Whether the job's local workers fit under the service's total beside those
+        of the running jobs."""
+        cap = self.settings.max_workers_total
+        running = sum(child.workers for child in self._children.values())
+        return cap is None or running + job.workers <= cap
 
     def _stop_requested(self) -> None:
         """SIGINT the children of stopping jobs, as Ctrl-C (the checkpoint is kept), and

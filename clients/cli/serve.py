@@ -27,8 +27,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
         "workers": args.workers,
         "worker_listen": tuple(args.worker_listen),
     }
-    if args.max_jobs is not None:
-        values["max_jobs"] = args.max_jobs
+    for name in ("max_jobs", "max_workers_per_job", "max_workers_total"):
+        if getattr(args, name) is not None:
+            values[name] = getattr(args, name)
     settings = ServiceSettings.build(**values)
     with exclusive_data_dir(data_dir):
         pass  # refused here in one line, rather than by uvicorn's startup with a traceback
@@ -69,6 +70,17 @@ def add_commands(sub: Any) -> None:
         "--data-dir", help="job store and run directories (default $SHEPHERD_HOME or ~/.shepherd)"
     )
     serve.add_argument("--max-jobs", type=int, help="job processes at once (default: one per core)")
+    serve.add_argument(
+        "--max-workers-per-job",
+        type=int,
+        help="local simulator workers one job may ask for (default: one per core, at least 2)",
+    )
+    serve.add_argument(
+        "--max-workers-total",
+        type=int,
+        help="local simulator workers of all running jobs together; a queued job waits until "
+        "its workers fit (default: twice the per-job cap)",
+    )
     serve.add_argument(
         "--open-reads", action="store_true", help="serve GET endpoints without the token"
     )

@@ -11,7 +11,7 @@ import pytest
 from agent.progress import FITTING_QG, GUIDE_ROLLOUTS, MEASURING_QG, ROA_CALIBRATION, TRAINING
 from tests.service.live import ThreadServer, tiny_spec
 
-QG_STEPS = 200
+QG_STEPS = 3000  # long enough (seconds) to be seen part-way at a few reports a second
 
 
 def test_a_qfilter_job_shows_each_phase_while_it_runs(tmp_path, monkeypatch) -> None:

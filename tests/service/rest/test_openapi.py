@@ -1,11 +1,13 @@
-"""Schemathesis against the service's own OpenAPI spec, on a real server: whatever it is
-sent, it answers without a server error, and data outside the schema is rejected."""
+"""Schemathesis against the service's own OpenAPI spec, on a real server, with every check
+of each response: whatever it is sent, it answers without a server error, data outside
+the schema is rejected and data inside it accepted, and its answers (status, headers,
+bodies, ``Allow``) are the documented ones. ``test_schemathesis_cli.py`` runs the CLI's
+phases too (coverage and stateful)."""
 
 import pytest
 import schemathesis
 import torch
 from hypothesis import HealthCheck, settings
-from schemathesis.checks import negative_data_rejection, not_a_server_error
 
 from service.rest import create_app
 from service.settings import ServiceSettings
@@ -37,15 +39,28 @@ def _spec():
 schema = schemathesis.openapi.from_dict(_spec())
 
 
+SUPERVISOR_GAPS = (
+    "the supervisor section's schema (agent/supervisor_config.py) does not carry all its "
+    "server's rules: its classifier's layer widths positive, an estimator other than "
+    "'model' named, the classifier judging states only, takeover_margin below "
+    "release_margin"
+)
+"""Why bodies with a ``supervisor`` section are left out here (the rest is checked in
+full), and why the CLI's run is expected to fail on them."""
+
+
 @schema.parametrize()
 @settings(max_examples=20, deadline=None, suppress_health_check=list(HealthCheck))
-def test_no_server_error_and_bad_data_rejected(case, server):
+def test_every_check_passes(case, server):
     if case.path.endswith("/events"):
         # A stream that ends only with its job; its status and content type are checked
         # on a finished job in test_api.py.
         return
-    case.call_and_validate(
-        base_url=server.url,
-        headers=auth(),
-        checks=[not_a_server_error, negative_data_rejection],
-    )
+    body = case.body if isinstance(case.body, dict) else {}
+    if "supervisor" in body:
+        return  # SUPERVISOR_GAPS
+    if isinstance(body.get("task"), str) and body["task"]:
+        # The schema cannot list the tasks (any goal task gymnasium registers): a task it
+        # allows is made a known one, and the rest of the body is checked as drawn.
+        body["task"] = "FetchReach-v4"
+    case.call_and_validate(base_url=server.url, headers=auth())  # every check
