@@ -2,35 +2,70 @@
 
 Each guide is a pure, batched function of ``(obs [B, 25 or 10], goal [B, 3])`` to actions
 ``[B, 4]`` in ``[-1, 1]`` (Cartesian gripper motion, 5 cm per unit, and the finger
-command: +1 opens, -1 closes). A guide keeps no state: its phase (move over the block,
-lower, grip, carry ...) is derived from the observation, so it can be asked for its
-action at any stored state under any relabelled goal.
+command: +1 opens, -1 closes). A guide keeps no state: its phase (rise, go round, lower,
+push, wait ...) is derived from the observation, so it can be asked for its action at any
+stored state under any relabelled goal.
+
+Every guide holds still where the goal is already met (within the task's
+``SUCCESS_DISTANCE``): with HER the goal of a stored state is often where the object
+already is, and a guide that moved then would teach the learner to disturb a solved task.
+Where the object rests at its goal, untouched (Push, Slide, a block PickAndPlace has not
+picked up), that is zero motion with the fingers kept as they are. Where the gripper
+itself holds the goal (FetchReach's grip, a block held at its goal in the air), it is the
+proportional hold, which asks for nothing at the goal itself: under zero motion the arm
+sags about 0.1 mm a step, and out of the goal in 1 (Reach) and 2 (PickAndPlace) of 200
+episodes that stopped just inside it.
 
 Fetch observation layout (gymnasium-robotics ``fetch_env``): grip position 0:3, object
-position 3:6, object relative to grip 6:9, finger positions 9:11, then rotations and
-velocities. FetchReach has grip position 0:3 and fingers 3:5 only.
+position 3:6, object relative to grip 6:9, finger positions 9:11, object rotation 11:14,
+object velocity relative to the grip 14:17, object angular velocity 17:20, grip velocity
+20:23 (velocities in m per step), finger velocities 23:25. FetchReach has grip position
+0:3 and fingers 3:5 only.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 GAIN = 10.0
-SLIDE_STRENGTH = 0.35
-"""Strike strength: metres of commanded motion per metre still to go."""
-SLIDE_CARRY_UNTIL = 0.3
-"""Push the puck along until it is this close to the goal (m), then strike."""
 """Proportional gain: an error of 10 cm asks for a full-unit (5 cm) step."""
+SUCCESS_DISTANCE = 0.05
+"""The Fetch tasks' ``distance_threshold``: the goal is met within this (m)."""
+SLIDE_GLIDE = 330.0
+"""How far (m) the puck glides per (m/step)^2 of speed once let go: friction 0.1 on the
+slide table stops it at about 0.98 m/s^2, over 0.04 s steps (measured: 310-340)."""
+SLIDE_LET_GO = 0.75
+"""The share of the glide the puck is given at each strike: short of the goal, so that a
+strike that comes out strong stays on the table, and the next one finishes the job."""
+SLIDE_SPEED_LIMIT = 0.035
+"""The fastest strike (m/step): the arm is slower near the end of its reach, and a
+puck that flies at the edge of the table goes off it."""
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-6)
 
 
+def _flat_unit(v: np.ndarray) -> np.ndarray:
+    """The horizontal part of ``v [B, 2]`` as a unit vector in 3-D (z = 0)."""
+    return _unit(np.concatenate([v, np.zeros((len(v), 1))], axis=-1))
+
+
 def _action(move: np.ndarray, fingers: np.ndarray) -> np.ndarray:
     return np.clip(np.concatenate([GAIN * move, fingers[:, None]], axis=-1), -1.0, 1.0).astype(
         np.float32
     )
+
+
+def _hold_where_met(
+    action: np.ndarray, achieved: np.ndarray, goal: np.ndarray, fingers: np.ndarray
+) -> np.ndarray:
+    """``action`` with zero motion and ``fingers`` on the rows whose goal is met."""
+    met = np.linalg.norm(goal - achieved, axis=-1) < SUCCESS_DISTANCE
+    still = np.concatenate([np.zeros((len(action), 3)), fingers[:, None]], axis=-1)
+    return np.where(met[:, None], still, action).astype(np.float32)
 
 
 def reach(obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
@@ -55,91 +90,123 @@ def pick_and_place(obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
         np.where((at_block | over_block)[:, None], to_block, above - grip),
     )
     finger_cmd = np.where(holding | at_block, -1.0, 1.0)
-    return _action(move, finger_cmd)
+    action = _action(move, finger_cmd)
+    # A held block stays gripped, and held at its goal by ``goal - block``.
+    resting = _hold_where_met(action, block, goal, np.zeros(len(obs)))
+    return np.where(holding[:, None], action, resting)
 
 
-def _flat_unit(v: np.ndarray) -> np.ndarray:
-    """The horizontal part of ``v [B, 2]`` as a unit vector in 3-D (z = 0)."""
-    return _unit(np.concatenate([v, np.zeros((len(v), 1))], axis=-1))
+@dataclass(frozen=True)
+class Approach:
+    """How a pushing guide gets behind an object without touching it on the way.
 
-
-def _get_behind(
-    grip: np.ndarray,
-    obj: np.ndarray,
-    direction: np.ndarray,
-    *,
-    standoff: float,
-    hover: float,
-    align: float,
-    reach: float,
-    height_tol: float,
-    xy_tol: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Approach the point ``standoff`` behind ``obj`` (seen along ``direction``) from
-    ``hover`` above, so that the gripper never knocks the object on its way round.
-
-    Returns whether the grip is in pushing position (behind the object, level with it,
-    within ``reach``) and the move that gets it there otherwise.
+    The gripper rises to ``hover`` above the object unless its straight path to the
+    pushing position stays ``clearance`` from the object, goes round at that height,
+    and lowers behind it, so that it never sweeps the object off the table.
     """
-    behind = obj - standoff * direction
-    to_behind = behind - grip
-    over_behind = np.linalg.norm(to_behind[:, :2], axis=-1) < xy_tol
-    approach = np.where(
-        over_behind[:, None], to_behind, behind + np.array([0.0, 0.0, hover]) - grip
-    )
-    aligned = np.sum(_flat_unit(obj[:, :2] - grip[:, :2]) * direction, axis=-1) > align
-    near = np.linalg.norm(obj[:, :2] - grip[:, :2], axis=-1) < reach
-    level = np.abs(grip[:, 2] - obj[:, 2]) < height_tol
+
+    standoff: float
+    """From the object's centre to the gripper's when it starts to push (m)."""
+    hover: float
+    """Height above the object's centre to go round at (m): its top, the fingertips'
+    2 cm below the gripper's site, and 2 cm to spare."""
+    clearance: float
+    """How near (m, horizontally) the gripper's path may pass the object's centre below
+    the hover height."""
+    align: float
+    """Cosine between the push direction and the gripper-to-object line to push at."""
+    reach: float
+    """Farthest the gripper may be from the object's centre (m) and still push it."""
+    height_tol: float
+    """How far from the object's height the gripper may be and still push it (m)."""
+    xy_tol: float
+    """How near the point behind the object the gripper is lowered (m)."""
+
+
+def _path_passes(start: np.ndarray, end: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """The horizontal distance from ``point`` to the segment ``start -> end`` (``[B, 3]``)."""
+    seg = end[:, :2] - start[:, :2]
+    rel = point[:, :2] - start[:, :2]
+    t = np.clip(np.sum(rel * seg, axis=-1) / np.maximum(np.sum(seg * seg, axis=-1), 1e-9), 0, 1)
+    return np.linalg.norm(rel - t[:, None] * seg, axis=-1)
+
+
+def get_behind(
+    grip: np.ndarray, obj: np.ndarray, direction: np.ndarray, a: Approach
+) -> tuple[np.ndarray, np.ndarray]:
+    """Whether the gripper is in pushing position (behind ``obj`` along ``direction``,
+    level with it, within reach) and the move that gets it there otherwise.
+
+    Phases, from the observation alone: over the point behind the object, lower onto it;
+    at the hover height, or low with a clear path, go there level; else rise first.
+    """
+    behind = obj - a.standoff * direction
+    above_behind = behind + np.array([0.0, 0.0, a.hover])
+    over_behind = np.linalg.norm(behind[:, :2] - grip[:, :2], axis=-1) < a.xy_tol
+    high = grip[:, 2] > obj[:, 2] + a.hover - 0.01
+    clear = _path_passes(grip, behind, obj) > a.clearance
+    rise = np.zeros_like(grip)
+    rise[:, 2] = obj[:, 2] + a.hover + 0.01 - grip[:, 2]
+    approach = np.where(clear[:, None], behind - grip, rise)
+    approach = np.where(high[:, None], above_behind - grip, approach)
+    approach = np.where(over_behind[:, None], behind - grip, approach)
+    to_obj = obj[:, :2] - grip[:, :2]
+    aligned = np.sum(_flat_unit(to_obj) * direction, axis=-1) > a.align
+    near = np.linalg.norm(to_obj, axis=-1) < a.reach
+    level = np.abs(grip[:, 2] - obj[:, 2]) < a.height_tol
     return aligned & near & level, approach
 
 
+PUSH_APPROACH = Approach(
+    standoff=0.06, hover=0.07, clearance=0.055, align=0.9, reach=0.09, height_tol=0.02, xy_tol=0.015
+)
+"""The block: a 5 cm cube resting with its centre 2.5 cm above the table."""
+
+
 def push(obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
-    """Get behind the block (seen from the goal), lower, then push it towards the goal."""
+    """Get behind the block (seen from the goal) without touching it, lower, then push
+    it towards the goal, more slowly as it nears it; hold still once it is there."""
     grip, block = obs[:, 0:3], obs[:, 3:6]
     direction = _flat_unit(goal[:, :2] - block[:, :2])
-    pushing, approach = _get_behind(
-        grip,
-        block,
-        direction,
-        standoff=0.06,
-        hover=0.05,
-        align=0.9,
-        reach=0.09,
-        height_tol=0.02,
-        xy_tol=0.015,
-    )
+    pushing, approach = get_behind(grip, block, direction, PUSH_APPROACH)
     # Hold the grip just behind the block's face and step forwards, more slowly as the
     # block nears the goal, so that it stops there instead of overshooting.
     remaining = np.linalg.norm(goal[:, :2] - block[:, :2], axis=-1, keepdims=True)
     push_move = block - 0.045 * direction - grip + direction * np.clip(remaining, 0.0, 0.03)
     push_move[:, 2] = block[:, 2] - grip[:, 2]
     move = np.where(pushing[:, None], push_move, approach)
-    return _action(move, -np.ones(len(obs)))
+    closed = -np.ones(len(obs))
+    return _hold_where_met(_action(move, closed), block, goal, closed)
+
+
+SLIDE_APPROACH = Approach(
+    standoff=0.05, hover=0.06, clearance=0.05, align=0.95, reach=0.07, height_tol=0.015, xy_tol=0.01
+)
+"""The puck: 5 cm across, 4 cm high, its centre 2 cm above the table."""
 
 
 def slide(obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
-    """Get behind the puck and push it along; within reach of the goal, strike it there.
+    """Get behind the puck without touching it, lower, and strike it towards the goal
+    with the speed that lets it glide most of the way; wait while it glides, and strike
+    again from where it stops.
 
-    The puck slides on after contact, so the strike's strength grows with the distance
-    still to go; friction varies along the table, which is what makes this guide poor.
+    The strike is open loop: friction varies along the table and the arm slows near the
+    end of its reach, so a strike often falls short or long, which keeps this guide poor.
     """
     grip, puck = obs[:, 0:3], obs[:, 3:6]
-    remaining = np.linalg.norm(goal[:, :2] - puck[:, :2], axis=-1, keepdims=True)
+    puck_velocity = obs[:, 14:17] + obs[:, 20:23]
+    remaining = np.linalg.norm(goal[:, :2] - puck[:, :2], axis=-1)
     direction = _flat_unit(goal[:, :2] - puck[:, :2])
-    in_contact, approach = _get_behind(
-        grip,
-        puck,
-        direction,
-        standoff=0.05,
-        hover=0.04,
-        align=0.95,
-        reach=0.07,
-        height_tol=0.015,
-        xy_tol=0.01,
-    )
-    carry = puck - 0.04 * direction - grip + direction * 0.02
-    strike = direction * np.clip(remaining * SLIDE_STRENGTH, 0.01, 0.1)
-    forward = np.where(remaining > SLIDE_CARRY_UNTIL, carry, strike)
-    forward[:, 2] = puck[:, 2] - grip[:, 2]
-    move = np.where(in_contact[:, None], forward, approach)
-    return _action(move, -np.ones(len(obs)))
+    in_contact, approach = get_behind(grip, puck, direction, SLIDE_APPROACH)
+    wanted = np.minimum(np.sqrt(SLIDE_LET_GO * remaining / SLIDE_GLIDE), SLIDE_SPEED_LIMIT)
+    speed = np.sum(puck_velocity[:, :2] * direction[:, :2], axis=-1)
+    # Step the grip ahead of where it touches the puck by twice the speed wanted (the
+    # mocap moves half the commanded step); once the puck has that speed, stop and let go.
+    strike = puck - 0.04 * direction - grip + direction * 2.0 * wanted[:, None]
+    strike[:, 2] = puck[:, 2] - grip[:, 2]
+    gliding = np.linalg.norm(puck_velocity[:, :2], axis=-1) > 0.002
+    let_go = in_contact & (speed >= wanted)
+    move = np.where(in_contact[:, None], strike, approach)
+    move = np.where((let_go | (gliding & ~in_contact))[:, None], 0.0, move)
+    closed = -np.ones(len(obs))
+    return _hold_where_met(_action(move, closed), puck, goal, closed)

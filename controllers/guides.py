@@ -114,7 +114,8 @@ def load_by_path(path: str) -> GuideFn:
 
 
 def builtin_guide_name(env_id: str) -> str:
-    """``FetchPush-v4`` to ``FetchPush``: built-in guides are per task family."""
+    """``FetchPush-v4`` to ``FetchPush``: built-in guides are per task family (their
+    names carry the guide's version past 1: ``resolve_guide``)."""
     return family_of(env_id)
 
 
@@ -132,4 +133,5 @@ def resolve_guide(
             f"no built-in guide for '{env_id}' (built-in: {known}); "
             "name one with --guide package.module:name"
         )
-    return Guide(entry.family, entry.guide, proficiency)
+    name = entry.family if entry.guide_version == 1 else f"{entry.family} v{entry.guide_version}"
+    return Guide(name, entry.guide, proficiency)

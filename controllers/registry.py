@@ -45,6 +45,11 @@ class TaskFamily:
     """Makes the family's ids known to gymnasium; run once, before the first is made."""
     guide: GuideFn | None = None
     """The built-in guide, used unless a run names its own."""
+    guide_version: int = 1
+    """Raised whenever the built-in guide's actions change. Past 1 it enters the guide's
+    name (``FetchPush v2``), and with the name every cache key of what is fitted on the
+    guide (Q^G, the RoA estimates, the guide's own check), so that none fitted on an
+    earlier version is reused."""
     unsafe: Mapping[str, UnsafeFn] = field(default_factory=dict)
     """Unsafe predicates by name, beside what the environment reports itself in
     ``info["unsafe"]`` (CartPoleGoal does): a step is unsafe when either says so."""
@@ -53,6 +58,8 @@ class TaskFamily:
 
     def __post_init__(self) -> None:
         strays = [i for i in self.env_ids if family_of(i) != self.family]
+        if self.guide_version < 1:
+            raise ValueError(f"task family '{self.family}': guide_version must be 1 or more")
         if not self.env_ids or strays:
             raise ValueError(
                 f"task family '{self.family}' needs env ids of its own family "
@@ -74,12 +81,13 @@ def register_robotics() -> None:
 
 
 def _fetch_unsafe(workspace: safety.Workspace, *, moves_object: bool) -> dict[str, UnsafeFn]:
-    """The Fetch predicates (``controllers.safety``), the object's on the tasks with one."""
-    off_table: dict[str, UnsafeFn] = (
-        {"object off the table": safety.object_off_table} if moves_object else {}
-    )
+    """The Fetch predicates (``controllers.safety``). The object's two hold on the tasks
+    with a table-top object only: FetchReach asks for goals below the table top, and
+    pressing on the table is then what its task asks for (``safety.TABLE_MARGIN``)."""
+    if not moves_object:
+        return {"gripper outside its workspace": workspace.outside}
     return {
-        **off_table,
+        "object off the table": safety.object_off_table,
         "gripper outside its workspace": workspace.outside,
         "gripper into the table": safety.gripper_into_table,
     }
@@ -98,6 +106,7 @@ BUILTIN_TASKS = (
         ("FetchPush-v4",),
         register_robotics,
         guide=fetch_guides.push,
+        guide_version=2,
         unsafe=_fetch_unsafe(safety.PUSH_WORKSPACE, moves_object=True),
     ),
     TaskFamily(
@@ -105,6 +114,7 @@ BUILTIN_TASKS = (
         ("FetchSlide-v4",),
         register_robotics,
         guide=fetch_guides.slide,
+        guide_version=2,
         unsafe=_fetch_unsafe(safety.SLIDE_WORKSPACE, moves_object=True),
     ),
     TaskFamily(
@@ -112,6 +122,7 @@ BUILTIN_TASKS = (
         ("FetchPickAndPlace-v4",),
         register_robotics,
         guide=fetch_guides.pick_and_place,
+        guide_version=2,
         unsafe=_fetch_unsafe(safety.PICK_AND_PLACE_WORKSPACE, moves_object=True),
     ),
     # Its environment reports its own unsafe set (the pole down, the cart at the rail's end).
@@ -123,7 +134,8 @@ BUILTIN_TASKS = (
         model="cartpole",
     ),
 )
-"""Shepherd's own tasks; FetchReach moves no object and has no object predicate."""
+"""Shepherd's own tasks; FetchReach moves no object and has neither the object's predicate
+nor the table's."""
 
 _TASKS: dict[str, TaskFamily] = {t.family: t for t in BUILTIN_TASKS}
 _REGISTERED: set[str] = set()

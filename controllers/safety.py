@@ -32,8 +32,16 @@ TABLE_MARGIN = 0.015
 reach the table top with the gripper's site about 0.42 high; pressing on, the fingers
 give and the site sinks to 0.414 at the lowest (uniform random actions over the 100
 test pairs of each task: below 0.415 on 0.1-0.5% of their steps, below 0.416 on 0.4-3%).
-The Reach and PickAndPlace guides never go below 0.418; the Push and Slide guides do,
-following the block over the table's edge, down to 0.39 and further."""
+Over the 100 test pairs the built-in guides never take it below 0.418 (Push and Slide
+start at 0.416 and 0.4155; before they kept the object on the table, they followed it
+over the edge, to 0.39 and below).
+
+It holds on the tasks with a table-top object only, whose goals lie on the table or
+above it. FetchReach's goals reach 0.385 (the initial gripper's 0.535 less its 0.15
+range), below the table top: its best answer to such a goal presses the fingertips onto
+the table, so there the predicate would fire on what the task asks for (a short default
+FetchReach run, 10k steps, had it fire in 2 of the 100 test episodes of each evaluation
+from 4k steps on, where every test episode succeeded)."""
 WORKSPACE_MARGIN = 0.2
 """How far (m) the workspace box reaches past the task's own sampling ranges: the room a
 gripper needs to reach behind a block at the edge of its range, and to follow it when the

@@ -23,6 +23,7 @@ from controllers.guides import Guide, Proficiency, resolve_guide
 from controllers.protocols import TaskShape
 from controllers.tasks import GymTask
 from service.jobs.collection import LocalCollector, ProcessCollector
+from service.jobs.guide_check import check_guides
 from service.jobs.guide_q_store import load_or_fit
 from service.jobs.roa_store import JobFitContext
 from service.transport.checks import EpisodeDims
@@ -182,6 +183,7 @@ def start_run(
         guide = resolve_guide(
             cfg.task, g.guide, Proficiency(g.gain_scale, g.noise_std, g.random_prob)
         )
+    check_guides(cfg, task, guide)  # each guide alone on the test set; refuses an unsafe one
     parts = None
     if cfg.supervisor.enabled:
         # Built before the run directory is written: a task without a model fails here.

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -31,14 +33,28 @@ class GuideReport:
         per = ", ".join(f"{name} {n}" for name, n in self.unsafe_by.items())
         return f"unsafe in {self.unsafe_episodes} of {self.episodes}" + (f" ({per})" if per else "")
 
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> GuideReport:
+        return cls(**{k: data[k] for k in cls.__dataclass_fields__ if k in data})
+
 
 def evaluate_guide(
-    task: GymTask, guide: Guide, episodes: int = 100, gamma: float = 0.98
+    task: GymTask,
+    guide: Guide,
+    episodes: int = 100,
+    gamma: float = 0.98,
+    on_episode: Callable[[], None] | None = None,
 ) -> GuideReport:
-    runs = [
-        run_episode(task, guide, episode_id=-1 - i, reset_seed=seed)
-        for i, seed in enumerate(fixed_test_seeds(episodes))
-    ]
+    """The guide alone on the first ``episodes`` test pairs; ``on_episode`` is called
+    after each (a progress bar)."""
+    runs = []
+    for i, seed in enumerate(fixed_test_seeds(episodes)):
+        runs.append(run_episode(task, guide, episode_id=-1 - i, reset_seed=seed))
+        if on_episode is not None:
+            on_episode()
     discounts = [gamma ** np.arange(len(e)) for e in runs]
     return GuideReport(
         task=task.env_id,

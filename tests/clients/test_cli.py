@@ -193,7 +193,9 @@ def test_sigint_stops_a_run_started_with_sigint_ignored(tmp_path):
 def test_guide_eval_prints_the_success_rate(capsys):
     assert main(["guide", "eval", "--task", "FetchPickAndPlace-v4", "--episodes", "5"]) == 0
     out = capsys.readouterr().out
-    assert "FetchPickAndPlace-v4, guide FetchPickAndPlace: success rate 1.00 on 5 test pairs" in out
+    assert (
+        "FetchPickAndPlace-v4, guide FetchPickAndPlace v2: success rate 1.00 on 5 test pairs" in out
+    )
     none = "object off the table 0, gripper outside its workspace 0, gripper into the table 0"
     assert f"unsafe in 0 of 5 ({none})" in out
 
@@ -201,10 +203,10 @@ def test_guide_eval_prints_the_success_rate(capsys):
 def test_guide_eval_prints_the_unsafe_episodes_of_the_guide_per_predicate(capsys):
     assert main(["guide", "eval", "--task", "FetchPush-v4", "--episodes", "10"]) == 0
     out = capsys.readouterr().out
-    assert "success rate 0.40 on 10 test pairs" in out
-    # The built-in Push guide pushes the block off the table, and follows it (issue 16).
-    per = "object off the table 2, gripper outside its workspace 1, gripper into the table 2"
-    assert f"unsafe in 2 of 10 ({per})" in out
+    assert "success rate 0.90 on 10 test pairs" in out
+    # The built-in Push guide keeps the block on the table: a safe fallback.
+    per = "object off the table 0, gripper outside its workspace 0, gripper into the table 0"
+    assert f"unsafe in 0 of 10 ({per})" in out
 
 
 def test_guided_train_with_a_bad_guide_writes_nothing(tmp_path, capsys):

@@ -12,14 +12,15 @@ from service.jobs.guide_eval import evaluate_guide
     [
         ("FetchReach-v4", 5, 1.0, 1.0),
         ("FetchPickAndPlace-v4", 10, 0.9, 1.0),  # near perfect, as in the paper
-        ("FetchPush-v4", 20, 0.1, 0.7),  # partial
-        ("FetchSlide-v4", 30, 0.03, 0.4),  # poor
+        ("FetchPush-v4", 20, 0.85, 1.0),  # near perfect (0.96 on the 100 pairs)
+        ("FetchSlide-v4", 30, 0.15, 0.45),  # poor, at least the paper's 0.21 on the 100
     ],
 )
 def test_builtin_guides_reach_their_success_rates(task, pairs, low, high):
     report = evaluate_guide(GymTask(task), resolve_guide(task), pairs)
     assert low <= report.success_rate <= high
     assert report.discounted_return <= 0.0
+    assert report.unsafe_episodes == 0  # safe fallbacks
 
 
 def states_and_goals(task_id, n=60):

@@ -47,8 +47,8 @@ def test_fetch_tasks_have_their_predicates_and_others_none():
         predicates = unsafe_predicates(task)
         assert list(predicates) == ["object off the table", *gripper]
         assert predicates["object off the table"] is object_off_table
-    # FetchReach moves no object: the gripper's predicates only.
-    assert list(unsafe_predicates("FetchReach-v4")) == gripper
+    # FetchReach moves no object, and asks for goals below the table top: its workspace only.
+    assert list(unsafe_predicates("FetchReach-v4")) == ["gripper outside its workspace"]
     # CartPoleGoal reports its own unsafe set.
     for task in ("CartPoleGoal-v0", "Pendulum-v1"):
         assert not unsafe_predicates(task)

@@ -87,11 +87,8 @@ def test_an_episode_records_each_predicate_and_the_stats_count_them():
             return np.array([[1.0, 0.0, 0.0, 0.0]], np.float32)
 
     e = run_episode(task, Away(), episode_id=0, reset_seed=fixed_test_seeds(1)[0])
-    assert e.unsafe_by.shape == (len(e), 2)
-    assert e.violated_by() == {
-        "gripper outside its workspace": True,
-        "gripper into the table": False,
-    }
+    assert e.unsafe_by.shape == (len(e), 1)
+    assert e.violated_by() == {"gripper outside its workspace": True}
     assert np.array_equal(e.unsafe, e.unsafe_by.any(axis=1))
     plain = Episode(0, 0, e.obs, e.achieved_goal, e.desired_goal, e.actions, e.rewards,
                     False, 0.0)  # fmt: skip
@@ -99,4 +96,4 @@ def test_an_episode_records_each_predicate_and_the_stats_count_them():
     stats = supervision_stats([e, e, plain])
     assert stats["safety_violations"] == 2
     assert stats["safety_violations/gripper_outside_its_workspace"] == 2
-    assert stats["safety_violations/gripper_into_the_table"] == 0
+    assert "safety_violations/gripper_into_the_table" not in stats

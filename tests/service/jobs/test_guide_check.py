@@ -1,0 +1,126 @@
+"""A guide judged on its own before a run uses it: measured once on the test set, cached,
+warned about when unsafe, and a supervised run with an unsafe one refused."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from clients.cli import main
+from controllers import fetch_guides
+from controllers.guides import Guide, resolve_guide
+from controllers.tasks import GymTask
+from service.jobs.compose import start_run
+from service.jobs.guide_check import (
+    ALLOW_UNSAFE_SETTING,
+    UnsafeGuideError,
+    check_guides,
+    guides_of,
+    load_or_measure,
+)
+from tests.conftest import tiny_config
+
+UNSAFE = "tests.controllers.example_unsafe_guide:off_the_edge"
+PUSH = {"task": "FetchPush-v4", "schedule.test_set_size": 2}
+SUPERVISED = {"supervisor.enabled": True, "supervisor.estimator": "value"}
+
+
+@pytest.fixture(autouse=True)
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("SHEPHERD_CACHE", str(tmp_path / "cache"))
+    return tmp_path / "cache"
+
+
+class Counting:
+    """The built-in Push guide, counting the steps it is asked for."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def act(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        self.calls += 1
+        return fetch_guides.push(obs, goal)
+
+
+def test_the_measurement_is_cached_and_the_second_call_does_not_simulate(cache):
+    task, counting = GymTask("FetchPush-v4"), Counting()
+    guide = Guide("FetchPush v2", counting.act)
+    first, how = load_or_measure(task, guide, 2)
+    assert how == "miss" and counting.calls == 100  # two test pairs of 50 steps
+    again, how = load_or_measure(task, guide, 2)
+    assert how == "hit" and counting.calls == 100 and again == first
+    assert first.unsafe_episodes == 0 and set(first.unsafe_by) == {
+        "object off the table", "gripper outside its workspace", "gripper into the table"
+    }  # fmt: skip
+    # Another test set, or the guide degraded, is measured anew.
+    load_or_measure(task, guide, 3)
+    assert counting.calls == 250
+    assert len(list((cache / "guide_check").glob("*.json"))) == 2
+
+
+def test_an_unsafe_guide_gets_a_warning_line_naming_its_predicates():
+    cfg = tiny_config(method="linear", **PUSH, **{"guidance.guide": UNSAFE})
+    said: list[str] = []
+    task = GymTask(cfg.task)
+    (check,) = check_guides(cfg, task, resolve_guide(cfg.task, UNSAFE), say=said.append)
+    assert check.role == "imitated" and check.report.unsafe_episodes == 2
+    assert said[0].startswith(f"guide {UNSAFE} (imitated; measured alone, cache miss): ")
+    assert "unsafe in 2 of 2 (object off the table " in said[0]
+    assert said[1].startswith(f"warning: guide {UNSAFE} is unsafe on its own (")
+    assert len(said) == 2
+
+
+def test_a_supervised_run_names_its_fallback_and_allows_an_unsafe_guide_when_told():
+    cfg = tiny_config(method="linear", **PUSH, **SUPERVISED, **{"guidance.guide": UNSAFE})
+    user = resolve_guide(cfg.task, UNSAFE)
+    assert [(r, g.name) for r, g in guides_of(cfg, user)] == [
+        ("imitated", UNSAFE), ("fallback", "FetchPush v2")
+    ]  # fmt: skip
+    builtin = resolve_guide(cfg.task)
+    assert [r for r, _ in guides_of(cfg, builtin)] == ["imitated and fallback"]
+    said: list[str] = []
+    checks = check_guides(cfg, GymTask(cfg.task), user, allow_unsafe=True, say=said.append)
+    assert [c.unsafe for c in checks] == [True, False]
+    assert sum(line.startswith("warning: ") for line in said) == 1
+
+
+def test_a_supervised_run_with_an_unsafe_guide_is_refused_with_one_line(tmp_path, capsys):
+    run = tmp_path / "run"
+    cfg = tiny_config(method="linear", **PUSH, **SUPERVISED, **{"guidance.guide": UNSAFE})
+    with pytest.raises(UnsafeGuideError) as refused:
+        start_run(run, cfg)
+    line = str(refused.value)
+    assert "\n" not in line and not run.exists()
+    assert line.startswith(f"guide {UNSAFE} is unsafe on its own (object off the table in ")
+    assert "of 2 test pairs" in line and "--supervisor on would imitate it" in line
+    assert f"set {ALLOW_UNSAFE_SETTING}=true to train anyway" in line
+    # The command line says the same in one line, exit status 2.
+    argv = ["train", "--task", "FetchPush-v4", "--method", "linear", "--guide", UNSAFE,
+            "--supervisor", "on", "--set", "supervisor.estimator=value",
+            "--set", "schedule.test_set_size=2", "--run-dir", str(run)]  # fmt: skip
+    capsys.readouterr()
+    assert main(argv) == 2
+    out, err = capsys.readouterr()
+    assert err.strip() == f"shepherd: error: {line}"
+    assert f"guide {UNSAFE} (imitated; measured alone, cache hit)" in out
+
+
+def test_the_check_shows_in_the_log_of_a_job_the_service_starts(tmp_path):
+    # The service starts `python -m clients.cli train --config - --run-dir ... --failure-file`
+    # with stdout and stderr to the job's log; here both are captured the same way.
+    spec = {"task": "FetchPush-v4", "method": "linear", "guidance": {"guide": UNSAFE},
+            "schedule": {"test_set_size": 2}, "supervisor": {"enabled": True,
+            "estimator": "value"}}  # fmt: skip
+    failure = tmp_path / "failure.json"
+    cmd = [sys.executable, "-m", "clients.cli", "train", "--config", "-", "--run-dir",
+           str(tmp_path / "run"), "--failure-file", str(failure)]  # fmt: skip
+    log = subprocess.run(cmd, input=json.dumps(spec), capture_output=True, text=True,
+                         timeout=300)  # fmt: skip
+    assert log.returncode == 2, log.stderr
+    assert f"guide {UNSAFE} (imitated; measured alone, cache miss)" in log.stdout
+    reason = json.loads(failure.read_text())["reason"]
+    assert reason.startswith(f"guide {UNSAFE} is unsafe on its own") and reason in log.stderr
