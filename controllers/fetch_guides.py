@@ -35,13 +35,14 @@ SUCCESS_DISTANCE = 0.05
 """The Fetch tasks' ``distance_threshold``: the goal is met within this (m)."""
 SLIDE_GLIDE = 330.0
 """How far (m) the puck glides per (m/step)^2 of speed once let go: friction 0.1 on the
-slide table stops it at about 0.98 m/s^2, over 0.04 s steps (measured: 310-340)."""
+slide table stops it at about 0.98 m/s^2, over 0.04 s steps: 319. Measured over 61 free
+glides after the guide's strikes on the test pairs: median 325, quartiles 320 and 374."""
 SLIDE_LET_GO = 0.75
 """The share of the glide the puck is given at each strike: short of the goal, so that a
 strike that comes out strong stays on the table, and the next one finishes the job."""
 SLIDE_SPEED_LIMIT = 0.035
-"""The fastest strike (m/step): the arm is slower near the end of its reach, and a
-puck that flies at the edge of the table goes off it."""
+"""The fastest strike asked for (m/step): a little over what the arm gives at the table's
+height (about 3 cm a step, less near the end of its reach)."""
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -190,8 +191,9 @@ def slide(obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
     with the speed that lets it glide most of the way; wait while it glides, and strike
     again from where it stops.
 
-    The strike is open loop: friction varies along the table and the arm slows near the
-    end of its reach, so a strike often falls short or long, which keeps this guide poor.
+    The strike is open loop: the glide varies (the puck spins, the gripper lags behind its
+    command) and the arm slows near the end of its reach, so a strike often falls short or
+    long, which keeps this guide poor.
     """
     grip, puck = obs[:, 0:3], obs[:, 3:6]
     puck_velocity = obs[:, 14:17] + obs[:, 20:23]
