@@ -183,7 +183,8 @@ def start_run(
         guide = resolve_guide(
             cfg.task, g.guide, Proficiency(g.gain_scale, g.noise_std, g.random_prob)
         )
-    check_guides(cfg, task, guide)  # each guide alone on the test set; refuses an unsafe one
+    if not resume:  # each guide alone on the test set, once; refuses an unsafe one
+        check_guides(cfg, task, guide)
     parts = None
     if cfg.supervisor.enabled:
         # Built before the run directory is written: a task without a model fails here.
