@@ -15,10 +15,12 @@ from typing import Any
 import torch
 
 from agent.config import ConfigError, TrainConfig
+from agent.episode import Episode
 from agent.guidance import filter_of
 from agent.guide_q import GuideQ
+from agent.progress import ProgressFn, no_progress
 from agent.run_dir import RunDirectory, RunDirError
-from agent.training import Progress, Trainer
+from agent.training import LearnsOnline, Progress, Trainer
 from controllers.guides import Guide, Proficiency, resolve_guide
 from controllers.protocols import TaskShape
 from controllers.tasks import GymTask
@@ -71,14 +73,19 @@ def resolve_resume(stored: TrainConfig, requested: dict[str, Any]) -> TrainConfi
 
 
 def _guide_q_for(
-    run: RunDirectory, cfg: TrainConfig, task: GymTask, shape: TaskShape, guide: Guide | None
+    run: RunDirectory,
+    cfg: TrainConfig,
+    task: GymTask,
+    shape: TaskShape,
+    guide: Guide | None,
+    on_phase: ProgressFn,
 ) -> GuideQ:
     """The run's own copy of Q^G, or one from the cache (fitted there if need be)."""
     path = run.path / "guide_q.pt"
     if path.exists():
         return GuideQ.from_state_dict(torch.load(path, weights_only=False), cfg, shape)
     assert guide is not None
-    guide_q, report = load_or_fit(cfg, task, shape, guide)
+    guide_q, report = load_or_fit(cfg, task, shape, guide, on_phase)
     torch.save(guide_q.state_dict(), path)
     (run.path / "guide_q.json").write_text(json.dumps(report.to_json(), indent=2))
     return guide_q
@@ -94,14 +101,14 @@ class SupervisorParts:
 
 
 def _supervisor_for(
-    run_path: Path | None, cfg: TrainConfig, task: GymTask, shape: TaskShape
+    run_path: Path | None, cfg: TrainConfig, task: GymTask, shape: TaskShape, on_phase: ProgressFn
 ) -> SupervisorParts:
     """The run's supervisor: the task's built-in guide, undegraded (the one the estimate
     is of), behind the run's own copy of the estimate or one from the cache."""
     sc = cfg.supervisor
     guide = resolve_guide(cfg.task)
     kind = estimator_kind(sc.estimator)
-    fitted = kind.load_or_fit(JobFitContext(cfg, task, shape, guide), sc, run_path)
+    fitted = kind.load_or_fit(JobFitContext(cfg, task, shape, guide, on_phase), sc, run_path)
     takeover = fitted.default_takeover_margin if sc.takeover_margin is None else sc.takeover_margin
     if takeover >= sc.release_margin:
         raise ConfigError(
@@ -154,6 +161,46 @@ def _collector_for(
     )
 
 
+@dataclass
+class PublishedOnline:
+    """An estimate that learns online, on simulator workers: after each update (and a
+    resume) its new description goes to the collector, which sends it with the next
+    rounds, as it sends a new policy."""
+
+    estimate: LearnsOnline
+    supervisor: GuideSupervisor
+    collector: ZenohCollector
+    env_id: str
+
+    def update_online(self, episodes: list[Episode], env_steps: int) -> dict[str, float]:
+        row = self.estimate.update_online(episodes, env_steps)
+        self.collector.update_supervisor(spec_of(self.supervisor, self.env_id))
+        return row
+
+    def online_state(self) -> dict[str, Any]:
+        return self.estimate.online_state()
+
+    def load_online_state(self, state: dict[str, Any]) -> None:
+        self.estimate.load_online_state(state)
+        self.collector.update_supervisor(spec_of(self.supervisor, self.env_id))
+
+
+def _online_for(
+    parts: SupervisorParts | None,
+    collector: LocalCollector | ProcessCollector | ZenohCollector,
+    env_id: str,
+) -> LearnsOnline | None:
+    """The run's estimate where it learns online and its updates reach the supervisor: in
+    this process, or on workers by the rounds' descriptions. An overlapped collector's
+    child judges with the estimate it was given at its start: no updates."""
+    estimate = None if parts is None else parts.fitted.estimate
+    if parts is None or not isinstance(estimate, LearnsOnline):
+        return None
+    if isinstance(collector, ZenohCollector):
+        return PublishedOnline(estimate, parts.supervisor, collector, env_id)
+    return estimate if isinstance(collector, LocalCollector) else None
+
+
 def start_run(
     run_dir: Path,
     cfg: TrainConfig | None = None,
@@ -162,9 +209,11 @@ def start_run(
     overrides: dict[str, Any] | None = None,
     on_progress: Callable[[Progress], None] | None = None,
     workers: WorkerOptions | None = None,
+    on_phase: ProgressFn = no_progress,
 ) -> tuple[Trainer, bool]:
     """Build the trainer of a new or resumed run. Nothing is written before every check
-    has passed, so a bad request leaves an existing run directory as it was.
+    has passed, so a bad request leaves an existing run directory as it was. The fits
+    before training (Q^G, the RoA estimate) report their phases to ``on_phase``.
 
     With ``workers``, episodes are collected by simulator workers over Zenoh (local
     processes, remote machines, or both); the results are those of local collection."""
@@ -188,7 +237,7 @@ def start_run(
     parts = None
     if cfg.supervisor.enabled:
         # Built before the run directory is written: a task without a model fails here.
-        parts = _supervisor_for(run.path if resume else None, cfg, task, info.shape)
+        parts = _supervisor_for(run.path if resume else None, cfg, task, info.shape, on_phase)
     if not resume:
         run = RunDirectory.create(run_dir, cfg)
     elif cfg != run.load_config():
@@ -196,11 +245,14 @@ def start_run(
     if parts is not None:
         parts.fitted.keep(run.path)
     supervisor = None if parts is None else parts.supervisor
-    guide_q = _guide_q_for(run, cfg, task, info.shape, guide) if cfg.uses_guide_q else None
+    guide_q = (
+        _guide_q_for(run, cfg, task, info.shape, guide, on_phase) if cfg.uses_guide_q else None
+    )
     # Started last, so that no check above can leave a collector process behind.
     collector = _collector_for(cfg, task, info, run, workers, supervisor)
+    online = _online_for(parts, collector, cfg.task)
     try:
-        trainer = Trainer(cfg, info.shape, collector, run, on_progress, guide, guide_q)
+        trainer = Trainer(cfg, info.shape, collector, run, on_progress, guide, guide_q, online)
         resumed = trainer.resume() if resume else False
     except BaseException:
         collector.close()

@@ -11,6 +11,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from service.rest.routes import (
+    compare,
     dashboard,
     events,
     health,
@@ -19,6 +20,8 @@ from service.rest.routes import (
     logs,
     metrics,
     plot,
+    roa,
+    video,
     workers,
 )
 
@@ -27,9 +30,12 @@ ROUTERS: tuple[APIRouter, ...] = (
     metrics.router,
     events.router,
     plot.router,
+    roa.router,
+    video.router,
     logs.router,
     lifecycle.router,
     workers.router,
     health.router,
+    compare.router,
     dashboard.router,
 )

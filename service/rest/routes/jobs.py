@@ -52,7 +52,7 @@ def submit_job(
     """A training job; the spec is ``shepherd train --config``'s (agent/config.py), and
     ``workers`` the job's local simulator worker processes."""
     spec = body.spec()
-    check_runnable(spec, settings.guide_modules)
+    check_runnable(spec, settings.guide_modules, settings.task_modules)
     workers = settings.workers if body.workers is None else body.workers
     try:
         job, created = store.create(spec.model_dump(mode="json"), idempotency_key, workers)

@@ -32,6 +32,17 @@ function scheduleDraw() {
   }
 }
 
+// The step before training that a running job is in (Q^G's fit, the RoA calibration),
+// with its count, rate and ETA; "" once it trains.
+function phaseText(job) {
+  const p = job.progress;
+  if (job.status !== "running" || !p.phase || p.phase === "training") return "";
+  const count = p.phase_total === null ? `${p.phase_done}` : `${p.phase_done} / ${p.phase_total}`;
+  const rate = p.phase_rate === null ? "" : ` · ${shepherd.number(p.phase_rate, 1)} /s`;
+  const eta = p.phase_eta_seconds === null ? "" : ` · ETA ${shepherd.duration(p.phase_eta_seconds)}`;
+  return `${p.phase} ${count}${rate}${eta}`;
+}
+
 function showJob(current) {
   job = current;
   const p = job.progress;
@@ -42,7 +53,8 @@ function showJob(current) {
   status.textContent = job.status;
   status.className = `status status-${job.status}`;
   document.getElementById("reason").textContent = job.reason || "";
-  document.getElementById("progress").textContent =
+  const phase = phaseText(job);
+  document.getElementById("progress").textContent = (phase ? `${phase} · ` : "") +
     `${p.env_steps} / ${p.total_steps} env steps · ${shepherd.number(p.steps_per_second, 1)} /s` +
     ` · ETA ${job.status === "running" ? shepherd.duration(p.eta_seconds) : "–"}` +
     ` · test success ${shepherd.number(p.success_rate)} · live workers ${p.live_workers}`;
@@ -122,13 +134,70 @@ async function act(verb) {
   }
 }
 
+// The RoA slice of a supervised run with the model-based estimate (a task with a model).
+// Read as data: the page's policy admits no blob: images, and a fetch shows the reason
+// when there is no picture yet.
+async function showRoa() {
+  const supervisor = job.spec.supervisor || {};
+  if (!supervisor.enabled || supervisor.estimator !== "model") return;
+  document.getElementById("roa").hidden = false;
+  const status = document.getElementById("roa-status");
+  const img = document.getElementById("roa-slice");
+  const redraw = document.getElementById("roa-redraw");
+  redraw.disabled = true;
+  status.textContent = "drawing the slice …";
+  try {
+    const response = await fetch(`/jobs/${jobId}/roa.png`, { credentials: "same-origin" });
+    if (!response.ok) {
+      const body = await response.json().catch(() => ({}));
+      throw new Error(body.detail || `HTTP ${response.status}`);
+    }
+    const data = await new Promise((resolve, reject) => {
+      const reader = new FileReader();
+      reader.onload = () => resolve(reader.result);
+      reader.onerror = () => reject(reader.error);
+      response.blob().then((blob) => reader.readAsDataURL(blob), reject);
+    });
+    img.src = data;
+    img.hidden = false;
+    status.textContent = "";
+  } catch (e) {
+    status.textContent = `No RoA slice: ${e.message}`;
+  } finally {
+    redraw.disabled = false;
+  }
+}
+
+// The last checkpoint's policy on test pair 0, rendered by the service on demand (seconds).
+async function showVideo() {
+  const note = document.getElementById("video-note");
+  note.textContent = "rendering…";
+  try {
+    const response = await fetch(`/jobs/${jobId}/video`, { credentials: "same-origin" });
+    if (!response.ok) throw new Error((await response.json()).detail || `HTTP ${response.status}`);
+    const reader = new FileReader();  // a data: URL, which the page's policy lets images load
+    reader.onload = () => {
+      const img = document.getElementById("video");
+      img.src = reader.result;
+      img.hidden = false;
+      note.textContent = "the last checkpoint, without exploration noise; orange frames: the guide acted";
+    };
+    reader.readAsDataURL(await response.blob());
+  } catch (e) {
+    note.textContent = e.message;
+  }
+}
+
 async function start() {
   document.getElementById("stop").addEventListener("click", () => act("stop"));
   document.getElementById("resume").addEventListener("click", () => act("resume"));
+  document.getElementById("video-show").addEventListener("click", showVideo);
   await refreshJob();
   if (!job) return;
   document.getElementById("config").textContent = JSON.stringify(job.spec, null, 2);
   drawCharts();
+  document.getElementById("roa-redraw").addEventListener("click", showRoa);
+  showRoa();
   openStream();
   refreshLog();
   refreshWorkers();

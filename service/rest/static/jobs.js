@@ -3,10 +3,22 @@
 
 const POLL_MS = 2000;
 
+// The step before training that a running job is in (Q^G's fit, the RoA calibration),
+// with its count, rate and ETA; "" once it trains.
+function phaseText(job) {
+  const p = job.progress;
+  if (job.status !== "running" || !p.phase || p.phase === "training") return "";
+  const count = p.phase_total === null ? `${p.phase_done}` : `${p.phase_done} / ${p.phase_total}`;
+  const rate = p.phase_rate === null ? "" : ` · ${shepherd.number(p.phase_rate, 1)} /s`;
+  const eta = p.phase_eta_seconds === null ? "" : ` · ETA ${shepherd.duration(p.phase_eta_seconds)}`;
+  return `${p.phase} ${count}${rate}${eta}`;
+}
+
 function jobRow(job) {
   const p = job.progress;
   const row = document.createElement("tr");
   row.dataset.job = job.id;
+  pickCell(row, job.id);
   const id = shepherd.cell(row, "");
   const link = document.createElement("a");
   link.href = `/job/${job.id}`;
@@ -23,6 +35,13 @@ function jobRow(job) {
   shepherd.cell(row, shepherd.supervisor(job.spec));
   const steps = shepherd.cell(row, `${p.env_steps} / ${p.total_steps}`, "num env-steps");
   steps.dataset.steps = String(p.env_steps);
+  const phase = phaseText(job);
+  if (phase) {
+    const line = document.createElement("div");
+    line.className = "phase muted";
+    line.textContent = phase;
+    steps.appendChild(line);
+  }
   shepherd.cell(row, shepherd.number(p.steps_per_second, 1), "num");
   shepherd.cell(row, job.status === "running" ? shepherd.duration(p.eta_seconds) : "–", "num");
   shepherd.cell(row, shepherd.number(p.success_rate), "num");
@@ -32,6 +51,39 @@ function jobRow(job) {
   shepherd.cell(row, String(p.live_workers), "num");
   return row;
 }
+
+// Jobs picked for the compare view: kept across the table's redraws.
+const picked = new Set();
+
+function pickCell(row, jobId) {
+  const box = document.createElement("input");
+  box.type = "checkbox";
+  box.className = "pick";
+  box.checked = picked.has(jobId);
+  box.title = "pick for the compare view";
+  box.addEventListener("change", () => {
+    if (box.checked) picked.add(jobId);
+    else picked.delete(jobId);
+    showPicked();
+  });
+  shepherd.cell(row, "", "pick").appendChild(box);
+}
+
+function showPicked() {
+  const link = document.getElementById("compare-link");
+  link.href = picked.size ? `/compare?jobs=${[...picked].join(",")}` : "/compare";
+  link.textContent = picked.size ? `Compare the ${picked.size} jobs picked` : "Compare runs";
+}
+
+document.getElementById("pick-all").addEventListener("change", (event) => {
+  for (const box of document.querySelectorAll("#jobs tbody input.pick")) {
+    box.checked = event.target.checked;
+    const jobId = box.closest("tr").dataset.job;
+    if (box.checked) picked.add(jobId);
+    else picked.delete(jobId);
+  }
+  showPicked();
+});
 
 async function refresh() {
   const error = document.getElementById("error");
