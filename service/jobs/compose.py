@@ -233,7 +233,7 @@ def start_run(
             cfg.task, g.guide, Proficiency(g.gain_scale, g.noise_std, g.random_prob)
         )
     if not resume:  # each guide alone on the test set, once; refuses an unsafe one
-        check_guides(cfg, task, guide)
+        check_guides(cfg, task, guide, on_phase=on_phase)
     parts = None
     if cfg.supervisor.enabled:
         # Built before the run directory is written: a task without a model fails here.

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from agent.config import TrainConfig
+from agent.progress import ProgressFn, no_progress
 from controllers.guides import Guide, GuideError, resolve_guide
 from controllers.registry import task_family, unsafe_predicates
 from controllers.tasks import GymTask
@@ -32,6 +33,8 @@ from supervisor.kinds.store import Folder
 
 ALLOW_UNSAFE_SETTING = "guidance.allow_unsafe_guide"
 """The setting that lets a supervised run use a guide that is unsafe on its own."""
+JUDGING_GUIDE = "judging the guide"
+"""The progress phase of the measurement, counted in test episodes."""
 CHECK_VERSION = 1
 """In every check's cache key: raised whenever what the check measures changes."""
 
@@ -117,21 +120,27 @@ def check_key(env_id: str, guide: Guide, episodes: int, gamma: float) -> str:
 
 
 def load_or_measure(
-    task: GymTask, guide: Guide, episodes: int, gamma: float = 0.98
+    task: GymTask,
+    guide: Guide,
+    episodes: int,
+    gamma: float = 0.98,
+    on_progress: ProgressFn = no_progress,
 ) -> tuple[GuideReport, Literal["hit", "miss"]]:
     """The guide's report on the first ``episodes`` test pairs, from the cache or measured
-    (with a progress bar on a terminal) and stored there."""
-    from tqdm import tqdm
-
+    (reported to ``on_progress`` episode by episode) and stored there."""
     folder = Folder(cache_dir())
     name = f"{check_key(task.env_id, guide, episodes, gamma)}.json"
     stored = folder.read_json(name)
     if stored is not None:
         return GuideReport.from_json(stored), "hit"
-    with tqdm(
-        total=episodes, desc=f"guide {guide.name} alone", unit="episode", leave=False, disable=None
-    ) as bar:
-        report = evaluate_guide(task, guide, episodes, gamma, on_episode=lambda: bar.update())
+    done = [0]
+
+    def one_more() -> None:
+        done[0] += 1
+        on_progress(JUDGING_GUIDE, done[0], episodes)
+
+    on_progress(JUDGING_GUIDE, 0, episodes)
+    report = evaluate_guide(task, guide, episodes, gamma, on_episode=one_more)
     folder.write_json(name, report.to_json())
     return report, "miss"
 
@@ -158,6 +167,7 @@ def check_guides(
     *,
     allow_unsafe: bool | None = None,
     say: Callable[[str], None] = print,
+    on_phase: ProgressFn = no_progress,
 ) -> list[GuideCheck]:
     """Measure (or recall) each guide the run uses, say what it does alone, warn where it
     is unsafe, and refuse a supervised run with an unsafe one unless ``allow_unsafe``
@@ -167,7 +177,8 @@ def check_guides(
         allow_unsafe = bool(getattr(cfg.guidance, "allow_unsafe_guide", False))
     checks = []
     for role, guide in guides_of(cfg, imitated):
-        report, cache = load_or_measure(task, guide, cfg.schedule.test_set_size, cfg.td3.gamma)
+        episodes, gamma = cfg.schedule.test_set_size, cfg.td3.gamma
+        report, cache = load_or_measure(task, guide, episodes, gamma, on_phase)
         check = GuideCheck(role, report, cache)
         say(check.describe())
         if check.unsafe:

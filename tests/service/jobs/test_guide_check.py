@@ -17,6 +17,7 @@ from controllers.tasks import GymTask
 from service.jobs.compose import start_run
 from service.jobs.guide_check import (
     ALLOW_UNSAFE_SETTING,
+    JUDGING_GUIDE,
     UnsafeGuideError,
     check_guides,
     guides_of,
@@ -49,10 +50,12 @@ class Counting:
 def test_the_measurement_is_cached_and_the_second_call_does_not_simulate(cache):
     task, counting = GymTask("FetchPush-v4"), Counting()
     guide = Guide("FetchPush v2", counting.act)
-    first, how = load_or_measure(task, guide, 2)
+    phases: list[tuple[str, int, int | None]] = []
+    first, how = load_or_measure(task, guide, 2, on_progress=lambda *p: phases.append(p))
     assert how == "miss" and counting.calls == 100  # two test pairs of 50 steps
-    again, how = load_or_measure(task, guide, 2)
-    assert how == "hit" and counting.calls == 100 and again == first
+    assert phases == [(JUDGING_GUIDE, 0, 2), (JUDGING_GUIDE, 1, 2), (JUDGING_GUIDE, 2, 2)]
+    again, how = load_or_measure(task, guide, 2, on_progress=lambda *p: phases.append(p))
+    assert how == "hit" and counting.calls == 100 and again == first and len(phases) == 3
     assert first.unsafe_episodes == 0 and set(first.unsafe_by) == {
         "object off the table", "gripper outside its workspace", "gripper into the table"
     }  # fmt: skip
