@@ -182,6 +182,11 @@ class GuidanceConfig(_Frozen):
         0.2, ge=0.0, le=1.0, description="Random-action probability while gathering Q^G data."
     )
     gain_scale: float = Field(1.0, ge=0.0, description="Guide proficiency: action gain scale.")
+    allow_unsafe_guide: bool = Field(
+        False,
+        description="Train under the supervisor with a guide that is unsafe on its own on the "
+        "test set (refused otherwise).",
+    )
     noise_std: float = Field(0.0, ge=0.0, description="Guide proficiency: action noise std.")
     random_prob: float = Field(
         0.0, ge=0.0, le=1.0, description="Guide proficiency: probability of a random action."

@@ -36,6 +36,8 @@ RISK_HELD_OUT = "risk held-out rollouts"
 """Rollouts kept out of the risk critic's fit to choose its threshold, in episodes."""
 FITTING_RISK = "fitting the risk critic"
 """The risk critic's policy evaluation, counted in gradient steps."""
+JUDGING_GUIDE = "judging the guide"
+"""A guide run alone on the test set before a run uses it, counted in episodes."""
 TRAINING = "training"
 """The training rounds, counted in env steps."""
 
@@ -48,6 +50,7 @@ UNITS = {
     RISK_ROLLOUTS: "step",
     RISK_HELD_OUT: "episode",
     FITTING_RISK: "grad step",
+    JUDGING_GUIDE: "episode",
     TRAINING: "step",
 }
 """What each phase counts, for displays; a phase not listed counts items."""

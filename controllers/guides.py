@@ -10,10 +10,13 @@ method of that signature).
 
 from __future__ import annotations
 
+import hashlib
 import importlib
+import inspect
 import os
 import sys
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -135,3 +138,16 @@ def resolve_guide(
         )
     name = entry.family if entry.guide_version == 1 else f"{entry.family} v{entry.guide_version}"
     return Guide(name, entry.guide, proficiency)
+
+
+def source_fingerprint(guide: Guide) -> str | None:
+    """A hash of the source of the module that defines the guide (None: no source)."""
+    fn: Any = inspect.unwrap(guide.fn)
+    owner = getattr(fn, "__self__", None)  # an object's bound ``act``
+    try:
+        path = inspect.getsourcefile(type(owner) if owner is not None else fn)
+    except TypeError:
+        return None
+    if path is None or not Path(path).exists():
+        return None
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]

@@ -324,10 +324,11 @@ def guide_success_by_point(
             continue
         g = c.cfg.guidance
         proficiency = Proficiency(g.gain_scale, g.noise_std, g.random_prob)
-        key = json.dumps([c.task, g.guide, asdict(proficiency), episodes])
+        guide = resolve_guide(c.task, g.guide, proficiency)
+        # By the guide's name, which carries a built-in guide's version.
+        key = json.dumps([c.task, guide.name, asdict(proficiency), episodes])
         if key not in stored:
             task = GymTask(c.task)
-            guide = resolve_guide(c.task, g.guide, proficiency)
             stored[key] = evaluate_guide(task, guide, episodes).success_rate
             task.env.close()
         result[(c.task, c.sweep[1])] = stored[key]

@@ -15,16 +15,15 @@ be safe, unless the run sets ``guidance.allow_unsafe_guide``.
 from __future__ import annotations
 
 import hashlib
-import inspect
 import json
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
 from agent.config import TrainConfig
-from agent.progress import ProgressFn, no_progress
-from controllers.guides import Guide, GuideError, resolve_guide
+from agent.progress import JUDGING_GUIDE, ProgressFn, no_progress
+from controllers.guides import Guide, GuideError, resolve_guide, source_fingerprint
 from controllers.registry import task_family, unsafe_predicates
 from controllers.tasks import GymTask
 from service.jobs.guide_eval import GuideReport, evaluate_guide
@@ -33,7 +32,6 @@ from supervisor.kinds.store import Folder
 
 ALLOW_UNSAFE_SETTING = "guidance.allow_unsafe_guide"
 """The setting that lets a supervised run use a guide that is unsafe on its own."""
-JUDGING_GUIDE = "judging the guide"
 """The progress phase of the measurement, counted in test episodes."""
 CHECK_VERSION = 1
 """In every check's cache key: raised whenever what the check measures changes."""
@@ -92,25 +90,12 @@ def cache_dir() -> Path:
     return guide_q_cache_dir().parent / "guide_check"
 
 
-def _source_fingerprint(guide: Guide) -> str | None:
-    """A hash of the source of the module that defines the guide (None: no source)."""
-    fn: Any = inspect.unwrap(guide.fn)
-    owner = getattr(fn, "__self__", None)  # an object's bound ``act``
-    try:
-        path = inspect.getsourcefile(type(owner) if owner is not None else fn)
-    except TypeError:
-        return None
-    if path is None or not Path(path).exists():
-        return None
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
-
-
 def check_key(env_id: str, guide: Guide, episodes: int, gamma: float) -> str:
     depends_on = {
         "task": env_id,
         "guide": guide.name,
         "proficiency": asdict(guide.proficiency),
-        "source": _source_fingerprint(guide),
+        "source": source_fingerprint(guide),
         "episodes": episodes,
         "gamma": gamma,
         "unsafe_predicates": sorted(unsafe_predicates(env_id)),
@@ -174,7 +159,7 @@ def check_guides(
     (None: the run's ``guidance.allow_unsafe_guide``)."""
     if allow_unsafe is None:
         # Read by name: a config from before the setting existed has none (False).
-        allow_unsafe = bool(getattr(cfg.guidance, "allow_unsafe_guide", False))
+        allow_unsafe = cfg.guidance.allow_unsafe_guide
     checks = []
     for role, guide in guides_of(cfg, imitated):
         episodes, gamma = cfg.schedule.test_set_size, cfg.td3.gamma

@@ -23,7 +23,7 @@ from agent.config import ExplorationConfig, TrainConfig
 from agent.guide_q import GuideQ, GuideQQuality, fit_guide_q, guide_q_quality, value_horizon
 from agent.progress import GUIDE_ROLLOUTS, MEASURING_QG, ProgressFn, no_progress
 from agent.rollout import episode_seeds, run_episode
-from controllers.guides import Guide
+from controllers.guides import Guide, source_fingerprint
 from controllers.protocols import TaskShape
 from controllers.tasks import GymTask, fixed_test_seeds
 
@@ -119,6 +119,10 @@ def cache_key(cfg: TrainConfig, guide: Guide) -> str:
         "replay": cfg.replay.model_dump(mode="json"),
         "version": 1,
     }
+    if cfg.guidance.guide is not None:
+        # A user's guide is named by its import path only: a mended one is fitted anew.
+        # (A built-in guide's name carries its version.)
+        depends_on["source"] = source_fingerprint(guide)
     return hashlib.sha256(json.dumps(depends_on, sort_keys=True).encode()).hexdigest()[:20]
 
 

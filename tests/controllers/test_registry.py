@@ -29,7 +29,10 @@ def test_a_family_is_the_env_id_without_its_version():
 
 
 def test_the_built_in_tasks():
-    families = {t.family: t for t in task_families()}
+    # Built in: registered by the controllers package (a test module may add its own).
+    families = {
+        t.family: t for t in task_families() if t.register_envs.__module__.startswith("controllers")
+    }
     assert sorted(families) == [
         "CartPoleGoal", "FetchPickAndPlace", "FetchPush", "FetchReach", "FetchSlide"
     ]  # fmt: skip

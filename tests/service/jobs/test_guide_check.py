@@ -10,6 +10,7 @@ import sys
 import numpy as np
 import pytest
 
+from agent.progress import JUDGING_GUIDE
 from clients.cli import main
 from controllers import fetch_guides
 from controllers.guides import Guide, resolve_guide
@@ -17,7 +18,6 @@ from controllers.tasks import GymTask
 from service.jobs.compose import start_run
 from service.jobs.guide_check import (
     ALLOW_UNSAFE_SETTING,
-    JUDGING_GUIDE,
     UnsafeGuideError,
     check_guides,
     guides_of,

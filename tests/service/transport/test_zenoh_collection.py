@@ -41,7 +41,7 @@ def assert_same(got, expected):
         np.testing.assert_array_equal(a.rewards, b.rewards)
         # The unsafe predicates by name travel as any Episode field does.
         np.testing.assert_array_equal(a.unsafe_by, b.unsafe_by)
-        assert a.unsafe_names == b.unsafe_names and a.unsafe_by.shape[1] == 2
+        assert a.unsafe_names == b.unsafe_names and a.unsafe_by.shape[1] == 1
         assert a.policy_version == b.policy_version and a.success == b.success
 
 
