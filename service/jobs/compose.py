@@ -31,7 +31,7 @@ from service.jobs.roa_store import JobFitContext
 from service.transport.checks import EpisodeDims
 from service.transport.collector import WorkerOptions, ZenohCollector
 from service.transport.supervisor_spec import spec_of
-from supervisor.kinds import Fitted, estimator_kind
+from supervisor.kinds import Fitted, estimator_kind, precheck
 from supervisor.takeover import GuideSupervisor, TakeoverRule
 
 DEFAULT_JOB: dict[str, Any] = {
@@ -234,11 +234,14 @@ def start_run(
         guide = resolve_guide(
             cfg.task, g.guide, Proficiency(g.gain_scale, g.noise_std, g.random_prob)
         )
+    if cfg.supervisor.enabled:
+        precheck(cfg.supervisor.estimator, cfg.task)  # before anything is run or fitted
     if not resume:  # each guide alone on the test set, once; refuses an unsafe one
         check_guides(cfg, task, guide, on_phase=on_phase)
     parts = None
     if cfg.supervisor.enabled:
-        # Built before the run directory is written: a task without a model fails here.
+        # Built before the run directory is written: margins that contradict the
+        # estimate fail here.
         parts = _supervisor_for(run.path if resume else None, cfg, task, info.shape, on_phase)
     if not resume:
         run = RunDirectory.create(run_dir, cfg)

@@ -9,6 +9,7 @@ from supervisor.kinds.registry import (
     Fitted,
     RoAReport,
     estimator_kind,
+    precheck,
     register_estimator,
     roa_report,
 )
@@ -25,6 +26,7 @@ __all__ = [
     "Fitted",
     "RoAReport",
     "estimator_kind",
+    "precheck",
     "register_estimator",
     "roa_report",
 ]

@@ -113,6 +113,12 @@ class ModelKind:
     settings = ModelSupervisorConfig
     wire_fields = frozenset({"level_set", "lookahead"})
 
+    def check_task(self, env_id: str) -> None:
+        """A task without a symbolic model: NoModelError, naming the tasks with one."""
+        from supervisor.models import model_problem
+
+        model_problem(env_id)
+
     def load_or_fit(
         self, ctx: FitContext, settings: SupervisorConfig, run_dir: Path | None
     ) -> Fitted:

@@ -210,6 +210,15 @@ def estimator_kind(name: str) -> EstimatorKind:
     return ESTIMATORS[name]
 
 
+def precheck(name: str, env_id: str) -> None:
+    """An estimator's cheap checks of a task, before a run judges its guides or fits
+    anything (a kind may define ``check_task(env_id)``; most need none): a task the
+    estimator cannot serve fails in one line at once."""
+    check = getattr(estimator_kind(name), "check_task", None)
+    if check is not None:
+        check(env_id)
+
+
 def roa_report(record: dict[str, Any]) -> RoAReport:
     """The typed report of a run's ``roa.json``, by the estimator it names."""
     return estimator_kind(record.get("estimator", "")).read_report(record)

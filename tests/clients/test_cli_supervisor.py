@@ -67,7 +67,10 @@ def test_bad_supervisor_input_ends_in_one_line(tmp_path: Path, capsys, argv, mes
     argv = [str(tmp_path / "run") if a == "RUN" else a for a in argv]
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and message in err
+    # One line of error, after the progress bars of whatever ran before it (an estimate
+    # the margins are checked against), and no traceback.
+    last = err.splitlines()[-1]
+    assert last.startswith("shepherd: error: ") and message in last and "Traceback" not in err
     assert not (tmp_path / "run").exists()
 
 
