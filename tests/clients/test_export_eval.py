@@ -100,7 +100,7 @@ def test_eval_scores_as_the_runs_own_evaluation(run: Path, tmp_path: Path, capsy
     assert report["episodes"] == 3 and report["supervisor"] is False
     assert report["success_rate"] == last["success_rate"]
     assert report["mean_return"] == pytest.approx(last["mean_return"])
-    names = {"gripper outside its workspace", "gripper into the table"}
+    names = {"gripper outside its workspace"}  # FetchReach: no table predicate (no object)
     assert set(report["unsafe_by"]) == names
     assert report["unsafe_episodes"] == last["safety_violations"]
 
