@@ -206,7 +206,12 @@ class TrainConfig(_Frozen):
     """One training run: task, method, budget, seed and every component's settings."""
 
     task: str = Field("FetchReach-v4", min_length=1, description="Gymnasium environment id.")
-    method: str = Field("none", description=_method_help(), json_schema_extra=_method_schema)
+    method: str = Field(
+        "none",
+        description=_method_help() + f" Default: none, or {guidance.GUIDED_DEFAULT_METHOD} "
+        "when the spec names a guide (guidance.guide).",
+        json_schema_extra=_method_schema,
+    )
     steps: int = Field(10_000, ge=1, description="Total environment steps of the run.")
     seed: int = Field(0, ge=0, description="Seeds networks, replay sampling and training episodes.")
     torch_threads: int = Field(
@@ -230,6 +235,16 @@ class TrainConfig(_Frozen):
     schedule: ScheduleConfig = Field(default_factory=ScheduleConfig)
     guidance: GuidanceConfig = Field(default_factory=GuidanceConfig)
     supervisor: SupervisorSection = Field(default_factory=ModelSupervisorConfig)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _guided_default_method(cls, data: Any) -> Any:
+        """A spec that names a guide and no method trains with the guided default."""
+        if isinstance(data, dict) and "method" not in data:
+            section = data.get("guidance")
+            if isinstance(section, dict) and section.get("guide") is not None:
+                return {**data, "method": guidance.GUIDED_DEFAULT_METHOD}
+        return data
 
     @field_validator("method")
     @classmethod
@@ -256,8 +271,15 @@ class TrainConfig(_Frozen):
             raise ConfigError(_describe(exc)) from None
 
     def with_overrides(self, overrides: dict[str, Any]) -> TrainConfig:
-        """Return a copy with dotted keys (``td3.gamma``) replaced, validated again."""
+        """Return a copy with dotted keys (``td3.gamma``) replaced, validated again. A guide
+        named here, on a config that named no method, brings the guided default method."""
         data = self.model_dump()
+        if (
+            overrides.get("guidance.guide") is not None
+            and "method" not in overrides
+            and "method" not in self.model_fields_set
+        ):
+            overrides = {**overrides, "method": guidance.GUIDED_DEFAULT_METHOD}
         if "supervisor.estimator" in overrides:
             # The estimator first, in any order of the keys: its own settings come with it.
             estimator = overrides["supervisor.estimator"]

@@ -144,6 +144,11 @@ def filters() -> tuple[BCFilter, ...]:
     return tuple(_FILTERS.values())
 
 
+GUIDED_DEFAULT_METHOD = "qfilter-min"
+"""The method of a run that names a guide (``guidance.guide``) but no method: the one that
+measured best across slow and fast guides (the README's "Slow guides" runs)."""
+
+
 def method_names() -> tuple[str, ...]:
     return tuple(_FILTERS)
 

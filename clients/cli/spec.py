@@ -68,7 +68,9 @@ def add_spec_flags(parser: argparse.ArgumentParser) -> None:
     """The job spec's flags, shared by ``train`` and ``submit``."""
     parser.add_argument("--task", help="gymnasium env id, e.g. FetchPush-v4")
     parser.add_argument(
-        "--method", help=f"one of {', '.join(guidance.method_names())} (default none)"
+        "--method",
+        help=f"one of {', '.join(guidance.method_names())} (default none; "
+        f"{guidance.GUIDED_DEFAULT_METHOD} with --guide)",
     )
     parser.add_argument(
         "--guide",

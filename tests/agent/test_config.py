@@ -48,3 +48,21 @@ def test_config_is_frozen_and_round_trips_through_json():
     assert TrainConfig.build(cfg.model_dump(mode="json")) == cfg
     with pytest.raises(Exception, match="frozen"):
         cfg.seed = 4  # type: ignore[misc]
+
+
+def test_a_guide_without_a_method_trains_with_the_guided_default():
+    from agent.guidance import GUIDED_DEFAULT_METHOD
+
+    assert GUIDED_DEFAULT_METHOD == "qfilter-min"
+    guide = {"guidance": {"guide": "my_guides:pid"}}
+    assert TrainConfig.build({}).method == "none"  # no guide named: unguided
+    assert TrainConfig.build(guide).method == GUIDED_DEFAULT_METHOD  # a REST spec
+    assert TrainConfig.build({**guide, "method": "naive"}).method == "naive"
+    # The command line: --guide on the defaults, or on a --config that named a method.
+    flags = {"guidance.guide": "my_guides:pid"}
+    assert TrainConfig.build({}).with_overrides(flags).method == GUIDED_DEFAULT_METHOD
+    assert TrainConfig.build({"method": "linear"}).with_overrides(flags).method == "linear"
+    assert TrainConfig.build({}).with_overrides({**flags, "method": "qfilter"}).method == "qfilter"
+    # A stored run keeps its method on resume.
+    stored = TrainConfig.build({"method": "qfilter", **guide})
+    assert stored.with_overrides({"steps": 5}).method == "qfilter"
