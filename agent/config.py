@@ -217,9 +217,10 @@ class TrainConfig(_Frozen):
     torch_threads: int = Field(
         1,
         ge=0,
-        description="Threads torch may use for training; 0 lets torch decide. One is fastest "
-        "for 400-300 networks at batch 100 on a 2-core machine (bench/throughput.py: 143 env "
-        "steps/s with 1 thread, 77 with 2).",
+        description="Threads torch may use in the run, its fits before training included; 0 "
+        "lets torch decide. One is fastest for these networks on a 2-core machine, and two "
+        "threads' waiting slows a loaded one several-fold (a FetchReach Q^G fit: 234 s with "
+        "2 threads, 95 s with 1).",
     )
     td3_update: Literal["eager", "compiled"] = Field(
         "eager",
