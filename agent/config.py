@@ -237,15 +237,15 @@ class TrainConfig(_Frozen):
     guidance: GuidanceConfig = Field(default_factory=GuidanceConfig)
     supervisor: SupervisorSection = Field(default_factory=ModelSupervisorConfig)
 
-    @model_validator(mode="before")
-    @classmethod
-    def _guided_default_method(cls, data: Any) -> Any:
-        """A spec that names a guide and no method trains with the guided default."""
-        if isinstance(data, dict) and "method" not in data:
-            section = data.get("guidance")
-            if isinstance(section, dict) and section.get("guide") is not None:
-                return {**data, "method": guidance.GUIDED_DEFAULT_METHOD}
-        return data
+    @model_validator(mode="after")
+    def _guided_default_method(self) -> TrainConfig:
+        """A spec that names a guide and no method trains with the guided default. (After
+        validation, by the fields given: a validator before it would make a strict JSON
+        validation lax.)"""
+        if "method" not in self.model_fields_set and self.guidance.guide is not None:
+            object.__setattr__(self, "method", guidance.GUIDED_DEFAULT_METHOD)  # frozen
+            self.model_fields_set.add("method")
+        return self
 
     @field_validator("method")
     @classmethod

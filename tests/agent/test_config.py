@@ -66,3 +66,13 @@ def test_a_guide_without_a_method_trains_with_the_guided_default():
     # A stored run keeps its method on resume.
     stored = TrainConfig.build({"method": "qfilter", **guide})
     assert stored.with_overrides({"steps": 5}).method == "qfilter"
+
+
+def test_the_guided_default_holds_under_strict_json_validation_too():
+    import json
+
+    spec = TrainConfig.build({}).model_dump(mode="json")
+    assert TrainConfig.model_validate_json(json.dumps(spec), strict=True).method == "none"
+    del spec["method"]
+    spec["guidance"]["guide"] = "my_guides:pid"
+    assert TrainConfig.model_validate_json(json.dumps(spec), strict=True).method == "qfilter-min"
