@@ -272,15 +272,12 @@ class TrainConfig(_Frozen):
             raise ConfigError(_describe(exc)) from None
 
     def with_overrides(self, overrides: dict[str, Any]) -> TrainConfig:
-        """Return a copy with dotted keys (``td3.gamma``) replaced, validated again. A guide
-        named here, on a config that named no method, brings the guided default method."""
+        """Return a copy with dotted keys (``td3.gamma``) replaced, validated again. A config
+        that named no method stays without one, so a guide named here brings the guided
+        default (``_guided_default_method``)."""
         data = self.model_dump()
-        if (
-            overrides.get("guidance.guide") is not None
-            and "method" not in overrides
-            and "method" not in self.model_fields_set
-        ):
-            overrides = {**overrides, "method": guidance.GUIDED_DEFAULT_METHOD}
+        if "method" not in self.model_fields_set and "method" not in overrides:
+            del data["method"]
         if "supervisor.estimator" in overrides:
             # The estimator first, in any order of the keys: its own settings come with it.
             estimator = overrides["supervisor.estimator"]
