@@ -20,7 +20,13 @@ from pydantic import (
 )
 
 from agent import guidance
-from agent.supervisor_config import ModelSupervisorConfig, SupervisorSection, switched_supervisor
+from agent.supervisor_config import (
+    SUPERVISOR_SETTINGS,
+    ModelSupervisorConfig,
+    SupervisorSection,
+    switched_supervisor,
+)
+from controllers.registry import default_estimator
 
 
 class ConfigError(ValueError):
@@ -247,6 +253,23 @@ class TrainConfig(_Frozen):
             self.model_fields_set.add("method")
         return self
 
+    @model_validator(mode="after")
+    def _task_default_estimator(self) -> TrainConfig:
+        """A supervised spec that names no estimator uses the one its task's registry
+        entry names (the best measured there: the model's level set on CartPoleGoal, the
+        risk critic on the Fetch tasks). Chosen once: the choice is then a field given,
+        so a stored run keeps its estimator whatever the registry says later."""
+        section = self.supervisor
+        if not section.enabled or "estimator" in section.model_fields_set:
+            return self
+        name = default_estimator(self.task)
+        if name != section.estimator and name in SUPERVISOR_SETTINGS:
+            switched = switched_supervisor(section.model_dump(), name)
+            section = SUPERVISOR_SETTINGS[name].model_validate(switched)
+            object.__setattr__(self, "supervisor", section)  # frozen
+        section.model_fields_set.add("estimator")
+        return self
+
     @field_validator("method")
     @classmethod
     def _registered_method(cls, method: str) -> str:
@@ -278,11 +301,12 @@ class TrainConfig(_Frozen):
         data = self.model_dump()
         if "method" not in self.model_fields_set and "method" not in overrides:
             del data["method"]
-        if "supervisor.estimator" in overrides:
-            # The estimator first, in any order of the keys: its own settings come with it.
-            estimator = overrides["supervisor.estimator"]
-            if estimator != data["supervisor"]["estimator"]:
-                data["supervisor"] = switched_supervisor(data["supervisor"], estimator)
+        # The estimator first, in any order of the keys: its own settings come with it.
+        estimator = self._estimator_with(overrides)
+        if estimator is None:
+            del data["supervisor"]["estimator"]  # still unnamed: the default decides later
+        elif estimator != data["supervisor"]["estimator"]:
+            data["supervisor"] = switched_supervisor(data["supervisor"], estimator)
         for dotted, value in overrides.items():
             node = data
             *parents, leaf = dotted.split(".")
@@ -294,6 +318,18 @@ class TrainConfig(_Frozen):
                 raise ConfigError(f"unknown setting '{dotted}'")
             node[leaf] = value
         return TrainConfig.build(data)
+
+    def _estimator_with(self, overrides: dict[str, Any]) -> Any:
+        """The estimator after ``overrides``: the one they name, else the one this config
+        named, else (for a run they make supervised) its task's default, so that overrides
+        of that estimator's own settings apply; None while nothing names one."""
+        if "supervisor.estimator" in overrides:
+            return overrides["supervisor.estimator"]
+        if "estimator" in self.supervisor.model_fields_set:
+            return self.supervisor.estimator
+        if overrides.get("supervisor.enabled", self.supervisor.enabled) is True:
+            return default_estimator(str(overrides.get("task", self.task)))
+        return None
 
 
 def _describe(exc: ValidationError) -> str:

@@ -6,15 +6,15 @@ command: +1 opens, -1 closes). A guide keeps no state: its phase (rise, go round
 push, wait ...) is derived from the observation, so it can be asked for its action at any
 stored state under any relabelled goal.
 
-Every guide holds still where the goal is already met (within the task's
+The pushing guides hold still where the goal is already met (within the task's
 ``SUCCESS_DISTANCE``): with HER the goal of a stored state is often where the object
 already is, and a guide that moved then would teach the learner to disturb a solved task.
-Where the object rests at its goal, untouched (Push, Slide, a block PickAndPlace has not
-picked up), that is zero motion with the fingers kept as they are. Where the gripper
-itself holds the goal (FetchReach's grip, a block held at its goal in the air), it is the
-proportional hold, which asks for nothing at the goal itself: under zero motion the arm
-sags about 0.1 mm a step, and out of the goal in 1 (Reach) and 2 (PickAndPlace) of 200
-episodes that stopped just inside it.
+Where the object rests at its goal, untouched (Push, Slide), that is zero motion with the
+fingers kept as they are. PickAndPlace picks the block up even there, which disturbs
+nothing and keeps the goal met. Where the gripper itself holds the goal (FetchReach's
+grip, a block held at its goal), it is the proportional hold, which asks for nothing at
+the goal itself: under zero motion the arm sags about 0.1 mm a step, and out of the goal
+in 1 (Reach) and 2 (PickAndPlace) of 200 episodes that stopped just inside it.
 
 Fetch observation layout (gymnasium-robotics ``fetch_env``): grip position 0:3, object
 position 3:6, object relative to grip 6:9, finger positions 9:11, object rotation 11:14,
@@ -91,10 +91,12 @@ def pick_and_place(obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
         np.where((at_block | over_block)[:, None], to_block, above - grip),
     )
     finger_cmd = np.where(holding | at_block, -1.0, 1.0)
-    action = _action(move, finger_cmd)
-    # A held block stays gripped, and held at its goal by ``goal - block``.
-    resting = _hold_where_met(action, block, goal, np.zeros(len(obs)))
-    return np.where(holding[:, None], action, resting)
+    # No hold at a met goal (version 3, as version 1): picking a block up where it rests on
+    # its goal keeps the goal met (the grip then holds the block there by ``goal - block``)
+    # and touches nothing else. Holding still there (version 2) made HER's relabelled goals,
+    # four in five at the block itself while the learner has not moved it, teach "do
+    # nothing" instead of the grasp: qfilter with it reached 0.05 at 10k against 0.78.
+    return _action(move, finger_cmd)
 
 
 @dataclass(frozen=True)

@@ -95,6 +95,9 @@ class TaskFamily:
     ``info["unsafe"]`` (CartPoleGoal does): a step is unsafe when either says so."""
     model: str | None = None
     """The name of the task's symbolic model in ``supervisor.models``, if it has one."""
+    supervisor_estimator: str | None = None
+    """The RoA estimator a supervised run uses when it names none: the best measured on
+    this task. None: ``model`` for a task with a model, else ``risk``."""
 
     def __post_init__(self) -> None:
         strays = [i for i in self.env_ids if family_of(i) != self.family]
@@ -148,6 +151,7 @@ BUILTIN_TASKS = (
         guide=fetch_guides.push,
         guide_version=2,
         unsafe=_fetch_unsafe(safety.PUSH_WORKSPACE, moves_object=True),
+        supervisor_estimator="risk",
     ),
     TaskFamily(
         "FetchSlide",
@@ -156,14 +160,16 @@ BUILTIN_TASKS = (
         guide=fetch_guides.slide,
         guide_version=2,
         unsafe=_fetch_unsafe(safety.SLIDE_WORKSPACE, moves_object=True),
+        supervisor_estimator="risk",
     ),
     TaskFamily(
         "FetchPickAndPlace",
         ("FetchPickAndPlace-v4",),
         register_robotics,
         guide=fetch_guides.pick_and_place,
-        guide_version=2,
+        guide_version=3,
         unsafe=_fetch_unsafe(safety.PICK_AND_PLACE_WORKSPACE, moves_object=True),
+        supervisor_estimator="risk",
     ),
     # Its environment reports its own unsafe set (the pole down, the cart at the rail's end).
     TaskFamily(
@@ -172,6 +178,7 @@ BUILTIN_TASKS = (
         cartpole.register,
         guide=cartpole.lqr_guide,
         model="cartpole",
+        supervisor_estimator="model",
     ),
 )
 """Shepherd's own tasks; FetchReach moves no object and has neither the object's predicate
@@ -229,6 +236,19 @@ def make_known(env_id: str) -> None:
     if gym_id(env_id) not in gym.registry:
         for other in task_families():
             _register_once(other)
+
+
+def default_estimator(env_id: str) -> str:
+    """The estimator a supervised run of ``env_id`` uses when it names none (the entry's
+    ``supervisor_estimator``). Looked up without importing a task module: a config is
+    validated without running a module's code, so a task named by import path whose module
+    is not imported yet counts as one without a model (``risk``)."""
+    entry = _TASKS.get(family_of(env_id))
+    if entry is None:
+        return "risk"
+    if entry.supervisor_estimator is not None:
+        return entry.supervisor_estimator
+    return "model" if entry.model is not None else "risk"
 
 
 def unsafe_predicates(env_id: str) -> Mapping[str, UnsafeFn]:

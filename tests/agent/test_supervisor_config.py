@@ -112,3 +112,39 @@ def test_a_resume_that_switches_the_estimator_is_refused_naming_it():
     stored = TrainConfig.build({"supervisor": {"enabled": True}})
     with pytest.raises(ResumeMismatchError, match="supervisor.estimator='value'"):
         resolve_resume(stored, {"supervisor.estimator": "value"})
+
+
+@pytest.mark.parametrize(
+    ("task", "estimator"),
+    [
+        ("FetchPush-v4", "risk"),
+        ("FetchPickAndPlace-v4", "risk"),
+        ("FetchSlide-v4", "risk"),
+        ("FetchReach-v4", "risk"),  # no entry of its own and no model
+        ("CartPoleGoal-v0", "model"),
+    ],
+)
+def test_a_supervised_run_naming_no_estimator_uses_its_tasks(task, estimator):
+    built = TrainConfig.build({"task": task, "supervisor": {"enabled": True}})
+    strict = TrainConfig.model_validate_json(
+        json.dumps({"task": task, "supervisor": {"enabled": True}}), strict=True
+    )
+    flagged = TrainConfig.build({"task": task}).with_overrides({"supervisor.enabled": True})
+    assert built.supervisor.estimator == strict.supervisor.estimator == estimator
+    assert flagged.supervisor.estimator == estimator
+    # Chosen once: the stored config names it, and loads with the same estimator.
+    assert TrainConfig.build(json.loads(built.model_dump_json())) == built
+
+
+def test_the_task_default_brings_its_settings_and_a_named_estimator_wins():
+    unsupervised = TrainConfig.build({"task": "FetchPush-v4"})
+    assert unsupervised.supervisor.estimator == "model"  # unsupervised: nothing chosen
+    risk = unsupervised.with_overrides({"supervisor.enabled": True, "supervisor.risk_gamma": 0.8})
+    assert risk.supervisor.estimator == "risk" and risk.supervisor.risk_gamma == 0.8
+    named = {"supervisor.enabled": True, "supervisor.estimator": "classifier"}
+    assert unsupervised.with_overrides(named).supervisor.estimator == "classifier"
+    spec = {"task": "FetchPush-v4", "supervisor": {"enabled": True, "estimator": "value"}}
+    assert TrainConfig.build(spec).supervisor.estimator == "value"
+    # Once chosen it stays, even with the supervisor switched off and on again.
+    off = risk.with_overrides({"supervisor.enabled": False})
+    assert off.with_overrides({"supervisor.enabled": True}).supervisor.estimator == "risk"

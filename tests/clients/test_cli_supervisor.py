@@ -44,7 +44,17 @@ def test_roa_estimate_reports_and_draws_the_slice(tmp_path: Path, capsys) -> Non
             "--lookahead must be 0 or more",
         ),
         (
-            ["train", "--task", "FetchReach-v4", "--supervisor", "on", "--run-dir", "RUN"],
+            [
+                "train",
+                "--task",
+                "FetchReach-v4",
+                "--supervisor",
+                "on",
+                "--set",
+                "supervisor.estimator=model",
+                "--run-dir",
+                "RUN",
+            ],
             "no symbolic model",
         ),
         (

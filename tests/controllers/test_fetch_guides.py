@@ -1,5 +1,5 @@
 """The built-in Fetch guides as safe fallbacks, in real MuJoCo: no unsafe episode on the
-test pairs where the earlier guides were unsafe, and holding still at a met goal."""
+test pairs where the earlier guides were unsafe, and what each does at a met goal."""
 
 from __future__ import annotations
 
@@ -44,8 +44,8 @@ def test_the_guide_versions_name_the_changed_guides_and_change_the_cache_keys():
     assert push.name == "FetchPush v2"
     assert cache_key(cfg, push) != cache_key(cfg, Guide("FetchPush", push.fn))
     assert resolve_guide("FetchReach-v4").name == "FetchReach"  # unchanged: version 1
-    for env_id in ("FetchSlide-v4", "FetchPickAndPlace-v4"):
-        assert resolve_guide(env_id).name.endswith(" v2")
+    assert resolve_guide("FetchSlide-v4").name.endswith(" v2")
+    assert resolve_guide("FetchPickAndPlace-v4").name == "FetchPickAndPlace v3"
 
 
 def _states(env_id: str, steps: int = 6) -> list[np.ndarray]:
@@ -63,10 +63,9 @@ def _states(env_id: str, steps: int = 6) -> list[np.ndarray]:
     [
         ("FetchPush-v4", fetch_guides.push),
         ("FetchSlide-v4", fetch_guides.slide),
-        ("FetchPickAndPlace-v4", fetch_guides.pick_and_place),
     ],
 )
-def test_at_a_met_goal_the_guide_asks_for_no_motion(env_id, guide):
+def test_at_a_met_goal_the_pushing_guides_ask_for_no_motion(env_id, guide):
     obs = np.stack(_states(env_id))
     # HER's relabelled goals: where the object is, and just inside the success distance.
     for offset in (0.0, 0.045):
@@ -87,6 +86,24 @@ def test_with_the_goal_at_the_block_the_push_guide_leaves_it_there():
         obs = task.step(fetch_guides.push(obs[None], goal)[0]).obs
     assert np.linalg.norm(obs[3:6] - start[3:6]) < 1e-3
     assert np.linalg.norm(obs[0:3] - start[0:3]) < 0.01
+
+
+def test_with_the_goal_at_the_resting_block_pick_and_place_picks_it_up_and_keeps_it_met():
+    # PickAndPlace teaches the grasp even where the goal is met already (HER's relabelled
+    # goals at the block): it closes on the block and holds it there, safely.
+    task = GymTask("FetchPickAndPlace-v4")
+    for seed in SEEDS[:3]:
+        obs, _, _ = task.reset(seed)
+        goal = obs[None, 3:6].copy()
+        assert np.abs(fetch_guides.pick_and_place(obs[None], goal)[0, :3]).max() > 0.1
+        unsafe = False
+        for _ in range(40):
+            step = task.step(fetch_guides.pick_and_place(obs[None], goal)[0])
+            obs, unsafe = step.obs, unsafe or step.unsafe
+        assert not unsafe
+        assert np.linalg.norm(obs[3:6] - goal[0]) < fetch_guides.SUCCESS_DISTANCE
+        # Held: the block at the grip, the fingers closed round its 5 cm.
+        assert np.linalg.norm(obs[6:9]) < 0.03 and 0.03 < obs[9:11].sum() < 0.075
 
 
 def test_the_grip_holds_a_met_goal_by_its_proportional_hold():

@@ -122,7 +122,8 @@ def test_resumed_supervised_run_keeps_its_own_estimate(tmp_path: Path) -> None:
 def test_supervisor_on_a_task_without_a_model_is_refused_before_anything_is_written(
     tmp_path: Path,
 ) -> None:
-    cfg = tiny_config(**{"supervisor.enabled": True})  # FetchReach: no symbolic model
+    # FetchReach: no symbolic model (and a supervised run naming no estimator gets 'risk')
+    cfg = tiny_config(**{"supervisor.enabled": True, "supervisor.estimator": "model"})
     with pytest.raises(NoModelError, match="no symbolic model"):
         start_run(tmp_path / "run", cfg)
     assert not (tmp_path / "run").exists()
