@@ -143,6 +143,13 @@ class ScheduleConfig(_Frozen):
     checkpoint_every: int = Field(
         20_000, ge=1, description="Write a resumable checkpoint every N env steps, and at the end."
     )
+    eval_unsupervised: bool = Field(
+        True,
+        description="With the supervisor on (and judging the evaluations), each evaluation "
+        "also runs the test set with the policy alone: success_rate_unsupervised and its unsafe "
+        "episodes beside the supervised figures. It costs a second pass over the test set, "
+        "test_set_size episodes without the supervisor's judgements.",
+    )
 
 
 class GuidanceConfig(_Frozen):

@@ -74,8 +74,10 @@ class Collector(Protocol):
         episode ids count up from ``first_episode_id``. May return before they are."""
         ...
 
-    def evaluate(self, policy: PolicySnapshot) -> list[Episode]:
-        """Run the task's fixed test set with the noiseless policy."""
+    def evaluate(self, policy: PolicySnapshot, bare: bool = False) -> list[Episode]:
+        """Run the task's fixed test set with the noiseless policy: under the run's
+        supervisor where the collector supervises evaluations, or, ``bare``, without it
+        (the policy alone)."""
         ...
 
     def close(self) -> None: ...
@@ -151,6 +153,27 @@ def evaluation_row(episodes: list[Episode], env_steps: int, wall_time: float) ->
     }
 
 
+UNSUPERVISED_VIOLATIONS = "safety_violations_unsupervised/"
+"""The prefix of one predicate's count in the bare evaluation."""
+
+
+def bare_evaluation_fields(episodes: list[Episode]) -> dict[str, Any]:
+    """The policy alone on the test set, beside a supervised evaluation: its success,
+    return and unsafe episodes (in total and per predicate), under ``_unsupervised`` keys
+    (``safety_violations_unsupervised/<name>`` per predicate)."""
+    row = evaluation_row(episodes, 0, 0.0)
+    fields = {
+        "success_rate_unsupervised": row["success_rate"],
+        "mean_return_unsupervised": row["mean_return"],
+        "safety_violations_unsupervised": row["safety_violations"],
+    }
+    prefix = violation_key("")
+    for key, count in row.items():
+        if key.startswith(prefix):
+            fields[UNSUPERVISED_VIOLATIONS + key[len(prefix) :]] = count
+    return fields
+
+
 def takeover_states(episodes: list[Episode]) -> list[list[float]]:
     """``[*obs, *goal]`` of every step where the guide took over, for plotting where
     the learner was stopped (a handful per episode, so they fit in a metrics row)."""
@@ -159,6 +182,13 @@ def takeover_states(episodes: list[Episode]) -> list[list[float]]:
         for e in episodes
         for t in np.flatnonzero(e.takeover)
     ]
+
+
+def evaluates_bare(cfg: TrainConfig) -> bool:
+    """Whether each evaluation runs the policy alone too: the supervisor is on and judges
+    the evaluations (else they already are the policy alone), and the setting asks for it."""
+    sc = cfg.supervisor
+    return sc.enabled and sc.in_evaluation and cfg.schedule.eval_unsupervised
 
 
 def use_threads(torch_threads: int) -> None:
@@ -352,10 +382,20 @@ class Trainer:
         self.collector.close()
 
     def evaluate(self) -> dict[str, Any]:
+        """The test set as the run's evaluations have it (supervised where the supervisor
+        judges them), and with the supervisor on also the policy alone, in one row."""
         started = time.perf_counter()
-        episodes = self.collector.evaluate(self.learner.snapshot())
+        policy = self.learner.snapshot()
+        episodes = self.collector.evaluate(policy)
         self.counters.wall_time += time.perf_counter() - started
         row = evaluation_row(episodes, self.counters.env_steps, self.counters.wall_time)
+        if evaluates_bare(self.cfg):
+            # After the supervised pass, which it cannot change: every test episode starts
+            # from its own reset seed and draws no noise, and the supervisor is not run.
+            started = time.perf_counter()
+            bare = self.collector.evaluate(policy, bare=True)
+            self.counters.wall_time += time.perf_counter() - started
+            row.update(bare_evaluation_fields(bare))
         self.last_success = row["success_rate"]
         self.run.append_metrics(row)
         return row

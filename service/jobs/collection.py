@@ -75,7 +75,8 @@ class LocalCollector:
             steps += len(episode)
         return episodes
 
-    def evaluate(self, policy: PolicySnapshot) -> list[Episode]:
+    def evaluate(self, policy: PolicySnapshot, bare: bool = False) -> list[Episode]:
+        supervisor = None if bare else self.eval_supervisor
         return [
             run_episode(
                 self.task,
@@ -83,7 +84,7 @@ class LocalCollector:
                 episode_id=-1 - i,
                 reset_seed=seed,
                 policy_version=policy.version,
-                supervisor=self.eval_supervisor,
+                supervisor=supervisor,
             )
             for i, seed in enumerate(self.test_seeds)
         ]
@@ -215,8 +216,8 @@ class ProcessCollector:
     ) -> list[Episode]:
         return self.submit(policy, first_episode_id, min_steps).result()
 
-    def evaluate(self, policy: PolicySnapshot) -> list[Episode]:
-        return self.wait(self._send("evaluate", policy), self.timeout_s)
+    def evaluate(self, policy: PolicySnapshot, bare: bool = False) -> list[Episode]:
+        return self.wait(self._send("evaluate", policy, bare), self.timeout_s)
 
     def close(self) -> None:
         if self._process.is_alive():

@@ -203,10 +203,10 @@ class ZenohCollector:
     ) -> list[Episode]:
         return self.submit(policy, first_episode_id, min_steps).result()
 
-    def evaluate(self, policy: PolicySnapshot) -> list[Episode]:
-        return self.wait(
-            self._post(evaluation_round(self._new_request_id(), policy, self.test_seeds))
-        )
+    def evaluate(self, policy: PolicySnapshot, bare: bool = False) -> list[Episode]:
+        """The test set on the workers; ``bare``: without the job's supervisor."""
+        round_ = evaluation_round(self._new_request_id(), policy, self.test_seeds, bare=bare)
+        return self.wait(self._post(round_))
 
     def wait(self, ticket: _Ticket) -> list[Episode]:
         deadline = time.monotonic() + self.options.timeout_s

@@ -61,6 +61,7 @@ class Round:
     steps_received: int = 0
     supervisor: SupervisorSpec | None = None
     """Its episodes' supervisor where it is not the job's (an estimate learning online)."""
+    bare: bool = False  # an evaluation of the policy alone, whatever the job's supervisor
 
     @cached_property
     def supervisor_digest(self) -> str | None:
@@ -112,12 +113,14 @@ def training_round(request_id: int, policy: PolicySnapshot, first_id: int, min_s
     )  # fmt: skip
 
 
-def evaluation_round(request_id: int, policy: PolicySnapshot, test_seeds: list[int]) -> Round:
-    """One episode per test seed, with ids -1, -2, ... so they never meet training ids."""
+def evaluation_round(
+    request_id: int, policy: PolicySnapshot, test_seeds: list[int], *, bare: bool = False
+) -> Round:
+    """One episode per test seed, with ids -1, -2, ... so they never meet training ids;
+    ``bare``: unsupervised, whatever the job's supervisor."""
     seeds = {-1 - i: seed for i, seed in enumerate(test_seeds)}
-    return Round(
-        request_id, "eval", policy, policy_digest(policy), reset_seeds=seeds, todo=sorted(seeds)
-    )
+    return Round(request_id, "eval", policy, policy_digest(policy), reset_seeds=seeds,
+                 todo=sorted(seeds), bare=bare)  # fmt: skip
 
 
 @dataclass
@@ -425,7 +428,7 @@ class Dispatcher:
         if not worker.outstanding:
             worker.last_progress = now  # its stall clock starts with its work
         with_policy = round_.digest not in worker.digests
-        supervised = round_.kind == "train" or self.supervise_evaluation
+        supervised = round_.kind == "train" or (self.supervise_evaluation and not round_.bare)
         own = round_.supervisor_digest or self.supervisor_digest
         supervisor_digest = own if supervised else None
         with_supervisor = (
