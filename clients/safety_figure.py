@@ -1,0 +1,194 @@
+"""Safe training at a glance: per task, supervisor on against off, mean +- 1 std over seeds.
+
+Runs are grouped by (task, method, supervisor on or off) and their seeds aligned on the
+env steps they all reached, as ``clients.plotting.load_eval_curves`` groups the success
+curves. Each task gets one figure of three panels against env steps: test success (the
+evaluation as the run had it, and for supervised runs the policy alone, dashed), the
+unsafe training episodes so far (cumulative), and the takeover fraction of each training
+round; beside it, a CSV of every number drawn.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agent.run_dir import RunDirectory, RunDirError
+
+METRICS = {
+    "success_rate": "test success rate",
+    "success_rate_unsupervised": "test success rate",
+    "violations": "unsafe training episodes (cumulative)",
+    "takeover_fraction": "takeover fraction (training)",
+}
+"""What each curve is, by its CSV name; the policy alone shares the success panel."""
+PANELS = ("success_rate", "violations", "takeover_fraction")
+
+
+@dataclass(frozen=True)
+class SafetyCurve:
+    task: str
+    method: str
+    supervised: bool
+    metric: str
+    seeds: tuple[int, ...]
+    env_steps: np.ndarray
+    mean: np.ndarray
+    std: np.ndarray
+
+    @property
+    def group(self) -> str:
+        return f"{self.method}, supervisor {'on' if self.supervised else 'off'}"
+
+
+def expand_run_dirs(paths: list[Path]) -> list[Path]:
+    """Run directories as given, and for a folder that is none, every run directory
+    below it (an experiment's grid, a folder of seeds)."""
+    runs: list[Path] = []
+    for path in paths:
+        if (path / "config.json").is_file() or not path.is_dir():
+            runs.append(path)  # RunDirectory.open says what is wrong with a bad one
+            continue
+        below = sorted(p.parent for p in path.rglob("config.json"))
+        if not below:
+            raise RunDirError(f"'{path}' is no run directory and holds none")
+        runs.extend(below)
+    return runs
+
+
+def _series(rows: list[dict[str, Any]], kind: str, key: str) -> dict[int, float]:
+    return {
+        int(r["env_steps"]): float(r[key])
+        for r in rows
+        if r.get("kind") == kind and r.get(key) is not None
+    }
+
+
+def _cumulative_violations(rows: list[dict[str, Any]]) -> dict[int, float]:
+    train = [r for r in rows if r.get("kind") == "train"]
+    counts = np.cumsum([int(r.get("safety_violations", 0)) for r in train])
+    return {int(r["env_steps"]): float(n) for r, n in zip(train, counts, strict=True)}
+
+
+def _per_seed(rows: list[dict[str, Any]]) -> dict[str, dict[int, float]]:
+    return {
+        "success_rate": _series(rows, "eval", "success_rate"),
+        "success_rate_unsupervised": _series(rows, "eval", "success_rate_unsupervised"),
+        "violations": _cumulative_violations(rows),
+        "takeover_fraction": _series(rows, "train", "takeover_fraction"),
+    }
+
+
+def load_safety_curves(run_dirs: list[Path]) -> list[SafetyCurve]:
+    """Mean and std over seeds per (task, method, supervisor, metric); a metric no seed of
+    a group has (the policy alone of unsupervised runs) gives no curve."""
+    groups: dict[tuple[str, str, bool], list[tuple[int, dict[str, dict[int, float]]]]]
+    groups = defaultdict(list)
+    for path in expand_run_dirs(run_dirs):
+        run = RunDirectory.open(path)
+        cfg = run.load_config()
+        series = _per_seed(run.read_metrics())
+        if not series["success_rate"] and not series["violations"]:
+            raise RunDirError(f"run '{path}' has no training round yet")
+        groups[(cfg.task, cfg.method, cfg.supervisor.enabled)].append((cfg.seed, series))
+    curves = []
+    for (task, method, supervised), runs in sorted(groups.items()):
+        for metric in METRICS:
+            per_seed = [series[metric] for _, series in runs]
+            if not all(per_seed):
+                continue
+            shared = sorted(set.intersection(*(set(points) for points in per_seed)))
+            values = np.array([[points[s] for s in shared] for points in per_seed])
+            seeds = tuple(seed for seed, _ in runs)
+            mean, std = values.mean(axis=0), values.std(axis=0)
+            curves.append(
+                SafetyCurve(task, method, supervised, metric, seeds, np.array(shared), mean, std)
+            )
+    return curves
+
+
+def figure_paths(tasks: list[str], out: Path) -> dict[str, Path]:
+    """``out`` for a single task; ``STEM-TASK.SUFFIX`` beside it for each of several."""
+    if len(tasks) == 1:
+        return {tasks[0]: out}
+    return {task: out.with_name(f"{out.stem}-{task}{out.suffix or '.png'}") for task in tasks}
+
+
+def write_csv(curves: list[SafetyCurve], path: Path) -> Path:
+    with path.open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["task", "method", "supervisor", "metric", "seeds", "env_steps",
+                         "mean", "std"])  # fmt: skip
+        for c in curves:
+            for step, mean, std in zip(c.env_steps, c.mean, c.std, strict=True):
+                writer.writerow([c.task, c.method, "on" if c.supervised else "off", c.metric,
+                                 len(c.seeds), int(step), repr(float(mean)),
+                                 repr(float(std))])  # fmt: skip
+    return path
+
+
+def plot_safety_by_task(curves: list[SafetyCurve], out: Path) -> list[Path]:
+    """One figure per task (and its CSV beside it); returns the figures written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = sorted({c.task for c in curves})
+    written = []
+    for task, path in figure_paths(tasks, out).items():
+        mine = [c for c in curves if c.task == task]
+        fig, axes = plt.subplots(1, len(PANELS), figsize=(15, 3.8))
+        colours = {g: f"C{i}" for i, g in enumerate(sorted({c.group for c in mine}))}
+        for c in mine:
+            panel = "success_rate" if c.metric == "success_rate_unsupervised" else c.metric
+            ax = axes[PANELS.index(panel)]
+            bare = c.metric == "success_rate_unsupervised"
+            label = f"{c.group} ({len(c.seeds)} seed{'s' if len(c.seeds) > 1 else ''})"
+            (line,) = ax.plot(c.env_steps, c.mean, ls="--" if bare else "-", marker="o",
+                              ms=3, color=colours[c.group],
+                              label=f"{c.group}: policy alone" if bare else label)  # fmt: skip
+            ax.fill_between(c.env_steps, c.mean - c.std, c.mean + c.std,
+                            color=line.get_color(), alpha=0.15)  # fmt: skip
+        for ax, metric in zip(axes, PANELS, strict=True):
+            ax.set_xlabel("env steps")
+            ax.set_ylabel(METRICS[metric])
+            ax.grid(alpha=0.3)
+        axes[0].set_ylim(-0.02, 1.02)
+        axes[2].set_ylim(-0.02, 1.02)
+        axes[0].legend(loc="best", fontsize=8)
+        fig.suptitle(f"{task}: supervisor on against off, mean +- 1 std over seeds")
+        fig.tight_layout()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        write_csv(mine, path.with_suffix(".csv"))
+        written.append(path)
+    return written
+
+
+def summary_lines(curves: list[SafetyCurve]) -> list[str]:
+    """Per group, its last shared point: unsafe training episodes and test success."""
+    last: dict[tuple[str, str], dict[str, SafetyCurve]] = defaultdict(dict)
+    for c in curves:
+        last[(c.task, c.group)][c.metric] = c
+    lines = []
+    for (task, group), by_metric in last.items():
+        parts = []
+        if "violations" in by_metric:
+            v = by_metric["violations"]
+            parts.append(f"{v.mean[-1]:.1f} +- {v.std[-1]:.1f} unsafe training episodes by "
+                         f"{v.env_steps[-1]} env steps")  # fmt: skip
+        for metric, what in (("success_rate", "test success"),
+                             ("success_rate_unsupervised", "policy alone")):  # fmt: skip
+            if metric in by_metric:
+                s = by_metric[metric]
+                parts.append(f"{what} {s.mean[-1]:.2f} +- {s.std[-1]:.2f}")
+        seeds = len(next(iter(by_metric.values())).seeds)
+        lines.append(f"{task} {group}: {seeds} seed(s), " + ", ".join(parts))
+    return lines
