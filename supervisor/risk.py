@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any, Protocol
 
 import numpy as np
@@ -38,7 +39,8 @@ STD_FLOOR = 0.01
 
 def sigmoid(z: np.ndarray) -> np.ndarray:
     e = np.exp(-np.abs(z))  # of a negative number only: no overflow at either end
-    return np.where(z >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
+    p = 1.0 / (1.0 + e)
+    return np.where(z >= 0, p, e * p)
 
 
 @dataclass(frozen=True)
@@ -52,21 +54,38 @@ class RiskNet:
     weights: tuple[np.ndarray, ...]
     biases: tuple[np.ndarray, ...]
 
+    def logits(self, obs: np.ndarray, goal: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """``[heads, B]``: each head's output before its logistic."""
+        # What the episode loop asks every step, for B = 1, where each numpy call costs
+        # microseconds whatever its size: as few calls as can be (both heads' first layer
+        # in one matmul, the clip as a max and a min, in place).
+        x = np.concatenate((obs, goal, action), axis=-1, dtype=np.float64)
+        x = x.reshape(-1, len(self.mean))
+        x -= self.mean
+        x /= self.std
+        np.minimum(np.maximum(x, -INPUT_CLIP, out=x), INPUT_CLIP, out=x)
+        first, heads = self._first_layer
+        h = (x @ first).reshape(len(x), heads, -1).transpose(1, 0, 2) + self.biases[0]
+        for w, b in zip(self.weights[1:], self.biases[1:], strict=True):
+            np.maximum(h, 0.0, out=h)
+            h = h @ w
+            h += b
+        return h[..., 0]
+
+    @cached_property
+    def _first_layer(self) -> tuple[np.ndarray, int]:
+        """The heads' first weights side by side, ``[in, heads * out]``, and the heads."""
+        w = self.weights[0]
+        return np.ascontiguousarray(w.transpose(1, 0, 2).reshape(w.shape[1], -1)), w.shape[0]
+
     def heads(self, obs: np.ndarray, goal: np.ndarray, action: np.ndarray) -> np.ndarray:
         """``[heads, B]``: each head's probability."""
-        x = np.concatenate(
-            [np.asarray(a, np.float64) for a in (obs, goal, action)], axis=-1
-        ).reshape(-1, len(self.mean))
-        h = np.clip((x - self.mean) / self.std, -INPUT_CLIP, INPUT_CLIP)[None]
-        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            h = h @ w + b
-            if i < len(self.weights) - 1:
-                h = np.maximum(h, 0.0)
-        return sigmoid(h[..., 0])
+        return sigmoid(self.logits(obs, goal, action))
 
     def risk(self, obs: np.ndarray, goal: np.ndarray, action: np.ndarray) -> np.ndarray:
-        """``[B]``: ``Q_risk(s, a)``, the larger of the heads (pessimistic)."""
-        return self.heads(obs, goal, action).max(axis=0)
+        """``[B]``: ``Q_risk(s, a)``, the larger of the heads (pessimistic): the logistic of
+        the larger logit, the logistic being increasing."""
+        return sigmoid(self.logits(obs, goal, action).max(axis=0))
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         arrays = {"mean": self.mean.copy(), "std": self.std.copy()}
