@@ -54,7 +54,9 @@ def expand_run_dirs(paths: list[Path]) -> list[Path]:
         if (path / "config.json").is_file() or not path.is_dir():
             runs.append(path)  # RunDirectory.open says what is wrong with a bad one
             continue
-        below = sorted(p.parent for p in path.rglob("config.json"))
+        found = sorted(p.parent for p in path.rglob("config.json"))
+        # A run's own folders are part of it, never runs of their own.
+        below = [p for p in found if not any(q in p.parents for q in found)]
         if not below:
             raise RunDirError(f"'{path}' is no run directory and holds none")
         runs.extend(below)
