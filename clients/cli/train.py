@@ -244,6 +244,11 @@ def _train_with_progress(
             f"{last['safety_violations']} unsafe test episodes, takeover fraction "
             f"{last['takeover_fraction']:.2f} in the last evaluation"
         )
+    if last is not None and last.get("success_rate_unsupervised") is not None:
+        print(
+            f"policy alone: success {last['success_rate_unsupervised']:.2f}, "
+            f"{last['safety_violations_unsupervised']} unsafe test episodes"
+        )
     print(f"metrics: {run_dir / 'metrics.jsonl'}\nplot: {plot}, {safety}")
     return 0
 
