@@ -59,6 +59,7 @@ def run_episode(
     guide_acted, takeover, margin, unsafe, unsafe_by = [], [], [], [], []
     if supervisor is not None:
         supervisor.reset()
+        _lend_env(supervisor, env)
     while True:
         action = actor.act(obs[None], dg[None])[0]
         if exploration is not None and rng is not None:
@@ -97,3 +98,11 @@ def run_episode(
         unsafe_by=np.asarray(unsafe_by, bool).reshape(len(actions), len(step.unsafe_by)),
         unsafe_names=NAME_SEP.join(name for name, _ in step.unsafe_by),
     )
+
+
+def _lend_env(supervisor: Supervisor, env: ArrayEnv) -> None:
+    """An estimate that judges by looking ahead in the episode's own environment (the
+    'simulator' estimator) is handed it before each episode; no other is touched."""
+    use_env = getattr(getattr(supervisor, "estimate", None), "use_env", None)
+    if use_env is not None:
+        use_env(env)

@@ -290,6 +290,29 @@ class RiskSupervisorConfig(SupervisorConfig):
         return self
 
 
+@register_supervisor_settings
+class SimulatorSupervisorConfig(SupervisorConfig):
+    """'simulator': the simulator itself as the model. Each proposed action is tried in the
+    episode's own environment (its MuJoCo state copied, the action applied, then the guide
+    for simulator_horizon steps, the state restored exactly) and the guide takes over when
+    one of the task's unsafe predicates fires on the way: what a perfect model of the
+    plant would give, at the cost of those env steps. Nothing is fitted."""
+
+    estimator: Literal["simulator"] = "simulator"
+    simulator_horizon: int = Field(
+        10,
+        ge=0,
+        le=1000,
+        description="'simulator': guide steps looked ahead after the proposed action (the "
+        "lookahead also stops where the episode ends). Every supervised step costs up to "
+        "1 + simulator_horizon env steps of lookahead, twice on a step where the guide hands "
+        "back (bench/supervisor_lookahead.py measures the rate).",
+    )
+
+    def judges_action_by_default(self) -> bool:
+        return True
+
+
 def _is_default(value: Any, default: Any) -> bool:
     """Whether a stored value is a field's default (JSON holds a tuple as a list)."""
     if isinstance(default, tuple) and isinstance(value, list):

@@ -14,9 +14,10 @@ from supervisor.kinds.registry import (
     roa_report,
 )
 from supervisor.kinds.risk import RISK
+from supervisor.kinds.simulator import SIMULATOR
 from supervisor.kinds.value import VALUE
 
-for _kind in (MODEL, VALUE, CLASSIFIER, RISK):
+for _kind in (MODEL, VALUE, CLASSIFIER, RISK, SIMULATOR):
     register_estimator(_kind)
 
 __all__ = [

@@ -29,3 +29,11 @@ def number(data: dict[str, Any], name: str) -> float:
 def layer_count(arrays: dict[str, np.ndarray]) -> int:
     """How many ``w0, w1, ...`` layers the arrays hold."""
     return sum(1 for k in arrays if re.fullmatch(r"w\d+", k))
+
+
+def integer(data: dict[str, Any], name: str, low: int, high: int) -> int:
+    """A JSON integer in ``[low, high]`` (a float or a bool is refused)."""
+    value = data.get(name)
+    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+        raise ValueError(f"{name} is not an integer in [{low}, {high}]: {value!r}")
+    return value
