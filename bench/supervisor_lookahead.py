@@ -19,12 +19,18 @@ Per task (FetchPush-v4 and FetchPickAndPlace-v4 by default), with the run defaul
    simulator lookahead at each horizon in ``--cost-horizons`` and by the risk critic,
    against the same episodes unsupervised, alternated ``--repeats`` times; the median
    ratio is printed.
+4. FetchPush-v4 only, for the horizon (``pusher``): the Push guide told to push the block
+   to a point past the table's far edge (a learner that has learnt to push, but not
+   where), over ``--pusher-episodes`` reset seeds, unsupervised and supervised by the
+   lookahead at each horizon in ``--horizons``: its unsafe episodes. A block pushed over
+   the edge falls a few steps after the last push that could have saved it.
 
     python bench/supervisor_lookahead.py
     python bench/supervisor_lookahead.py --tasks FetchPush-v4 --cost-steps 500
+    python bench/supervisor_lookahead.py --tasks FetchPush-v4 --sections pusher
 
-Its last lines per task are ``TASK precision_recall NAME=P/R ...`` and
-``TASK rate_ratio NAME=X ...``.
+Its last lines per task are ``TASK precision_recall NAME=P/R ...``,
+``TASK rate_ratio NAME=X ...`` and ``TASK pusher_unsafe NAME=N ...``.
 """
 
 from __future__ import annotations
@@ -38,7 +44,7 @@ import numpy as np
 from agent.config import TrainConfig
 from agent.learner import Learner
 from agent.policy import PolicySnapshot
-from agent.rollout import episode_seeds
+from agent.rollout import episode_seeds, run_episode
 from agent.supervisor_config import RiskSupervisorConfig
 from agent.training import use_threads
 from controllers.guides import Guide, resolve_guide
@@ -154,6 +160,36 @@ def rate_ratios(
     return out
 
 
+class Pusher:
+    """The Push guide, told to push the block to a goal past the table's far edge."""
+
+    def __init__(self, guide: Guide) -> None:
+        self.guide = guide
+
+    def act(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        off_table = obs[:, 3:6].copy()
+        off_table[:, 0] = 1.85  # the table ends at x 1.55
+        return self.guide.act(obs, off_table)
+
+
+def pusher_unsafe(task: GymTask, horizons: list[int], episodes: int) -> dict[str, str]:
+    guide = resolve_guide(task.env_id)
+    pusher = Pusher(guide)
+    out = {}
+    for name, h in [("unsupervised", None), *((f"simulator_H{h}", h) for h in horizons)]:
+        sup = None if h is None else GuideSupervisor(
+            SimulatorEstimate(guide, h), guide, TakeoverRule(0.0, 0.8, judge_action=True)
+        )  # fmt: skip
+        runs = [run_episode(task, pusher, episode_id=i, reset_seed=i, supervisor=sup)
+                for i in range(episodes)]  # fmt: skip
+        unsafe = sum(bool(e.unsafe.any()) for e in runs)
+        acted = float(np.mean([e.guide_acted.mean() for e in runs])) if sup else 0.0
+        print(f"  {name:>16}: {unsafe} unsafe of {episodes} pusher episodes, the guide acted "
+              f"on {acted:.2f} of the steps")  # fmt: skip
+        out[name] = str(unsafe)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", nargs="+", default=list(TASKS))
@@ -163,23 +199,33 @@ def main() -> None:
     parser.add_argument("--cost-steps", type=int, default=1000,
                         help="env steps of each timed collection")  # fmt: skip
     parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--pusher-episodes", type=int, default=20)
+    parser.add_argument("--sections", nargs="+", default=["pr", "cost", "pusher"],
+                        choices=["pr", "cost", "pusher"])  # fmt: skip
     args = parser.parse_args()
-    results = []
+    results: list[tuple[str, str, dict[str, str]]] = []
     for env_id in args.tasks:
         cfg = TrainConfig.build({"task": env_id, "seed": args.seed,
                                  "supervisor": {"enabled": True, "estimator": "risk"}})  # fmt: skip
         use_threads(cfg.torch_threads)
         task = GymTask(env_id)
-        net, eps, _ = risk_critic(task, cfg)
-        pr = precision_recall(task, cfg, net, eps, args.horizons)
-        print(f"{env_id}: collection rate, supervised against not ({args.cost_steps} env "
-              f"steps each, {args.repeats} alternations)")  # fmt: skip
-        ratios = rate_ratios(task, cfg, net, eps, args.cost_horizons, args.cost_steps,
-                             args.repeats)  # fmt: skip
-        results.append((env_id, pr, ratios))
-    for env_id, pr, ratios in results:
-        print(env_id, "precision_recall", " ".join(f"{k}={v}" for k, v in pr.items()))
-        print(env_id, "rate_ratio", " ".join(f"{k}={v}" for k, v in ratios.items()))
+        if {"pr", "cost"} & set(args.sections):
+            net, eps, _ = risk_critic(task, cfg)
+        if "pr" in args.sections:
+            pr = precision_recall(task, cfg, net, eps, args.horizons)
+            results.append((env_id, "precision_recall", pr))
+        if "cost" in args.sections:
+            print(f"{env_id}: collection rate, supervised against not ({args.cost_steps} env "
+                  f"steps each, {args.repeats} alternations)")  # fmt: skip
+            ratios = rate_ratios(task, cfg, net, eps, args.cost_horizons, args.cost_steps,
+                                 args.repeats)  # fmt: skip
+            results.append((env_id, "rate_ratio", ratios))
+        if "pusher" in args.sections and env_id == "FetchPush-v4":
+            print(f"{env_id}: the pusher, unsupervised and supervised")
+            results.append((env_id, "pusher_unsafe",
+                            pusher_unsafe(task, args.horizons, args.pusher_episodes)))  # fmt: skip
+    for env_id, what, row in results:
+        print(env_id, what, " ".join(f"{k}={v}" for k, v in row.items()))
 
 
 if __name__ == "__main__":

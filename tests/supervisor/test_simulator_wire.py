@@ -13,7 +13,7 @@ from agent.config import ExplorationConfig
 from agent.policy import PolicySnapshot
 from controllers.guides import resolve_guide
 from controllers.tasks import GymTask
-from service.jobs.collection import LocalCollector
+from service.jobs.collection import LocalCollector, ProcessCollector
 from service.transport.checks import EpisodeDims
 from service.transport.collector import WorkerOptions, ZenohCollector
 from service.transport.supervisor_spec import build_supervisor, spec_of
@@ -69,6 +69,24 @@ def test_a_worker_rebuilds_the_lookahead_and_supervises_as_local_collection(tmp_
     acted = np.concatenate([e.guide_acted for e in train + evaluation])
     assert acted.any() and not acted.all()
     assert any(e.takeover.any() for e in train)
+
+
+def test_the_overlapped_collectors_child_looks_ahead_in_its_own_environment():
+    """The supervisor travels to the child by pickle, without the parent's environment;
+    the child's episode loop hands it the child's."""
+    policy, supervisor = heading_out(), simulator_supervisor()
+    estimate = supervisor.estimate
+    assert isinstance(estimate, SimulatorEstimate)
+    local = LocalCollector(GymTask(TASK), 3, ExplorationConfig(), 2, supervisor, True)
+    expected = local.collect(policy, 10, 100)
+    assert estimate.task is not None  # the local loop handed it its environment
+    child = ProcessCollector(TASK, 3, ExplorationConfig(), 2, supervisor=supervisor)
+    try:
+        got = child.collect(policy, 10, 100)
+    finally:
+        child.close()
+    assert_same_supervised(got, expected)
+    assert any(e.takeover.any() for e in got)
 
 
 def test_a_simulator_spec_is_its_horizon_and_round_trips():
