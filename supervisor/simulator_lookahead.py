@@ -93,7 +93,7 @@ class SimulatorState:
 def not_mujoco(env_id: str) -> str:
     return (
         f"the 'simulator' estimator looks ahead in MuJoCo: task '{env_id}' has no MuJoCo "
-        "model and data (env.unwrapped.model, .data); use estimator=risk"
+        "model and data (env.unwrapped.model, .data); estimator=risk learns from rollouts instead"
     )
 
 

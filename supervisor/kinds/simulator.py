@@ -20,6 +20,7 @@ from controllers.guides import Guide
 from supervisor.estimate import RoAEstimate
 from supervisor.kinds.registry import FitContext, Fitted
 from supervisor.kinds.wire import integer
+from supervisor.lyapunov import EstimateError
 from supervisor.simulator_lookahead import SimulatorEstimate, not_mujoco
 
 SIMULATOR_TAKEOVER_MARGIN = 0.0
@@ -56,7 +57,7 @@ class SimulatorKind:
     wire_fields = frozenset({"horizon"})
 
     def check_task(self, env_id: str) -> None:
-        """A task whose environment is not MuJoCo: ValueError, in one line."""
+        """A task whose environment is not MuJoCo: EstimateError, in one line."""
         import mujoco
 
         from controllers.tasks import make_env
@@ -66,7 +67,7 @@ class SimulatorKind:
             unwrapped = env.unwrapped
             model, data = getattr(unwrapped, "model", None), getattr(unwrapped, "data", None)
             if not isinstance(model, mujoco.MjModel) or not isinstance(data, mujoco.MjData):
-                raise ValueError(not_mujoco(env_id))
+                raise EstimateError(not_mujoco(env_id))
         finally:
             env.close()
 

@@ -18,6 +18,7 @@ from controllers.tasks import GymTask
 from service.jobs.compose import start_run
 from supervisor.kinds import precheck, roa_report
 from supervisor.kinds.simulator import SimulatorReport
+from supervisor.lyapunov import EstimateError
 from supervisor.simulator_lookahead import SimulatorEstimate, margin_of
 from supervisor.takeover import GuideSupervisor, TakeoverRule
 from tests.conftest import tiny_config
@@ -144,7 +145,7 @@ def test_settings_refusals_and_report():
     assert isinstance(sc, SimulatorSupervisorConfig) and sc.judges_action
     with pytest.raises(ValueError, match="simulator_horizon"):
         tiny_config(**{"supervisor.estimator": "simulator", "supervisor.simulator_horizon": -1})
-    with pytest.raises(ValueError, match="'Pendulum-v1' has no MuJoCo model"):
+    with pytest.raises(EstimateError, match="'Pendulum-v1' has no MuJoCo model"):
         precheck("simulator", "Pendulum-v1")
     precheck("simulator", PUSH)
     with pytest.raises(ValueError, match="not in a list"):
