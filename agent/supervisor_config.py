@@ -48,7 +48,11 @@ class SupervisorConfig(BaseModel):
         "'classifier': for tasks without one, P(guide recovers | s, g) from a small MLP "
         "fitted on such rollouts, above a threshold chosen the same way. 'risk': a learned "
         "critic Q_risk(s, a) of the chance that doing the learner's action and then "
-        "following the guide ends unsafe; the guide takes over when it exceeds eps.",
+        "following the guide ends unsafe; the guide takes over when it exceeds eps. "
+        "'simulator': each proposed action tried in a copy of the simulator's state, then "
+        "the guide for simulator_horizon steps; the guide takes over when an unsafe "
+        "predicate fires on the way. A supervised run that names none uses its task's "
+        "(the task registry's supervisor_estimator).",
     )
     takeover_margin: float | None = Field(
         None,
@@ -65,8 +69,10 @@ class SupervisorConfig(BaseModel):
         description="What the takeover rule judges. 'action': the learner's proposed action, "
         "by the margin of where it leads ('model' with a lookahead: the state the model "
         "predicts after it; 'value': Q^G(s, a), the value of doing it and then following "
-        "the guide); 'state': the margin of the state alone. None: 'action' for 'model' "
-        "with a lookahead, 'state' otherwise. The classifier can only judge the state.",
+        "the guide; 'risk' and 'simulator': the risk of doing it, or a lookahead in the "
+        "simulator after it); 'state': the margin of the state alone. None: 'action' for "
+        "'model' with a lookahead, 'risk' and 'simulator', 'state' otherwise. The "
+        "classifier can only judge the state.",
     )
     in_evaluation: bool = Field(
         True, description="Supervise the evaluation episodes too (the deployed system)."
@@ -288,6 +294,29 @@ class RiskSupervisorConfig(SupervisorConfig):
         if any(w <= 0 for w in self.risk_hidden):
             raise ValueError("risk_hidden: every layer width must be positive")
         return self
+
+
+@register_supervisor_settings
+class SimulatorSupervisorConfig(SupervisorConfig):
+    """'simulator': the simulator itself as the model. Each proposed action is tried in the
+    episode's own environment (its MuJoCo state copied, the action applied, then the guide
+    for simulator_horizon steps, the state restored exactly) and the guide takes over when
+    one of the task's unsafe predicates fires on the way: what a perfect model of the
+    plant would give, at the cost of those env steps. Nothing is fitted."""
+
+    estimator: Literal["simulator"] = "simulator"
+    simulator_horizon: int = Field(
+        10,
+        ge=0,
+        le=1000,
+        description="'simulator': guide steps looked ahead after the proposed action (the "
+        "lookahead also stops where the episode ends). Every supervised step costs up to "
+        "1 + simulator_horizon env steps of lookahead, twice on a step where the guide hands "
+        "back (bench/supervisor_lookahead.py measures the rate).",
+    )
+
+    def judges_action_by_default(self) -> bool:
+        return True
 
 
 def _is_default(value: Any, default: Any) -> bool:
