@@ -268,11 +268,14 @@ class RiskSupervisorConfig(SupervisorConfig):
     )
     risk_batch_size: int = Field(256, ge=1, description="'risk': minibatch size.")
     risk_recall: float | None = Field(
-        None,
+        0.9,
         gt=0.0,
         le=1.0,
-        description="'risk': None: eps with the best F-score on the held-out rollouts; a "
-        "share: the largest eps that flags at least that share of their violations.",
+        description="'risk': the largest eps that flags at least this share of the held-out "
+        "rollouts' violations; None: eps with the best F-score. On FetchPush (none, seed 0, "
+        "10k, the safe guide) 0.9 left 17 unsafe training episodes of 200 and the F-score "
+        "108, against 167 unsupervised: with a safe guide the rollouts' violations are few, "
+        "and the F-score's eps lets most of the learner's through.",
     )
     risk_online_steps: int = Field(
         100,
