@@ -72,6 +72,33 @@ class SupervisorConfig(BaseModel):
         True, description="Supervise the evaluation episodes too (the deployed system)."
     )
 
+    @classmethod
+    def json_schema_rules(cls, schema: dict[str, Any]) -> None:
+        """Write into this section's JSON schema (its variant in a ``supervisor`` section's)
+        what its validators check beyond the fields' own constraints, where JSON Schema
+        can say it: a section of an estimator other than the default one names it (without
+        ``estimator`` a section is the default's, whose settings these are not)."""
+        default = SupervisorConfig.model_fields["estimator"].default
+        if cls.model_fields["estimator"].default != default:
+            schema["required"] = sorted({*schema.get("required", ()), "estimator"})
+        # supervisor_section drops another estimator's setting at its default (a section
+        # stored when one class held them all): allowed, at that value only.
+        for settings in SUPERVISOR_SETTINGS.values():
+            owner = settings.model_fields["estimator"].default
+            for key, field in settings.model_fields.items():
+                if key in cls.model_fields or key in schema["properties"]:
+                    continue
+                value = field.default
+                schema["properties"][key] = {
+                    "const": list(value) if isinstance(value, tuple) else value,
+                    "description": f"A setting of estimator '{owner}': accepted here at "
+                    "its default only, and dropped.",
+                }
+        schema["description"] = (
+            f"{schema.get('description', '')} Also checked: takeover_margin, when a number, "
+            "below release_margin (a comparison JSON Schema cannot state)."
+        ).strip()
+
     @model_validator(mode="after")
     def _margins_ordered(self) -> SupervisorConfig:
         if self.takeover_margin is not None and self.takeover_margin >= self.release_margin:
@@ -152,6 +179,15 @@ class ModelSupervisorConfig(SupervisorConfig):
     def judges_action_by_default(self) -> bool:
         return self.lookahead > 0
 
+    @classmethod
+    def json_schema_rules(cls, schema: dict[str, Any]) -> None:
+        super().json_schema_rules(schema)
+        # cannot_judge_action: judge 'action' with lookahead 0 is refused.
+        schema["not"] = {
+            "required": ["lookahead", "judge"],
+            "properties": {"lookahead": {"const": 0}, "judge": {"const": "action"}},
+        }
+
 
 class PerturbedRolloutsConfig(SupervisorConfig):
     """What the data-driven estimates share: states labelled by perturbed guide rollouts."""
@@ -196,7 +232,11 @@ class ClassifierSupervisorConfig(PerturbedRolloutsConfig):
         "FetchPickAndPlace held-out states, its 2000-state ones did not).",
     )
     classifier_hidden: tuple[int, ...] = Field(
-        (64, 64), min_length=1, description="'classifier': hidden layer widths of its MLP."
+        (64, 64),
+        min_length=1,
+        description="'classifier': hidden layer widths of its MLP.",
+        # What _widths_positive checks, for the JSON schema (its message stays the same).
+        json_schema_extra={"items": {"type": "integer", "minimum": 1}},
     )
     classifier_epochs: int = Field(
         100, ge=1, description="'classifier': passes over the fit states (Adam, batch 128)."
@@ -207,6 +247,12 @@ class ClassifierSupervisorConfig(PerturbedRolloutsConfig):
             "the classifier estimate cannot judge actions (it predicts no step); "
             "set judge=state, or use estimator=value or model"
         )
+
+    @classmethod
+    def json_schema_rules(cls, schema: dict[str, Any]) -> None:
+        super().json_schema_rules(schema)
+        # cannot_judge_action: the state only.
+        schema["properties"]["judge"]["anyOf"] = [{"const": "state"}, {"type": "null"}]
 
     @model_validator(mode="after")
     def _widths_positive(self) -> ClassifierSupervisorConfig:
@@ -258,7 +304,11 @@ class RiskSupervisorConfig(SupervisorConfig):
         0.9, gt=0.0, lt=1.0, description="'risk': the discount of the risk (gamma_risk)."
     )
     risk_hidden: tuple[int, ...] = Field(
-        (128, 128), min_length=1, description="'risk': hidden widths of both heads' MLPs."
+        (128, 128),
+        min_length=1,
+        description="'risk': hidden widths of both heads' MLPs.",
+        # What _risk_widths_positive checks, for the JSON schema (its message stays the same).
+        json_schema_extra={"items": {"type": "integer", "minimum": 1}},
     )
     risk_batch_size: int = Field(256, ge=1, description="'risk': minibatch size.")
     risk_recall: float | None = Field(
@@ -362,7 +412,11 @@ class _RegisteredSettingsSchema:
     def __get_pydantic_json_schema__(
         self, core_schema: CoreSchema, handler: GetJsonSchemaHandler
     ) -> JsonSchemaValue:
-        variants = [handler(s.__pydantic_core_schema__) for s in SUPERVISOR_SETTINGS.values()]
+        variants = []
+        for settings in SUPERVISOR_SETTINGS.values():
+            variant = handler(settings.__pydantic_core_schema__)
+            settings.json_schema_rules(handler.resolve_ref_schema(variant))
+            variants.append(variant)
         return {"anyOf": variants}
 
 

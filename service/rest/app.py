@@ -19,6 +19,7 @@ from fastapi.staticfiles import StaticFiles
 from service.progress import MetricsReader
 from service.rest.errors import add_problem_handlers
 from service.rest.fastpath import CachedJobReads
+from service.rest.feed import JobFeed
 from service.rest.limits import document_limits
 from service.rest.public import JobViews
 from service.rest.routes import ROUTERS
@@ -86,6 +87,7 @@ async def _store_and_runner(app: FastAPI, settings: ServiceSettings) -> AsyncIte
     reader = MetricsReader()
     app.state.store, app.state.runner, app.state.reader = store, runner, reader
     app.state.views = JobViews(settings.data_dir, runner, reader)
+    app.state.feed = JobFeed(app.state.views)
     try:
         yield
     finally:

@@ -1,5 +1,5 @@
-"""A job's server-sent events: its metrics rows as they are written, its status changes,
-and an end."""
+"""Server-sent events: a job's (its metrics rows as they are written, its status changes,
+and an end), and every job's changes (``GET /events``, what the jobs table follows)."""
 
 from __future__ import annotations
 
@@ -9,11 +9,12 @@ import re
 from collections.abc import AsyncIterator
 from typing import Annotated
 
-from fastapi import APIRouter, Header, Request
+from fastapi import APIRouter, Header, Query, Request
 from fastapi.responses import StreamingResponse
 
 from service.rest.deps import READ, ROUTE_CHECKS, JobId, StoreDep
 from service.rest.errors import PROBLEMS, Problem
+from service.rest.feed import FEED_EVENT_ID, feed_of, feed_stream
 from service.rest.public import job_or_404, metrics_rows, public
 from service.store import JobStore
 
@@ -24,11 +25,11 @@ gone, be noticed."""
 EVENT_ID = r"^[0-9]{0,18}$"
 """What ``Last-Event-ID`` may be: an id this stream sent (a row number), or empty (none)."""
 
-router = APIRouter(prefix="/jobs", tags=["jobs"], responses=PROBLEMS, dependencies=ROUTE_CHECKS)
+router = APIRouter(tags=["jobs"], responses=PROBLEMS, dependencies=ROUTE_CHECKS)
 
 
 @router.get(
-    "/{job_id}/events",
+    "/jobs/{job_id}/events",
     dependencies=READ,
     responses={200: {"content": {"text/event-stream": {}}}},
     response_class=StreamingResponse,
@@ -85,3 +86,31 @@ async def _event_stream(
         if idle >= KEEP_ALIVE_S:
             yield ": keep-alive\n\n"
             idle = 0.0
+
+
+@router.get(
+    "/events",
+    dependencies=READ,
+    response_class=StreamingResponse,
+    # A stream without an end while the service runs, which a schema fuzzer cannot read
+    # to its end: the dashboard's, beside its pages, and documented in service/README.md.
+    include_in_schema=False,
+)
+async def every_job_events(
+    request: Request,
+    store: StoreDep,
+    limit: Annotated[int, Query(ge=1, le=500)] = 200,
+    last_event_id: Annotated[str, Header(alias="Last-Event-ID")] = "",
+) -> StreamingResponse:
+    """Server-sent events of the newest ``limit`` jobs: ``jobs`` (their ids, newest
+    first, and the total) on connecting and whenever they change, and ``job`` (a job as
+    ``GET /jobs/{id}`` shows it) for every job on connecting and on each change after.
+    Reconnecting with ``Last-Event-ID`` sends only the jobs changed since."""
+    if not re.fullmatch(FEED_EVENT_ID, last_event_id):
+        raise Problem(422, "Last-Event-ID: must be an event id this stream sent")
+    after = feed_of(request).resumed_after(last_event_id)
+    return StreamingResponse(
+        feed_stream(request, store, limit, after, request.app.state.settings.poll_seconds),
+        media_type="text/event-stream",
+        headers={"Cache-Control": "no-cache"},
+    )

@@ -1,7 +1,10 @@
-// The jobs table: GET /jobs every two seconds, redrawn in place (no reload).
+// The jobs table, following the service's event stream (GET /events): each job's row is
+// redrawn when the job changes, no reload, no polling. Only while the stream cannot be
+// opened does the table read GET /jobs, slowly, and try the stream again after each read.
 "use strict";
 
-const POLL_MS = 2000;
+const LIMIT = 200;
+const SLOW_POLL_MS = 15000;
 
 // The step before training that a running job is in (Q^G's fit, the RoA calibration),
 // with its count, rate and ETA; "" once it trains.
@@ -85,21 +88,70 @@ document.getElementById("pick-all").addEventListener("change", (event) => {
   showPicked();
 });
 
-async function refresh() {
-  const error = document.getElementById("error");
-  try {
-    const page = await shepherd.api("/jobs?limit=200");
-    const body = document.querySelector("#jobs tbody");
-    body.replaceChildren(...page.items.map(jobRow));
-    document.getElementById("job-count").textContent = `(${page.total})`;
-    document.getElementById("no-jobs").hidden = page.total > 0;
-    document.getElementById("updated").textContent =
-      `updated ${new Date().toLocaleTimeString()}`;
-    error.textContent = "";
-  } catch (e) {
-    error.textContent = `Cannot read the jobs: ${e.message}`;
-  }
+// The rows shown, by job id, and the ids in the table's order (newest first).
+const rowsById = new Map();
+let order = [];
+let total = 0;
+let stream = null;
+
+function updated() {
+  document.getElementById("updated").textContent = `updated ${new Date().toLocaleTimeString()}`;
+  document.getElementById("error").textContent = "";
 }
 
-refresh();
-setInterval(refresh, POLL_MS);
+// The jobs listed and their number: rows of jobs no longer listed go, the rest are put in order.
+function showListed(ids, count) {
+  order = ids;
+  total = count;
+  for (const id of [...rowsById.keys()]) if (!ids.includes(id)) rowsById.delete(id);
+  const body = document.querySelector("#jobs tbody");
+  body.replaceChildren(...ids.filter((id) => rowsById.has(id)).map((id) => rowsById.get(id)));
+  document.getElementById("job-count").textContent = `(${total})`;
+  document.getElementById("no-jobs").hidden = total > 0;
+}
+
+// One job changed: its row is drawn again, in its place.
+function showJob(job) {
+  const row = jobRow(job);
+  const shown = rowsById.get(job.id);
+  rowsById.set(job.id, row);
+  if (shown && shown.isConnected) shown.replaceWith(row);
+  else if (order.includes(job.id)) showListed(order, total);
+}
+
+function openStream() {
+  if (stream) stream.close();
+  // The browser sends Last-Event-ID itself when it reconnects, and is then sent only the
+  // jobs that changed meanwhile.
+  stream = new EventSource(`/events?limit=${LIMIT}`);
+  stream.addEventListener("jobs", (event) => {
+    const listed = JSON.parse(event.data);
+    showListed(listed.ids, listed.total);
+    updated();
+  });
+  stream.addEventListener("job", (event) => {
+    showJob(JSON.parse(event.data));
+    updated();
+  });
+  stream.addEventListener("error", () => {
+    if (stream.readyState !== EventSource.CLOSED) return;  // the browser reconnects
+    stream = null;
+    document.getElementById("error").textContent = "The event stream stopped; reading the jobs every 15 s.";
+    window.setTimeout(slowPoll, SLOW_POLL_MS);
+  });
+}
+
+// The fallback: one read of GET /jobs, then the stream tried again.
+async function slowPoll() {
+  try {
+    const page = await shepherd.api(`/jobs?limit=${LIMIT}`);
+    for (const job of page.items) rowsById.set(job.id, jobRow(job));
+    showListed(page.items.map((job) => job.id), page.total);
+    updated();
+  } catch (e) {
+    document.getElementById("error").textContent = `Cannot read the jobs: ${e.message}`;
+  }
+  openStream();
+}
+
+openStream();

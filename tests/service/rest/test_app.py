@@ -111,7 +111,7 @@ def test_one_router_per_resource_in_the_documented_order(tmp_path):
     assert owned == [
         [("POST", "/jobs"), ("GET", "/jobs"), ("GET", "/jobs/{job_id}")],
         [("GET", "/jobs/{job_id}/metrics")],
-        [("GET", "/jobs/{job_id}/events")],
+        [("GET", "/jobs/{job_id}/events"), ("GET", "/events")],
         [("GET", "/jobs/{job_id}/plot.png")],
         [("GET", "/jobs/{job_id}/roa.png")],
         [("GET", "/jobs/{job_id}/video")],

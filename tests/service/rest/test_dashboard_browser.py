@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import re
 import shutil
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -113,7 +114,14 @@ def test_table_shows_the_job_and_its_steps_rise_without_reload(
     page.evaluate("window.notReloaded = true")
     cell = page.locator(f'tr[data-job="{job_id}"] td.env-steps')
     cell.wait_for(timeout=30_000)
+    # The table follows the event stream: while the steps rise, the page reads no GET
+    # /jobs (polling every 2 s would make one per rise at least) and opens one stream.
+    reads: list[str] = []
+    page.on(
+        "request", lambda r: reads.append(r.url) if "/jobs" in r.url or "events" in r.url else None
+    )
     seen = []
+    watched = time.monotonic()
     for _ in range(3):
         page.wait_for_function(
             "([id, after]) => { const c = document.querySelector("
@@ -124,6 +132,10 @@ def test_table_shows_the_job_and_its_steps_rise_without_reload(
         seen.append(int(cell.get_attribute("data-steps")))
     assert seen == sorted(seen) and seen[0] < seen[-1]
     assert page.evaluate("window.notReloaded") is True
+    # At least 6 s watched: a 2 s poll would have read GET /jobs three times.
+    page.wait_for_timeout(max(0.0, 6.0 - (time.monotonic() - watched)) * 1000)
+    assert reads == [], reads  # the stream opened with the page, and stays open
+    assert page.evaluate("document.getElementById('error').textContent") == ""
     row = page.locator(f'tr[data-job="{job_id}"]').inner_text()
     assert "FetchReach-v4" in row and "linear" in row and "/ 100000" in row
     figures.mkdir(parents=True, exist_ok=True)
