@@ -213,7 +213,14 @@ class TrainConfig(_Frozen):
         json_schema_extra=_method_schema,
     )
     steps: int = Field(10_000, ge=1, description="Total environment steps of the run.")
-    seed: int = Field(0, ge=0, description="Seeds networks, replay sampling and training episodes.")
+    seed: int = Field(
+        0,
+        ge=0,
+        # Within a signed 64-bit integer with room for the offsets added to it (torch's
+        # seed, SQLite's integers); a fuzzed 10**30 would fail only once the run starts.
+        le=2**62,
+        description="Seeds networks, replay sampling and training episodes.",
+    )
     torch_threads: int = Field(
         1,
         ge=0,

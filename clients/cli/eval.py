@@ -75,10 +75,10 @@ def _supervisor(loaded: LoadedPolicy, task: GymTask, wanted: bool | None) -> Sup
             "holds no fitted estimate"
         )
     from agent.progress import no_progress
-    from service.jobs.compose import _supervisor_for
+    from service.jobs.compose import supervisor_for
 
     # The run's stored estimate is read back, so there is no fit to show progress of.
-    return _supervisor_for(loaded.run_dir, cfg, task, task.info().shape, no_progress).supervisor
+    return supervisor_for(loaded.run_dir, cfg, task, task.info().shape, no_progress).supervisor
 
 
 def _episodes_wanted(loaded: LoadedPolicy, episodes: int | None) -> int:

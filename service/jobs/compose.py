@@ -101,7 +101,7 @@ class SupervisorParts:
     """The estimate, its report (``roa.json``) and the files the run keeps beside it."""
 
 
-def _supervisor_for(
+def supervisor_for(
     run_path: Path | None, cfg: TrainConfig, task: GymTask, shape: TaskShape, on_phase: ProgressFn
 ) -> SupervisorParts:
     """The run's supervisor: the task's built-in guide, undegraded (the one the estimate
@@ -242,7 +242,7 @@ def start_run(
     if cfg.supervisor.enabled:
         # Built before the run directory is written: margins that contradict the
         # estimate fail here.
-        parts = _supervisor_for(run.path if resume else None, cfg, task, info.shape, on_phase)
+        parts = supervisor_for(run.path if resume else None, cfg, task, info.shape, on_phase)
     if not resume:
         run = RunDirectory.create(run_dir, cfg)
     elif cfg != run.load_config():

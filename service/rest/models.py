@@ -48,6 +48,8 @@ class JobPublic(BaseModel):
     started_at: float | None
     finished_at: float | None
     progress: Progress
+    has_checkpoint: bool = False
+    """Whether its run has a checkpoint yet: its plot of the RoA and its video need one."""
 
 
 class JobPage(BaseModel):

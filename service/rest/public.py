@@ -4,7 +4,8 @@
 A job's JSON is made once per change of what it shows (``JobViews``): a page of live jobs
 asks for each every two seconds, and most of those asks find nothing new. What it shows
 changes with its row in the store (status, reason, attempts, times, pid), its metrics
-file and its workers' status file (both by size and mtime), and its live workers.
+file and its workers' status file (both by size and mtime), its live workers, and
+whether it has a checkpoint.
 """
 
 from __future__ import annotations
@@ -48,21 +49,24 @@ class JobViews:
         self.data_dir, self.runner, self.reader = data_dir, runner, reader
         self._views: OrderedDict[str, tuple[tuple[Any, ...], JobPublic, bytes]] = OrderedDict()
         self._specs: OrderedDict[tuple[str, float], TrainConfig] = OrderedDict()
-        self._paths: dict[str, tuple[Path, Path, Path]] = {}
+        self._paths: dict[str, tuple[Path, Path, Path, Path]] = {}
         self._lock = threading.Lock()
         self.capacity = 512
 
-    def _files(self, job_id: str) -> tuple[Path, Path, Path]:
-        """The job's metrics file, its workers' status file and its phase file."""
+    def _files(self, job_id: str) -> tuple[Path, Path, Path, Path]:
+        """The job's metrics file, its workers' status file, its phase file and its
+        checkpoint."""
         files = self._paths.get(job_id)
         if files is None:
             run_dir = run_dir_of(self.data_dir, job_id)
             phase = progress_file_of(self.data_dir, job_id)
-            files = self._paths[job_id] = (run_dir / "metrics.jsonl", status_path(run_dir), phase)
+            files = self._paths[job_id] = (
+                run_dir / "metrics.jsonl", status_path(run_dir), phase, run_dir / "checkpoint.pt"
+            )  # fmt: skip
         return files
 
     def _key(self, job: Job) -> tuple[Any, ...]:
-        metrics, workers_status, phase = self._files(job.id)
+        metrics, workers_status, phase, checkpoint = self._files(job.id)
         # A job without workers: whether its process runs (no I/O). With workers: their
         # status file, read again only when it changes.
         workers = (
@@ -71,6 +75,7 @@ class JobViews:
         return (
             job.status, job.reason, job.pid, job.attempts, job.started_at, job.finished_at,
             job.workers, _file_key(metrics), workers, _file_key(phase),
+            checkpoint.exists(),
         )  # fmt: skip
 
     def _spec(self, job: Job) -> TrainConfig:
@@ -110,6 +115,7 @@ class JobViews:
                 self.runner.live_workers(job.id),
                 self.runner.phase(job.id),
             ),
+            has_checkpoint=key[-1],
         )
         body = shown.model_dump_json().encode()
         with self._lock:

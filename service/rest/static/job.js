@@ -134,16 +134,30 @@ async function act(verb) {
   }
 }
 
-// The RoA slice of a supervised run with the model-based estimate (a task with a model).
-// Read as data: the page's policy admits no blob: images, and a fetch shows the reason
-// when there is no picture yet.
-async function showRoa() {
+// Whether the job's page shows the RoA slice: a supervised run with the model-based
+// estimate (a task with a model).
+function hasRoa() {
   const supervisor = job.spec.supervisor || {};
-  if (!supervisor.enabled || supervisor.estimator !== "model") return;
+  return Boolean(supervisor.enabled && supervisor.estimator === "model");
+}
+
+let roaDrawn = false;
+
+// The RoA slice, read as data: the page's policy admits no blob: images, and a fetch shows
+// the reason when there is no picture. Asked for only once the run has a checkpoint (the
+// service answers 409 before, which the browser would log as an error).
+async function showRoa() {
+  if (!hasRoa()) return;
   document.getElementById("roa").hidden = false;
   const status = document.getElementById("roa-status");
   const img = document.getElementById("roa-slice");
   const redraw = document.getElementById("roa-redraw");
+  if (!job.has_checkpoint) {
+    status.textContent = "no checkpoint yet: the slice is drawn once there is one";
+    redraw.disabled = true;
+    return;
+  }
+  roaDrawn = true;
   redraw.disabled = true;
   status.textContent = "drawing the slice …";
   try {
@@ -171,6 +185,10 @@ async function showRoa() {
 // The last checkpoint's policy on test pair 0, rendered by the service on demand (seconds).
 async function showVideo() {
   const note = document.getElementById("video-note");
+  if (!job.has_checkpoint) {
+    note.textContent = "no checkpoint yet: the film is of the last checkpoint";
+    return;
+  }
   note.textContent = "rendering…";
   try {
     const response = await fetch(`/jobs/${jobId}/video`, { credentials: "same-origin" });
@@ -203,7 +221,9 @@ async function start() {
   refreshWorkers();
   setInterval(() => {
     if (job && !["succeeded", "failed", "stopped"].includes(job.status)) {
-      refreshJob();
+      refreshJob().then(() => {
+        if (!roaDrawn && job.has_checkpoint) showRoa();
+      });
       refreshLog();
       refreshWorkers();
     }

@@ -228,12 +228,19 @@ def test_twenty_jobs_in_the_table_and_picked_ones_compared(
     picked = jobs["none"][:2]
     for job_id in picked:
         browser_page.check(f'tr[data-job="{job_id}"] input.pick')
-    # The table redraws every two seconds; the boxes stay ticked.
-    before = browser_page.inner_text("#updated")
+    # A picked job's row is drawn again when the job changes (a row logged): its box stays
+    # ticked.
+    metrics = run_dir_of(server.settings.data_dir, picked[0]) / "metrics.jsonl"
+    last = [r for r in map(json.loads, metrics.read_text().splitlines()) if r["kind"] == "train"][
+        -1
+    ]
+    with metrics.open("a") as f:
+        f.write(json.dumps({**last, "env_steps": last["env_steps"] + 1}) + "\n")
     browser_page.wait_for_function(
-        "(before) => document.getElementById('updated').textContent !== before",
-        arg=before,
-        timeout=10_000,
+        '([id, steps]) => document.querySelector(`tr[data-job="${id}"] td.env-steps`)'
+        ".dataset.steps === String(steps)",
+        arg=[picked[0], last["env_steps"] + 1],
+        timeout=30_000,
     )
     for job_id in picked:
         assert browser_page.is_checked(f'tr[data-job="{job_id}"] input.pick')
@@ -321,6 +328,23 @@ def test_compare_reads_need_the_token_and_bad_queries_say_what_is_wrong(
         assert early.status_code == 409 and "no checkpoint yet" in early.json()["detail"]
         other = client.get(f"/jobs/{jobs['filler'][0]}/roa.png")
         assert other.status_code == 404 and "not a supervised run" in other.json()["detail"]
+
+
+def test_a_model_runs_page_before_its_first_checkpoint_asks_for_no_slice_or_film(
+    page: tuple[Any, list[str]], stored: tuple[ThreadServer, dict[str, Any]]
+) -> None:
+    tab, errors = page
+    server, jobs = stored
+    asked: list[str] = []
+    tab.on("request", lambda r: asked.append(r.url))
+    tab.goto(f"{server.url}/job/{jobs['supervised'][0]}")
+    status = tab.locator("#roa-status")
+    status.filter(has_text="no checkpoint yet").wait_for(timeout=30_000)
+    tab.click("#video-show")
+    tab.locator("#video-note").filter(has_text="no checkpoint yet").wait_for(timeout=30_000)
+    assert tab.is_disabled("#roa-redraw")
+    assert [u for u in asked if "roa.png" in u or u.endswith("/video")] == []
+    assert errors == []  # no 409, which the browser itself would log as an error
 
 
 # A real supervised run and an unsupervised one, trained by shepherd serve.
