@@ -94,6 +94,19 @@ def offscreen_backend() -> str:
     )
 
 
+def seconds_per_step(env: Any, model: Any) -> float:
+    """Simulated seconds per step of a MuJoCo env, so that its film plays in real time:
+    gymnasium's ``dt`` where the env has one, else the model's timestep times the env's
+    frame skip (CartPoleGoal keeps it in its ``params``)."""
+    dt = getattr(env, "dt", None)
+    if dt is not None:
+        return float(dt)
+    skip = getattr(env, "frame_skip", None) or getattr(
+        getattr(env, "params", None), "frame_skip", 1
+    )
+    return float(model.opt.timestep) * int(skip)
+
+
 class FilmedTask:
     """A task behind the episode loop's ``ArrayEnv`` protocol that keeps a picture of the
     simulation after its reset and after every step (``frames``)."""
@@ -132,7 +145,7 @@ class FilmedTask:
         self._before_drawing = getattr(env, "_render_callback", None)
         self.task = task
         self.frames: list[np.ndarray] = []
-        self.seconds_per_step = float(getattr(env, "dt", 0.04))
+        self.seconds_per_step = seconds_per_step(env, model)
 
     def _picture(self) -> np.ndarray:
         if self._before_drawing is not None:

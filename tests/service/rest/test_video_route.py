@@ -105,7 +105,22 @@ def test_job_page_shows_the_video_on_request(jobs: tuple[ThreadServer, str, str]
         page.goto(f"{server.url}/job/{never}")
         page.click("#video-show")
         note = page.locator("#video-note")
-        note.filter(has_text="has no checkpoint yet").wait_for(timeout=30_000)
-        # The browser reports the refused request itself; nothing else may be in the console.
-        assert errors and all("status of 409" in e for e in errors), errors
+        note.filter(has_text="no checkpoint yet").wait_for(timeout=30_000)
+        # The page knows from the job's view, and asks for no film that is not there.
+        assert errors == []
         chromium.close()
+
+
+@pytest.mark.parametrize(
+    ("task", "seconds"), [("CartPoleGoal-v0", 0.005 * 4), ("FetchReach-v4", 0.04)]
+)
+def test_a_film_plays_in_simulated_time(task: str, seconds: float) -> None:
+    from controllers.offscreen import seconds_per_step
+    from controllers.tasks import GymTask
+
+    # CartPoleGoal has no dt: its model's timestep and its frame skip say the step's length.
+    env = GymTask(task).env.unwrapped
+    try:
+        assert seconds_per_step(env, env.model) == pytest.approx(seconds)
+    finally:
+        env.close()
