@@ -101,9 +101,9 @@ def seconds_per_step(env: Any, model: Any) -> float:
     dt = getattr(env, "dt", None)
     if dt is not None:
         return float(dt)
-    skip = getattr(env, "frame_skip", None) or getattr(
-        getattr(env, "params", None), "frame_skip", 1
-    )
+    skip: Any = getattr(env, "frame_skip", None)
+    if skip is None:
+        skip = getattr(getattr(env, "params", None), "frame_skip", 1)
     return float(model.opt.timestep) * int(skip)
 
 

@@ -5,9 +5,12 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from agent.config import ConfigError
+
+if TYPE_CHECKING:
+    from agent.supervisor_config import ModelSupervisorConfig
 
 
 def _takeover_errors(run_dir: Path, task: str, estimate: Any) -> Any:
@@ -28,16 +31,17 @@ def _takeover_errors(run_dir: Path, task: str, estimate: Any) -> Any:
     return estimate.error(flat[:, :n], flat[:, n:])
 
 
-def cmd_roa_estimate(args: argparse.Namespace) -> int:
+def estimate_settings(args: argparse.Namespace) -> ModelSupervisorConfig:
+    """The model-based estimate's settings that the flags give (its cache key)."""
     from agent.supervisor_config import ModelSupervisorConfig
-    from clients.roa_plot import plot_roa_slice
-    from service.jobs.roa_store import load_or_estimate, load_or_measure_predicted
-    from supervisor.models import model_problem
 
     settings: dict[str, int] = {}
     for flag, value, fields in (
         ("--starts", args.starts, ("starts",)),
         ("--samples", args.samples, ("check_samples", "conservatism_samples")),
+        # Each after --samples, which it overrides for its own field.
+        ("--check-samples", args.check_samples, ("check_samples",)),
+        ("--conservatism-samples", args.conservatism_samples, ("conservatism_samples",)),
     ):
         if value is not None:
             if value < 1:
@@ -45,9 +49,17 @@ def cmd_roa_estimate(args: argparse.Namespace) -> int:
             settings.update(dict.fromkeys(fields, value))
     if args.lookahead is not None and args.lookahead < 0:
         raise ConfigError("--lookahead must be 0 or more")
-    cfg = ModelSupervisorConfig.model_validate(
+    return ModelSupervisorConfig.model_validate(
         settings if args.lookahead is None else {**settings, "lookahead": args.lookahead}
     )
+
+
+def cmd_roa_estimate(args: argparse.Namespace) -> int:
+    from clients.roa_plot import plot_roa_slice
+    from service.jobs.roa_store import load_or_estimate, load_or_measure_predicted
+    from supervisor.models import model_problem
+
+    cfg = estimate_settings(args)
     problem = model_problem(args.task)
     print(f"estimating the region of attraction of the built-in guide on {args.task} ...")
     estimate, report = load_or_estimate(args.task, cfg)
@@ -82,6 +94,18 @@ def add_commands(sub: Any) -> None:
         type=int,
         help="states simulated to check the estimate and to measure its conservatism "
         "(default 200 and 600)",
+    )
+    roa_est.add_argument(
+        "--check-samples",
+        type=int,
+        help="states simulated to check the estimate (as supervisor.check_samples; "
+        "overrides --samples)",
+    )
+    roa_est.add_argument(
+        "--conservatism-samples",
+        type=int,
+        help="states simulated to measure its conservatism (as "
+        "supervisor.conservatism_samples; overrides --samples)",
     )
     roa_est.add_argument(
         "--lookahead",

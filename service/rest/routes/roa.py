@@ -44,9 +44,9 @@ def roa_command(spec: dict[str, Any], run_dir: Path, out: Path) -> list[str]:
     cmd = [sys.executable, "-m", "clients.cli", "roa", "estimate", "--task", spec["task"]]
     cmd += ["--run", str(run_dir), "-o", str(out), "--starts", str(s["starts"])]
     cmd += ["--lookahead", str(s["lookahead"])]
-    if s["check_samples"] == s["conservatism_samples"]:
-        # One flag sets both; otherwise the command's defaults (another cached estimate).
-        cmd += ["--samples", str(s["check_samples"])]
+    # Each of the run's own: the estimate the run was supervised by, from the cache.
+    cmd += ["--check-samples", str(s["check_samples"])]
+    cmd += ["--conservatism-samples", str(s["conservatism_samples"])]
     return cmd
 
 
