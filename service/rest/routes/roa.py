@@ -93,8 +93,10 @@ async def job_roa_slice(job_id: JobId, request: Request, store: StoreDep) -> Res
     takeovers, as of its last checkpoint (a supervised run of a task with a model)."""
     job = job_or_404(store, job_id)
     if not has_roa_slice(job.spec):
+        # 409, as for the worker token of a job without workers: the job is there, and
+        # what it is (its spec) has no slice.
         raise Problem(
-            404,
+            409,
             f"job_id: job '{job_id}' has no RoA slice: it is not a supervised run with the "
             "'model' estimator (a task with a model)",
         )

@@ -327,7 +327,7 @@ def test_compare_reads_need_the_token_and_bad_queries_say_what_is_wrong(
         early = client.get(f"/jobs/{jobs['supervised'][0]}/roa.png")
         assert early.status_code == 409 and "no checkpoint yet" in early.json()["detail"]
         other = client.get(f"/jobs/{jobs['filler'][0]}/roa.png")
-        assert other.status_code == 404 and "not a supervised run" in other.json()["detail"]
+        assert other.status_code == 409 and "not a supervised run" in other.json()["detail"]
 
 
 def test_a_model_runs_page_before_its_first_checkpoint_asks_for_no_slice_or_film(
@@ -410,7 +410,7 @@ def test_the_roa_slice_shows_on_a_supervised_runs_page_and_not_on_another(
             again = client.get(f"/jobs/{ids['supervised']}/roa.png")
             assert again.status_code == 200 and again.content[:4] == b"\x89PNG"
             missing = client.get(f"/jobs/{ids['unsupervised']}/roa.png")
-            assert missing.status_code == 404 and "not a supervised run" in missing.json()["detail"]
+            assert missing.status_code == 409 and "not a supervised run" in missing.json()["detail"]
         page.goto(f"{proc.url}/job/{ids['unsupervised']}")
         page.wait_for_function(
             "() => document.getElementById('config').textContent.length > 0", timeout=30_000
