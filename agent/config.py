@@ -216,9 +216,10 @@ class TrainConfig(_Frozen):
     seed: int = Field(
         0,
         ge=0,
-        # Within a signed 64-bit integer with room for the offsets added to it (torch's
-        # seed, SQLite's integers); a fuzzed 10**30 would fail only once the run starts.
-        le=2**62,
+        # A fuzzed 10**30 would fail only once the run starts (torch's seed is 64 bits).
+        # At most 2**53 - 1: a JSON reader of doubles (the browser) reads it exactly, and
+        # the schema's bound, a double, says it exactly.
+        le=2**53 - 1,
         description="Seeds networks, replay sampling and training episodes.",
     )
     torch_threads: int = Field(

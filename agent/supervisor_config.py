@@ -89,8 +89,15 @@ class SupervisorConfig(BaseModel):
                 if key in cls.model_fields or key in schema["properties"]:
                     continue
                 value = field.default
+                # A const of None would be dropped from the OpenAPI document (FastAPI
+                # leaves out None values): null is a type.
+                only = (
+                    {"type": "null"}
+                    if value is None
+                    else {"const": list(value) if isinstance(value, tuple) else value}
+                )
                 schema["properties"][key] = {
-                    "const": list(value) if isinstance(value, tuple) else value,
+                    **only,
                     "description": f"A setting of estimator '{owner}': accepted here at "
                     "its default only, and dropped.",
                 }

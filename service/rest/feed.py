@@ -24,6 +24,11 @@ from service.store import Job, JobStore
 FEED_EVENT_ID = r"^([0-9a-f]{8}-[0-9]{1,18})?$"
 """What ``Last-Event-ID`` may be for the feed: an id it sent, or empty (none)."""
 
+FEED_POLL_S = 1.0
+"""How often each stream looks at the jobs at most: every listed job's view is asked for
+(a few ``stat`` calls each, made again only when it changed), so an open dashboard costs
+the service less than a page polling ``GET /jobs``."""
+
 KEEP_ALIVE_S = 15.0
 """A comment line after this long without an event lets a client that has gone be
 noticed."""

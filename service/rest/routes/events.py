@@ -14,7 +14,7 @@ from fastapi.responses import StreamingResponse
 
 from service.rest.deps import READ, ROUTE_CHECKS, JobId, StoreDep
 from service.rest.errors import PROBLEMS, Problem
-from service.rest.feed import FEED_EVENT_ID, feed_of, feed_stream
+from service.rest.feed import FEED_EVENT_ID, FEED_POLL_S, feed_of, feed_stream
 from service.rest.public import job_or_404, metrics_rows, public
 from service.store import JobStore
 
@@ -110,7 +110,9 @@ async def every_job_events(
         raise Problem(422, "Last-Event-ID: must be an event id this stream sent")
     after = feed_of(request).resumed_after(last_event_id)
     return StreamingResponse(
-        feed_stream(request, store, limit, after, request.app.state.settings.poll_seconds),
+        feed_stream(
+            request, store, limit, after, max(FEED_POLL_S, request.app.state.settings.poll_seconds)
+        ),
         media_type="text/event-stream",
         headers={"Cache-Control": "no-cache"},
     )

@@ -158,6 +158,19 @@ def test_open_reads_serve_gets_without_the_token_but_not_writes(tmp_path):
             "guidance.random_prob: Input should be a valid number",
         ),
         ({"steps": "5"}, "steps: Input should be a valid integer"),
+        ({"seed": 2**53}, "seed: Input should be less than or equal to 9007199254740991"),
+        (
+            {"supervisor": {"estimator": "classifier", "classifier_hidden": [0]}},
+            "supervisor: classifier_hidden: every layer width must be positive",
+        ),
+        (
+            {"supervisor": {"estimator": "classifier", "judge": "action"}},
+            "supervisor: judge: the classifier estimate cannot judge actions",
+        ),
+        (
+            {"supervisor": {"takeover_margin": 0.9, "release_margin": 0.5}},
+            "supervisor: takeover_margin must be below release_margin",
+        ),
     ],
 )
 def test_a_bad_spec_is_refused_naming_the_field_and_stores_nothing(idle, body, detail):

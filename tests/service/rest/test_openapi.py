@@ -4,6 +4,8 @@ the schema is rejected and data inside it accepted, and its answers (status, hea
 bodies, ``Allow``) are the documented ones. ``test_schemathesis_cli.py`` runs the CLI's
 phases too (coverage and stateful)."""
 
+from typing import Any
+
 import pytest
 import schemathesis
 import torch
@@ -12,6 +14,7 @@ from hypothesis import HealthCheck, settings
 from service.rest import create_app
 from service.settings import ServiceSettings
 from tests.service.live import ThreadServer, auth
+from tests.service.rest.spec_gaps import within_known_gaps
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -39,28 +42,51 @@ def _spec():
 schema = schemathesis.openapi.from_dict(_spec())
 
 
-SUPERVISOR_GAPS = (
-    "the supervisor section's schema (agent/supervisor_config.py) does not carry all its "
-    "server's rules: its classifier's layer widths positive, an estimator other than "
-    "'model' named, the classifier judging states only, takeover_margin below "
-    "release_margin"
-)
-"""Why bodies with a ``supervisor`` section are left out here (the rest is checked in
-full), and why the CLI's run is expected to fail on them."""
-
-
-@schema.parametrize()
-@settings(max_examples=20, deadline=None, suppress_health_check=list(HealthCheck))
-def test_every_check_passes(case, server):
+def _check(case: Any, server: ThreadServer) -> None:
     if case.path.endswith("/events"):
         # A stream that ends only with its job; its status and content type are checked
         # on a finished job in test_api.py.
         return
     body = case.body if isinstance(case.body, dict) else {}
-    if "supervisor" in body:
-        return  # SUPERVISOR_GAPS
-    if isinstance(body.get("task"), str) and body["task"]:
-        # The schema cannot list the tasks (any goal task gymnasium registers): a task it
-        # allows is made a known one, and the rest of the body is checked as drawn.
-        body["task"] = "FetchReach-v4"
+    if body and within_known_gaps(body) is None:
+        return
     case.call_and_validate(base_url=server.url, headers=auth())  # every check
+
+
+@schema.parametrize()
+@settings(max_examples=20, deadline=None, suppress_health_check=list(HealthCheck))
+def test_every_check_passes(case, server):
+    _check(case, server)
+
+
+@schema.include(path="/jobs", method="POST").parametrize()
+@settings(max_examples=150, deadline=None, suppress_health_check=list(HealthCheck))
+def test_every_check_passes_on_job_specs_with_a_supervisor_section(case, server):
+    """More specs than above, every one with a supervisor section (any estimator's)."""
+    body = case.body if isinstance(case.body, dict) else {}
+    if not isinstance(body.get("supervisor"), dict):
+        return
+    _check(case, server)
+
+
+def _supervisor_variants() -> dict[str, dict[str, Any]]:
+    section = _spec()["components"]["schemas"]["JobCreate"]["properties"]["supervisor"]
+    return {v["properties"]["estimator"]["const"]: v for v in section["anyOf"]}
+
+
+def test_the_supervisor_schema_says_what_its_validators_check():
+    variants = _supervisor_variants()
+    assert "estimator" not in variants["model"].get("required", [])  # the default's
+    assert all("estimator" in v["required"] for k, v in variants.items() if k != "model")
+    classifier, risk = variants["classifier"]["properties"], variants["risk"]["properties"]
+    assert classifier["classifier_hidden"]["items"]["minimum"] == 1
+    assert risk["risk_hidden"]["items"]["minimum"] == 1
+    assert classifier["judge"]["anyOf"] == [{"const": "state"}, {"type": "null"}]
+    assert variants["model"]["not"]["properties"] == {
+        "lookahead": {"const": 0},
+        "judge": {"const": "action"},
+    }
+    # Another estimator's setting, dropped at its default, is allowed at that value only.
+    assert variants["value"]["properties"]["lookahead"]["const"] == 100
+    assert variants["model"]["properties"]["risk_recall"]["type"] == "null"
+    assert "takeover_margin, when a number, below release_margin" in variants["risk"]["description"]
