@@ -226,7 +226,15 @@ class TrainConfig(_Frozen):
         json_schema_extra=_method_schema,
     )
     steps: int = Field(10_000, ge=1, description="Total environment steps of the run.")
-    seed: int = Field(0, ge=0, description="Seeds networks, replay sampling and training episodes.")
+    seed: int = Field(
+        0,
+        ge=0,
+        # A fuzzed 10**30 would fail only once the run starts (torch's seed is 64 bits).
+        # At most 2**53 - 1: a JSON reader of doubles (the browser) reads it exactly, and
+        # the schema's bound, a double, says it exactly.
+        le=2**53 - 1,
+        description="Seeds networks, replay sampling and training episodes.",
+    )
     torch_threads: int = Field(
         1,
         ge=0,

@@ -44,9 +44,9 @@ def roa_command(spec: dict[str, Any], run_dir: Path, out: Path) -> list[str]:
     cmd = [sys.executable, "-m", "clients.cli", "roa", "estimate", "--task", spec["task"]]
     cmd += ["--run", str(run_dir), "-o", str(out), "--starts", str(s["starts"])]
     cmd += ["--lookahead", str(s["lookahead"])]
-    if s["check_samples"] == s["conservatism_samples"]:
-        # One flag sets both; otherwise the command's defaults (another cached estimate).
-        cmd += ["--samples", str(s["check_samples"])]
+    # Each of the run's own: the estimate the run was supervised by, from the cache.
+    cmd += ["--check-samples", str(s["check_samples"])]
+    cmd += ["--conservatism-samples", str(s["conservatism_samples"])]
     return cmd
 
 
@@ -93,8 +93,10 @@ async def job_roa_slice(job_id: JobId, request: Request, store: StoreDep) -> Res
     takeovers, as of its last checkpoint (a supervised run of a task with a model)."""
     job = job_or_404(store, job_id)
     if not has_roa_slice(job.spec):
+        # 409, as for the worker token of a job without workers: the job is there, and
+        # what it is (its spec) has no slice.
         raise Problem(
-            404,
+            409,
             f"job_id: job '{job_id}' has no RoA slice: it is not a supervised run with the "
             "'model' estimator (a task with a model)",
         )
