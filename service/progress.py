@@ -113,6 +113,9 @@ class Progress:
     phase_rate: float | None = None
     """``phase_done`` per second since the phase began."""
     phase_eta_seconds: float | None = None
+    success_rate_unsupervised: float | None = None
+    """The bare policy's success in the same evaluation as ``success_rate``, where that one
+    was supervised (the deployed system); None otherwise."""
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -144,6 +147,7 @@ def progress_of(
         success_rate=float(evals[-1]["success_rate"]) if evals else None,
         success_rate_at=int(evals[-1]["env_steps"]) if evals else None,
         live_workers=live_workers,
+        success_rate_unsupervised=_unsupervised_success(evals[-1]) if evals else None,
         **optional,
         **({} if phase is None else phase.progress_fields()),
     )
@@ -283,3 +287,8 @@ def render_plot(rows: list[dict[str, Any]], title: str) -> bytes:
     out = io.BytesIO()
     fig.savefig(out, format="png", dpi=110)
     return out.getvalue()
+
+
+def _unsupervised_success(row: dict[str, Any]) -> float | None:
+    value = row.get("success_rate_unsupervised")
+    return None if value is None else float(value)

@@ -119,7 +119,8 @@ async def strict_spec(request: Request) -> None:
 
 
 async def reject_unknown_query(request: Request) -> None:
-    """A misspelt query parameter (``?statuss=failed``) is an error, not silently ignored."""
+    """A misspelt query parameter (``?statuss=failed``) is an error, not silently ignored;
+    so is one given twice."""
     route = request.scope.get("route")
     known = {p.alias for p in getattr(getattr(route, "dependant", None), "query_params", [])}
     for dep in getattr(getattr(route, "dependant", None), "dependencies", []):
@@ -127,6 +128,11 @@ async def reject_unknown_query(request: Request) -> None:
     unknown = sorted(set(request.query_params) - known)
     if unknown:
         raise Problem(422, f"query.{unknown[0]}: unknown query parameter")
+    # Every query parameter here is one value: a repeated one (?task=a&task=b) would
+    # otherwise mean its last value, silently.
+    repeated = sorted({k for k in request.query_params if len(request.query_params.getlist(k)) > 1})
+    if repeated:
+        raise Problem(422, f"query.{repeated[0]}: given more than once; it takes one value")
 
 
 ROUTE_CHECKS: list[DependsParam] = [Depends(reject_unknown_query)]

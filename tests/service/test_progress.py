@@ -59,3 +59,15 @@ def test_a_process_without_a_failure_record_is_described_by_how_it_ended(tmp_pat
         f"job process exited with status 1 without a failure record; see {log}"
     )
     assert exit_reason(-9, tmp_path / "none.log") == "job process killed by SIGKILL"
+
+
+def test_the_bare_policys_success_is_reported_beside_the_supervised_one():
+    from service.progress import progress_of
+
+    rows = [
+        {"kind": "train", "env_steps": 1000, "wall_time": 10.0},
+        {"kind": "eval", "env_steps": 1000, "success_rate": 0.7, "success_rate_unsupervised": 0.2},
+    ]
+    assert progress_of(rows, 2000, 1).success_rate_unsupervised == 0.2
+    rows[1].pop("success_rate_unsupervised")  # unsupervised runs evaluate once
+    assert progress_of(rows, 2000, 1).success_rate_unsupervised is None

@@ -57,7 +57,10 @@ function showJob(current) {
   document.getElementById("progress").textContent = (phase ? `${phase} · ` : "") +
     `${p.env_steps} / ${p.total_steps} env steps · ${shepherd.number(p.steps_per_second, 1)} /s` +
     ` · ETA ${job.status === "running" ? shepherd.duration(p.eta_seconds) : "–"}` +
-    ` · test success ${shepherd.number(p.success_rate)} · live workers ${p.live_workers}`;
+    ` · test success ${shepherd.number(p.success_rate)}` +
+    (p.success_rate_unsupervised == null ? "" :
+      ` (policy alone ${shepherd.number(p.success_rate_unsupervised)})`) +
+    ` · live workers ${p.live_workers}`;
   document.getElementById("stop").disabled = !["queued", "running"].includes(job.status);
   document.getElementById("resume").disabled = !["stopped", "failed"].includes(job.status);
 }

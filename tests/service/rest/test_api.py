@@ -230,6 +230,9 @@ def test_stop_delete_filter_and_pages(idle):
         and typo.json()["detail"] == "query.statuss: unknown query parameter"
     )
     assert http.get("/jobs", params={"limit": 0}).json()["detail"].startswith("query.limit")
+    twice = http.get("/compare/curves.csv", params=[("task", "FetchReach-v4"), ("task", "x")])
+    assert twice.status_code == 422
+    assert twice.json()["detail"] == "query.task: given more than once; it takes one value"
     no_eval = http.get(f"/jobs/{made[1]}/plot.png")
     assert no_eval.status_code == 409 and "no evaluation yet" in no_eval.json()["detail"]
     assert http.delete(f"/jobs/{made[0]}").status_code == 204

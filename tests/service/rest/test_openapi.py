@@ -88,5 +88,6 @@ def test_the_supervisor_schema_says_what_its_validators_check():
     }
     # Another estimator's setting, dropped at its default, is allowed at that value only.
     assert variants["value"]["properties"]["lookahead"]["const"] == 100
-    assert variants["model"]["properties"]["risk_recall"]["type"] == "null"
+    assert variants["model"]["properties"]["risk_recall"]["const"] == 0.9
+    assert variants["risk"]["properties"]["simulator_horizon"]["const"] == 10
     assert "takeover_margin, when a number, below release_margin" in variants["risk"]["description"]
