@@ -20,12 +20,8 @@ from pydantic import (
 )
 
 from agent import guidance
-from agent.supervisor_config import (
-    SUPERVISOR_SETTINGS,
-    ModelSupervisorConfig,
-    SupervisorSection,
-    switched_supervisor,
-)
+from agent.supervisor_config import SUPERVISOR_SETTINGS, ModelSupervisorConfig
+from agent.supervisor_section import SupervisorSection, switched_supervisor
 from controllers.registry import default_estimator
 
 
