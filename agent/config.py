@@ -230,6 +230,13 @@ class TrainConfig(_Frozen):
         "machine). It changes rounding only, not what is learned, so Q^G's cache key "
         "leaves it out; eager keeps seeded runs repeating their metrics exactly.",
     )
+    td3_precision: Literal["fp32", "bf16"] = Field(
+        "fp32",
+        description="Number format of the compiled update's matrix products: 'fp32', or "
+        "'bf16' (bfloat16 through autocast; weights, gradients, Adam and losses stay "
+        "float32). Needs td3_update 'compiled'. bf16 is not yet checked against fp32 for "
+        "what is learned; it changes what is learned, so a run resumes only with its own.",
+    )
     td3: TD3Config = Field(default_factory=TD3Config)
     replay: ReplayConfig = Field(default_factory=ReplayConfig)
     exploration: ExplorationConfig = Field(default_factory=ExplorationConfig)
@@ -245,6 +252,12 @@ class TrainConfig(_Frozen):
         if "method" not in self.model_fields_set and self.guidance.guide is not None:
             object.__setattr__(self, "method", guidance.GUIDED_DEFAULT_METHOD)  # frozen
             self.model_fields_set.add("method")
+        return self
+
+    @model_validator(mode="after")
+    def _precision_needs_compiled(self) -> TrainConfig:
+        if self.td3_precision != "fp32" and self.td3_update != "compiled":
+            raise ValueError(f"td3_precision '{self.td3_precision}' needs td3_update 'compiled'")
         return self
 
     @field_validator("method")

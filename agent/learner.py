@@ -41,7 +41,12 @@ class Learner:
         self.rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 0x5EED]))
         bounds = return_bounds(task.reward_range, cfg.td3.gamma)
         self.td3 = TD3Learner(
-            cfg.td3, task.obs_dim + task.goal_dim, task.act_dim, bounds, cfg.td3_update
+            cfg.td3,
+            task.obs_dim + task.goal_dim,
+            task.act_dim,
+            bounds,
+            cfg.td3_update,
+            cfg.td3_precision,
         )
         rc = cfg.replay
         self.obs_norm = Normalizer(task.obs_dim, rc.normalizer_eps, rc.normalizer_clip)
@@ -105,21 +110,13 @@ class Learner:
         stacked = self.to_tensors(
             self.buffer.sample(self.cfg.td3.batch_size, self.rng, n_batches=gradient_steps)
         )
-        sums: dict[str, list[torch.Tensor]] = {}
-        for k in range(gradient_steps):
-            batch = TensorBatch(
-                x=stacked.x[k],
-                action=stacked.action[k],
-                reward=stacked.reward[k],
-                next_x=stacked.next_x[k],
-                terminated=stacked.terminated[k],
-                guide_action=None if stacked.guide_action is None else stacked.guide_action[k],
-                q_guide=None if stacked.q_guide is None else stacked.q_guide[k],
-            )
-            for name, value in self.td3.update(batch, weight, self.bc_filter).items():
-                sums.setdefault(name, []).append(value)
+        sums = self.td3.update_stacked(stacked, weight, self.bc_filter)
         self.version += 1
-        metrics = {name: float(torch.stack(values).mean()) for name, values in sums.items()}
+        # One value per step (eager) or per unit of steps (compiled), in the steps' order.
+        metrics = {
+            name: float(torch.cat([v.reshape(-1) for v in values]).mean())
+            for name, values in sums.items()
+        }
         if self.guide is not None:
             metrics["bc_weight"] = weight
         return metrics

@@ -10,6 +10,7 @@ filter that decides where the actor imitates the guide comes from ``agent.guidan
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
 
@@ -249,11 +250,16 @@ class TD3Learner:
         act_dim: int,
         target_bounds: tuple[float, float] | None,
         update: str = "eager",
+        precision: str = "fp32",
     ) -> None:
         """``update`` is ``TrainConfig.td3_update``: 'eager', or 'compiled' for
-        ``agent.compiled_update``; both train the same tensors the same way."""
+        ``agent.compiled_update``; both train the same tensors the same way.
+        ``precision`` is ``TrainConfig.td3_precision``: 'bf16' (the compiled update's
+        matrix products in bfloat16) or 'fp32'."""
         if update not in ("eager", "compiled"):
             raise ValueError(f"td3_update must be 'eager' or 'compiled', not '{update}'")
+        if precision not in ("fp32", "bf16") or (precision == "bf16" and update != "compiled"):
+            raise ValueError(f"td3_precision '{precision}' needs td3_update 'compiled'")
         self.cfg = cfg
         self.target_bounds = target_bounds
         self.actor = Actor(in_dim, act_dim, cfg.hidden)
@@ -275,7 +281,7 @@ class TD3Learner:
         if update == "compiled":
             from agent.compiled_update import CompiledUpdate
 
-            self.compiled = CompiledUpdate(self)
+            self.compiled = CompiledUpdate(self, bf16=precision == "bf16")
 
     def update(
         self, batch: TensorBatch, bc_weight: float = 0.0, bc_filter: BCFilter | None = None
@@ -322,6 +328,47 @@ class TD3Learner:
             polyak_update(self._targets, self._online, cfg.tau)
         return metrics
 
+    def update_stacked(
+        self, stacked: TensorBatch, bc_weight: float = 0.0, bc_filter: BCFilter | None = None
+    ) -> dict[str, list[torch.Tensor]]:
+        """``update`` on each of a stacked batch's minibatches (``[n, B, ...]``) in order;
+        each metric's values, one tensor per step that has it, or per unit of steps that
+        the compiled update runs as one graph."""
+        if self.compiled is not None:
+            return self._compiled_units(stacked, bc_weight, bc_filter)
+        values: dict[str, list[torch.Tensor]] = {}
+        for k in range(stacked.x.shape[0]):
+            for name, value in self.update(batch_at(stacked, k), bc_weight, bc_filter).items():
+                values.setdefault(name, []).append(value)
+        return values
+
+    def _compiled_units(
+        self, stacked: TensorBatch, bc_weight: float, bc_filter: BCFilter | None
+    ) -> dict[str, list[torch.Tensor]]:
+        """Units of ``policy_delay`` steps in one graph each, where the counter is at a
+        unit's start; single steps elsewhere."""
+        from agent.compiled_update import MAX_UNIT
+
+        assert self.compiled is not None
+        delay, n, k = self.cfg.policy_delay, stacked.x.shape[0], 0
+        values: dict[str, list[torch.Tensor]] = {}
+        while k < n:
+            size = delay if delay <= MAX_UNIT and self.updates % delay == 0 else 1
+            size = size if k + size <= n else 1
+            # The eager update's one random draw, step by step in its order.
+            noise = torch.stack(
+                [torch.randn(stacked.action.shape[1:]) * self.cfg.target_noise
+                 for _ in range(size)]
+            )  # fmt: skip
+            with_actor = tuple((self.updates + i + 1) % delay == 0 for i in range(size))
+            part = map_batch(stacked, lambda t: t[k : k + size])  # noqa: B023
+            metrics = self.compiled.unit(part, noise, with_actor, bc_weight, bc_filter)
+            for name, value in metrics.items():
+                values.setdefault(name, []).append(value)
+            self.updates += size
+            k += size
+        return values
+
     def state_dict(self) -> dict:
         return {
             "actor": self.actor.state_dict(),
@@ -341,3 +388,21 @@ class TD3Learner:
         self.actor_opt.load_state_dict(state["actor_opt"])
         self.critic_opt.load_state_dict(state["critic_opt"])
         self.updates = int(state["updates"])
+
+
+def map_batch(batch: TensorBatch, fn: Callable[[torch.Tensor], torch.Tensor]) -> TensorBatch:
+    """``fn`` applied to each of a batch's tensors."""
+    return TensorBatch(
+        x=fn(batch.x),
+        action=fn(batch.action),
+        reward=fn(batch.reward),
+        next_x=fn(batch.next_x),
+        terminated=fn(batch.terminated),
+        guide_action=None if batch.guide_action is None else fn(batch.guide_action),
+        q_guide=None if batch.q_guide is None else fn(batch.q_guide),
+    )
+
+
+def batch_at(stacked: TensorBatch, k: int) -> TensorBatch:
+    """The ``k``-th of a stacked batch's minibatches."""
+    return map_batch(stacked, lambda t: t[k])

@@ -13,6 +13,8 @@ each in its own process, at 1 torch thread:
   ``torch.compile`` graph; compiled when the learner is built, outside the clock);
 - ``shepherd_qfilter``: the same with the paper's guidance (the guide's action for every
   sample of every batch, Q^G's forward pass), for the guidance overhead;
+- ``shepherd_bf16`` (only when named in ``--configs``): ``shepherd_compiled`` with
+  ``td3_precision=bf16`` (matrix products in bfloat16; what it learns is not checked yet);
 - ``shepherd_overlap``: ``--overlap``: a second process collects the next round on the other
   core, with the actor one round staler than the paper's schedule. It uses two cores and
   changes what is learned, so it is reported on its own line, never as the headline.
@@ -63,6 +65,8 @@ CONFIGS = (
     "shepherd_qfilter",
     "shepherd_overlap",
 )
+OPTIONAL = ("shepherd_bf16",)
+"""Configs run only when named in ``--configs``."""
 
 
 def td3_step_flops(obs_dim: int, goal_dim: int, act_dim: int, hidden=(400, 300), batch=100):
@@ -106,13 +110,15 @@ def run_sb3(steps: int, seed: int, tuned: bool) -> dict:
     return {"env_steps": steps, "seconds": time.perf_counter() - started}
 
 
-def run_shepherd(steps: int, seed: int, method: str, overlap: bool, update: str = "eager") -> dict:
+def run_shepherd(
+    steps: int, seed: int, method: str, overlap: bool, update: str = "eager", precision="fp32"
+) -> dict:
     from agent.config import TrainConfig
     from service.jobs.compose import start_run
 
     cfg = TrainConfig.build({
         "task": TASK, "method": method, "seed": seed, "steps": steps, "torch_threads": 1,
-        "td3_update": update,
+        "td3_update": update, "td3_precision": precision,
         "schedule": {"overlap": overlap, "test_set_size": 1, "eval_every": 10**9,
                      "checkpoint_every": 10**9},
     })  # fmt: skip
@@ -136,7 +142,8 @@ def run_shepherd(steps: int, seed: int, method: str, overlap: bool, update: str 
 
 
 def gradient_step_rate(learner, steps: int = 1000) -> float:
-    """``TD3Learner.update`` alone, on ``steps`` batches sampled from the run's buffer."""
+    """``TD3Learner.update_stacked`` alone (the updates of a round, as the learner runs
+    them), on ``steps`` batches sampled from the run's buffer."""
     import numpy as np
 
     from agent.td3 import TensorBatch
@@ -144,10 +151,8 @@ def gradient_step_rate(learner, steps: int = 1000) -> float:
     rng = np.random.default_rng(0)
     stacked = learner.to_tensors(learner.buffer.sample(100, rng, n_batches=steps))
     parts = (stacked.x, stacked.action, stacked.reward, stacked.next_x, stacked.terminated)
-    batches = [TensorBatch(*(p[k] for p in parts)) for k in range(steps)]
     started = time.perf_counter()
-    for batch in batches:
-        learner.td3.update(batch)
+    learner.td3.update_stacked(TensorBatch(*parts))
     return steps / (time.perf_counter() - started)
 
 
@@ -159,6 +164,9 @@ RUNNERS = {
         steps, seed, "none", overlap=False, update="compiled"
     ),
     "shepherd_qfilter": lambda steps, seed: run_shepherd(steps, seed, "qfilter", overlap=False),
+    "shepherd_bf16": lambda steps, seed: run_shepherd(
+        steps, seed, "none", overlap=False, update="compiled", precision="bf16"
+    ),
     "shepherd_overlap": lambda steps, seed: run_shepherd(steps, seed, "none", overlap=True),
 }
 
@@ -206,6 +214,8 @@ def report(rates: dict[str, dict], peak: float, flops: float) -> None:
     print(f"compiled_vs_sync={rate('shepherd_compiled') / rate('shepherd'):.2f}")
     compiled_grad = field("shepherd_compiled", "grad_steps_per_s")
     print(f"peak_fraction_compiled={compiled_grad * flops / 1e9 / peak:.2f}")
+    if "shepherd_bf16" in rates:  # against the fp32 peak; its learning is not checked
+        print(f"bf16_vs_compiled={rate('shepherd_bf16') / rate('shepherd_compiled'):.2f}")
     print(f"sync_vs_sb3={rate('shepherd') / rate('sb3'):.2f}")
     print(f"sync_vs_sb3_tuned={rate('shepherd') / rate('sb3_tuned'):.2f}")
     print(f"peak_fraction={grad * flops / 1e9 / peak:.2f}")
@@ -219,7 +229,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=1, help="median over this many")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--configs", default=",".join(CONFIGS))
-    parser.add_argument("--child", choices=CONFIGS)
+    parser.add_argument("--child", choices=CONFIGS + OPTIONAL)
     parser.add_argument("--steps", type=int)
     args = parser.parse_args()
     if args.child:
@@ -228,9 +238,9 @@ def main() -> None:
     if args.long <= args.short:
         raise SystemExit("--long must be more than --short")
     configs = [c for c in args.configs.split(",") if c]
-    unknown = sorted(set(configs) - set(CONFIGS))
+    unknown = sorted(set(configs) - set(CONFIGS + OPTIONAL))
     if unknown:
-        raise SystemExit(f"unknown configs {unknown}; choose from {', '.join(CONFIGS)}")
+        raise SystemExit(f"unknown configs {unknown}; choose from {', '.join(CONFIGS + OPTIONAL)}")
     flops = td3_step_flops(25, 3, 4)
     peak = peak_gflops()
     print(f"{TASK}, paper schedule (1000 x batch 100 per 1000 env steps), 400-300, 1 thread; "

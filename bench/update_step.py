@@ -1,25 +1,35 @@
 """The TD3 gradient step alone, eager against compiled (``td3_update``), at 1 thread.
 
 The paper's networks on FetchPush-v4's shapes (observation 25 + goal 3 in, 4 actions,
-400-300 hidden, batch 100, the config's TD3 defaults), fed seeded random batches. Both
-updates start from the same weights; first they run 20 steps on the same batches and the
-largest difference of any parameter, target or Adam moment is printed. Then each times
-``--steps`` updates with ``time.perf_counter`` (and the process's CPU time beside it), the
-two sides interleaved ``--repeats`` times (so drift in the machine's load hits both
-alike), and the medians are reported. The FLOP rate is against this CPU's fp32 peak,
-measured here (``throughput.peak_gflops``).
+400-300 hidden, batch 100, the config's TD3 defaults), fed seeded random batches. Four
+sides, all from the same weights:
+
+- ``eager``: ``TD3Learner.update`` step by step (the default update);
+- ``compiled``: the compiled update step by step (one graph call per step);
+- ``units``: the compiled update as a training round runs it (``update_stacked``: the
+  policy delay's two steps in one graph call);
+- ``bf16``: ``units`` with ``td3_precision: bf16`` (matrix products in bfloat16).
+
+First all run 20 steps on the same batches and the largest difference from eager of any
+parameter, target or Adam moment is printed. Then each times ``--steps`` updates with
+``time.perf_counter`` (and the process's CPU time beside it), the sides interleaved
+``--repeats`` times (so drift in the machine's load hits all alike), and the medians are
+reported. The FLOP rate is against this CPU's fp32 peak, measured here
+(``throughput.peak_gflops``).
 
     python bench/update_step.py                    # 1000 steps x 5 repeats, method none
     python bench/update_step.py --method qfilter   # with the BC term against Q^G's values
+    python bench/update_step.py --sides eager,units
 
-Its last lines are ``compiled_vs_eager=X`` (the compiled steps/s over the eager) and
-``peak_fraction=Y`` (the compiled step's FLOP rate over the peak).
+Its last lines are ``compiled_vs_eager=X`` (the compiled update's steps/s as a round runs
+it, ``units``, over the eager) and ``peak_fraction=Y`` (its FLOP rate over the fp32 peak).
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import statistics
 import time
 
@@ -81,54 +91,96 @@ def largest_difference(a: TD3Learner, b: TD3Learner) -> float:
     return worst
 
 
+SIDES = ("eager", "compiled", "units", "bf16")
+
+
+def learners(cfg: TD3Config, sides: list[str]) -> dict[str, TD3Learner]:
+    """One learner per side, all with the eager one's weights."""
+    torch.manual_seed(0)
+    eager = TD3Learner(cfg, OBS + GOAL, ACT, (-1 / (1 - cfg.gamma), 0.0))
+    out = {"eager": eager}
+    for side in sides:
+        if side != "eager":
+            update, precision = "compiled", "bf16" if side == "bf16" else "fp32"
+            out[side] = TD3Learner(cfg, OBS + GOAL, ACT, eager.target_bounds, update, precision)
+            out[side].load_state_dict(copy.deepcopy(eager.state_dict()))
+    return out
+
+
+def timed(side: str, learner: TD3Learner, data: list[TensorBatch], stacked: TensorBatch,
+          steps: int, bc_filter: BCFilter) -> tuple[float, float]:  # fmt: skip
+    """``run`` for the step-by-step sides; ``update_stacked`` in rounds of ``len(data)``
+    for the others."""
+    if side in ("eager", "compiled"):
+        return run(learner, data, steps, bc_filter)
+    weight = 2.0 if bc_filter.needs_guide else 0.0
+    wall, cpu = time.perf_counter(), time.process_time()
+    for _ in range(steps // len(data)):
+        learner.update_stacked(stacked, weight, bc_filter)
+    return time.perf_counter() - wall, time.process_time() - cpu
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=1000, help="updates per timed run")
     parser.add_argument("--repeats", type=int, default=5, help="interleaved runs per side")
     parser.add_argument("--method", default="none", choices=method_names())
+    parser.add_argument("--sides", default=",".join(SIDES), help="a subset of " + ",".join(SIDES))
     args = parser.parse_args()
-    if args.steps < 1 or args.repeats < 1:
-        raise SystemExit("--steps and --repeats must be positive")
+    sides = ["eager"] + [s for s in args.sides.split(",") if s and s != "eager"]
+    if args.steps < 200 or args.repeats < 1 or set(sides) - set(SIDES):
+        raise SystemExit(f"--steps at least 200, --repeats positive, --sides from {SIDES}")
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)  # as the learner sets it
     bc_filter = filter_of(args.method)
     cfg = TD3Config()
-    torch.manual_seed(0)
-    eager = TD3Learner(cfg, OBS + GOAL, ACT, (-1 / (1 - cfg.gamma), 0.0))
-    compiled = TD3Learner(cfg, OBS + GOAL, ACT, eager.target_bounds, update="compiled")
-    compiled.load_state_dict(copy.deepcopy(eager.state_dict()))
-    assert compiled.compiled is not None
-    started = time.perf_counter()
-    compiled.compiled.warm_up(cfg.batch_size, bc_filter if bc_filter.needs_guide else None,
-                              bc_filter.needs_guide_q)  # fmt: skip
-    print(f"compile: {time.perf_counter() - started:.1f} s", flush=True)
+    sided = learners(cfg, sides)
+    guide = bc_filter if bc_filter.needs_guide else None
+    for side, learner in sided.items():
+        if learner.compiled is not None:
+            started = time.perf_counter()
+            learner.compiled.warm_up(cfg.batch_size, guide, bc_filter.needs_guide_q,
+                                     units=side != "compiled")  # fmt: skip
+            print(f"compile {side}: {time.perf_counter() - started:.1f} s", flush=True)
     data = batches(200, cfg.batch_size, bc_filter)
-    for learner in (eager, compiled):
+    stacked = TensorBatch(*(None if getattr(data[0], f.name) is None else
+                            torch.stack([getattr(b, f.name) for b in data])
+                            for f in dataclasses.fields(TensorBatch)))  # fmt: skip
+    first20 = TensorBatch(*(None if t is None else t[:20] for t in dataclasses.astuple(stacked)))
+    for side, learner in sided.items():
         torch.manual_seed(1)
-        run(learner, data, 20, bc_filter)
-    print(f"max_abs_diff_after_20={largest_difference(eager, compiled):.2e}", flush=True)
+        if side in ("eager", "compiled"):
+            run(learner, data, 20, bc_filter)
+        else:
+            learner.update_stacked(first20, 2.0 if bc_filter.needs_guide else 0.0, bc_filter)
+        if side != "eager":
+            diff = largest_difference(sided["eager"], learner)
+            print(f"max_abs_diff_after_20 {side}={diff:.2e}", flush=True)
     flops = td3_step_flops(OBS, GOAL, ACT, cfg.hidden, cfg.batch_size)
     peak = peak_gflops()
-    rates: dict[str, list[float]] = {"eager": [], "compiled": []}
-    cpu_rates: dict[str, list[float]] = {"eager": [], "compiled": []}
-    for _ in range(args.repeats):
-        for name, learner in (("eager", eager), ("compiled", compiled)):
-            wall, cpu = run(learner, data, args.steps, bc_filter)
-            rates[name].append(args.steps / wall)
-            cpu_rates[name].append(args.steps / cpu)
-    eager_rate, compiled_rate = (statistics.median(rates[k]) for k in ("eager", "compiled"))
-    eager_cpu, compiled_cpu = (statistics.median(cpu_rates[k]) for k in ("eager", "compiled"))
-    print(f"method {args.method}, 400-300, batch {cfg.batch_size}, 1 thread; {args.steps} steps "
+    rates: dict[str, list[float]] = {side: [] for side in sides}
+    cpu_rates: dict[str, list[float]] = {side: [] for side in sides}
+    steps = args.steps // len(data) * len(data)
+    for repeat in range(args.repeats):
+        for side in sides if repeat % 2 == 0 else sides[::-1]:
+            wall, cpu = timed(side, sided[side], data, stacked, steps, bc_filter)
+            rates[side].append(steps / wall)
+            cpu_rates[side].append(steps / cpu)
+    median = {side: statistics.median(r) for side, r in rates.items()}
+    print(f"method {args.method}, 400-300, batch {cfg.batch_size}, 1 thread; {steps} steps "
           f"x {args.repeats} interleaved repeats; one step = {flops / 1e9:.3f} GFLOP; fp32 peak "
           f"at 1 thread {peak:.1f} GFLOP/s")  # fmt: skip
-    for name, rate in (("eager", eager_rate), ("compiled", compiled_rate)):
-        runs = ", ".join(f"{r:.1f}" for r in rates[name])
-        print(f"{name:9s} steps/s={rate:7.1f} ({rate * flops / 1e9:5.1f} GFLOP/s)  runs: {runs}")
+    for side in sides:
+        runs = ", ".join(f"{r:.1f}" for r in rates[side])
+        ratios = sorted(a / b for a, b in zip(rates[side], rates["eager"], strict=True))
+        cpu = statistics.median(cpu_rates[side])
+        print(f"{side:9s} steps/s={median[side]:7.1f} ({median[side] * flops / 1e9:5.1f} GFLOP/s)"
+              f"  vs eager {statistics.median(ratios):.2f} ({ratios[0]:.2f}-{ratios[-1]:.2f})"
+              f"  per CPU s {cpu:.1f}  runs: {runs}")  # fmt: skip
     # On a shared machine the wall clock also counts time spent waiting for a core.
-    print(f"per CPU second of this process: eager {eager_cpu:.1f} steps/s, compiled "
-          f"{compiled_cpu:.1f}: {compiled_cpu / eager_cpu:.2f}x")  # fmt: skip
-    print(f"compiled_vs_eager={compiled_rate / eager_rate:.2f}")
-    print(f"peak_fraction={compiled_rate * flops / 1e9 / peak:.2f}")
+    best = "units" if "units" in median else sides[-1]
+    print(f"compiled_vs_eager={median[best] / median['eager']:.2f}")
+    print(f"peak_fraction={median[best] * flops / 1e9 / peak:.2f}")
 
 
 if __name__ == "__main__":

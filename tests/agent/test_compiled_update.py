@@ -7,6 +7,7 @@ hidden 32-32, batch 32), so the graphs compile once for the whole file.
 """
 
 import copy
+import dataclasses
 
 import numpy as np
 import pytest
@@ -28,14 +29,29 @@ TOLERANCE = 1e-5
 """After 20 steps the two differ by a few 1e-7 (rounding in another order)."""
 
 
-def twins(**td3) -> tuple[TD3Learner, TD3Learner]:
+def twins(precision: str = "fp32", **td3) -> tuple[TD3Learner, TD3Learner]:
     """An eager and a compiled learner with the same weights."""
     cfg = tiny_config(**{f"td3.{k}": v for k, v in td3.items()}).td3
     torch.manual_seed(0)
     eager = TD3Learner(cfg, IN, ACT, (-50.0, 0.0))
-    compiled = TD3Learner(cfg, IN, ACT, (-50.0, 0.0), update="compiled")
+    compiled = TD3Learner(cfg, IN, ACT, (-50.0, 0.0), update="compiled", precision=precision)
     compiled.load_state_dict(eager.state_dict())
     return eager, compiled
+
+
+def stacked(data: list[TensorBatch]) -> TensorBatch:
+    """The batches as one ``[n, B, ...]`` batch, as a round samples them."""
+
+    def stack(name: str) -> torch.Tensor | None:
+        first = getattr(data[0], name)
+        return None if first is None else torch.stack([getattr(b, name) for b in data])
+
+    return TensorBatch(*(stack(f.name) for f in dataclasses.fields(TensorBatch)))
+
+
+def flat(values: dict[str, list[torch.Tensor]]) -> dict[str, torch.Tensor]:
+    """``update_stacked``'s metrics as one value per step that has it."""
+    return {name: torch.cat([v.reshape(-1) for v in vs]) for name, vs in values.items()}
 
 
 def batches(n: int, bc_filter: BCFilter, seed: int = 1) -> list[TensorBatch]:
@@ -85,7 +101,18 @@ def max_difference(a: TD3Learner, b: TD3Learner) -> dict[str, float]:
     return out
 
 
-@pytest.mark.parametrize("method", method_names())
+SLOW_SINGLES = [m for m in method_names() if m not in ("none", "qfilter")]
+"""The single-step graphs of the other filters, left to ``-m slow``: a round runs units
+(tested for every filter below), and each graph compiles for 30 s to 2 min here."""
+
+
+@pytest.mark.parametrize(
+    "method",
+    [
+        m if m not in SLOW_SINGLES else pytest.param(m, marks=pytest.mark.slow)
+        for m in method_names()
+    ],
+)
 def test_compiled_update_matches_eager_for_20_steps(method):
     bc_filter = filter_of(method)
     eager, compiled = twins()
@@ -105,6 +132,77 @@ def test_compiled_update_matches_eager_for_20_steps(method):
     if bc_filter.needs_guide:
         fractions = [float(m["qfilter_fraction"]) for m in m_compiled if "qfilter_fraction" in m]
         assert len(fractions) == 10 and np.mean(fractions) > 0.0
+
+
+@pytest.mark.parametrize("method", method_names())
+def test_units_of_steps_in_one_graph_match_eager_for_20_steps(method):
+    """A round's path: pairs of steps (policy delay 2) in one graph each, and single steps
+    where a call starts off a pair's start or ends inside one (3 steps, then 17)."""
+    bc_filter = filter_of(method)
+    eager, compiled = twins()
+    data = batches(20, bc_filter)
+    m_eager = train(eager, data, bc_filter, seed=5)
+    torch.manual_seed(5)
+    weight = 2.0 if bc_filter.needs_guide else 0.0
+    first = compiled.update_stacked(stacked(data[:3]), weight, bc_filter)
+    second = compiled.update_stacked(stacked(data[3:]), weight, bc_filter)
+    assert compiled.updates == 20
+    assert max(max_difference(eager, compiled).values()) < TOLERANCE
+    got = {name: torch.cat([flat(first)[name], flat(second)[name]]) for name in flat(first)}
+    want = {name: torch.stack([m[name] for m in m_eager if name in m]) for name in m_eager[1]}
+    assert got.keys() == want.keys()
+    for name, value in want.items():
+        torch.testing.assert_close(got[name], value, rtol=1e-4, atol=1e-5)
+
+
+def test_the_eager_update_stacked_is_update_step_by_step_bit_for_bit():
+    bc_filter = filter_of("qfilter")
+    eager, _ = twins()
+    other = copy.deepcopy(eager)
+    data = batches(6, bc_filter)
+    steps = train(eager, data, bc_filter, seed=2)
+    torch.manual_seed(2)
+    values = other.update_stacked(stacked(data), 2.0, bc_filter)
+    assert values.keys() == steps[1].keys()
+    for name, vs in values.items():
+        assert torch.equal(torch.stack(vs), torch.stack([m[name] for m in steps if name in m]))
+    assert max(max_difference(eager, other).values()) == 0.0
+
+
+BF16_TOLERANCE = 0.25
+"""bf16 against fp32 after 20 steps, in the L2 norm over a network's parameters: under a
+quarter of how far fp32 moved them (about 0.02 to 0.1 here). Adam's first steps are about
+``lr * sign(g)``, so an element whose small gradient bfloat16 rounds across zero moves the
+other way: the largest single difference is of the order of the movement itself."""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", method_names())
+def test_bf16_matrix_products_stay_near_fp32_for_20_steps(method):
+    bc_filter = filter_of(method)
+    _, fp32 = twins()
+    _, bf16 = twins(precision="bf16")
+    assert bf16.compiled is not None and bf16.compiled.hyper.bf16
+    start = copy.deepcopy(fp32.state_dict())
+    data = stacked(batches(20, bc_filter))
+    weight = 2.0 if bc_filter.needs_guide else 0.0
+    for learner in (fp32, bf16):
+        torch.manual_seed(5)
+        learner.update_stacked(data, weight, bc_filter)
+    for name in ("actor", "critic", "actor_target", "critic_target"):
+        ours, theirs = getattr(fp32, name).state_dict(), getattr(bf16, name).state_dict()
+        moved = sum(float((ours[k] - start[name][k]).pow(2).sum()) for k in ours) ** 0.5
+        difference = sum(float((ours[k] - theirs[k]).pow(2).sum()) for k in ours) ** 0.5
+        # bf16 did run (it differs by far more than fp32's rounding), and stayed close.
+        assert 1e-4 * moved < difference < BF16_TOLERANCE * moved, (name, difference, moved)
+
+
+def test_bf16_needs_the_compiled_update():
+    with pytest.raises(ConfigError, match="td3_precision 'bf16' needs td3_update 'compiled'"):
+        TrainConfig.build({"td3_precision": "bf16"})
+    with pytest.raises(ValueError, match="needs td3_update 'compiled'"):
+        TD3Learner(tiny_config().td3, IN, ACT, None, precision="bf16")
+    assert TrainConfig.build({"td3_update": "compiled", "td3_precision": "bf16"}).td3_precision
 
 
 def test_a_zero_bc_weight_leaves_the_bc_term_out_as_eager_does():
@@ -155,8 +253,12 @@ def test_warm_up_compiles_without_touching_weights_optimiser_or_rng():
     for state in compiled.critic_opt.state.values():
         assert float(state["step"]) == 0.0 and not state["exp_avg"].any()
     graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
-    train(compiled, batches(4, bc_filter), bc_filter, seed=0)
+    compiled.update_stacked(stacked(batches(4, bc_filter)), 2.0, bc_filter)  # a round's units
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs  # no recompile
+    compiled.compiled.warm_up(BATCH, bc_filter, guide_q=True, units=False)
+    graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
+    train(compiled, batches(4, bc_filter), bc_filter, seed=0)  # update's single steps
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs
 
 
 def reach_episodes(n: int, rng: np.random.Generator) -> list[Episode]:
