@@ -31,6 +31,11 @@ from agent.td3 import TD3Learner, TensorBatch, map_batch
 MAX_UNIT = 4
 """Longest unit of steps traced into one graph (``policy_delay`` up to this)."""
 
+INDUCTOR_OPTIONS: tuple[tuple[str, Any], ...] = (("cpp_wrapper", True),)
+"""The graph's driver in C++ rather than Python (its ~40 kernel calls and buffers): 1.05
+to 1.16x the steps per CPU second of the Python driver at the paper's sizes, for about a
+third more compile time."""
+
 _COMPILED: dict[tuple[tuple[str, Any], ...], Callable[..., dict[str, torch.Tensor]]] = {}
 _SEEN: set[tuple[Any, ...]] = set()
 
@@ -89,7 +94,7 @@ class CompiledUpdate:
         self,
         learner: TD3Learner,
         bf16: bool = False,
-        options: tuple[tuple[str, Any], ...] = (),
+        options: tuple[tuple[str, Any], ...] = INDUCTOR_OPTIONS,
     ) -> None:
         """``bf16``: the networks' matrix products in bfloat16; ``options``: inductor's
         (for measuring them)."""
