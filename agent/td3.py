@@ -258,8 +258,10 @@ class TD3Learner:
         matrix products in bfloat16) or 'fp32'."""
         if update not in ("eager", "compiled"):
             raise ValueError(f"td3_update must be 'eager' or 'compiled', not '{update}'")
-        if precision not in ("fp32", "bf16") or (precision == "bf16" and update != "compiled"):
-            raise ValueError(f"td3_precision '{precision}' needs td3_update 'compiled'")
+        if precision not in ("fp32", "bf16"):
+            raise ValueError(f"td3_precision must be 'fp32' or 'bf16', not '{precision}'")
+        if precision == "bf16" and update != "compiled":
+            raise ValueError("td3_precision 'bf16' needs td3_update 'compiled'")
         self.cfg = cfg
         self.target_bounds = target_bounds
         self.actor = Actor(in_dim, act_dim, cfg.hidden)
