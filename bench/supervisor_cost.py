@@ -43,7 +43,7 @@ from clients.cli.spec import parse_sets  # noqa: E402
 from controllers.protocols import Supervisor  # noqa: E402
 from controllers.tasks import GymTask  # noqa: E402
 from service.jobs.collection import LocalCollector  # noqa: E402
-from service.jobs.compose import _supervisor_for  # noqa: E402
+from service.jobs.compose import supervisor_for  # noqa: E402
 
 TASK = "FetchPush-v4"
 
@@ -132,7 +132,7 @@ def main() -> None:
     task = GymTask(TASK)
     shape = task.info().shape
     fit_started = time.perf_counter()
-    supervisor = _supervisor_for(None, cfg, task, shape, no_progress).supervisor
+    supervisor = supervisor_for(None, cfg, task, shape, no_progress).supervisor
     print(f"risk supervisor ready in {time.perf_counter() - fit_started:.1f} s")
     policy = Learner(cfg, shape).snapshot()  # untrained: what an early round collects with
     if args.drift:

@@ -16,7 +16,7 @@ from clients.cli.eval import evaluate
 from clients.cli.export import load_source, snapshot_of
 from controllers.tasks import GymTask
 from service.jobs.collection import LocalCollector, ProcessCollector
-from service.jobs.compose import _supervisor_for, start_run
+from service.jobs.compose import supervisor_for, start_run
 from tests.conftest import tiny_config
 
 TASK = "FetchPush-v4"
@@ -98,7 +98,7 @@ def test_a_supervised_run_also_evaluates_the_policy_alone_and_changes_nothing_el
     task = GymTask(TASK)
     cfg = loaded.config
     assert cfg is not None
-    guard = _supervisor_for(tmp_path / "both", cfg, task, task.info().shape, no_progress)
+    guard = supervisor_for(tmp_path / "both", cfg, task, task.info().shape, no_progress)
     policy = snapshot_of(loaded.policy)
     local = LocalCollector(task, 0, ExplorationConfig(), 4, guard.supervisor)
     child = ProcessCollector(TASK, 0, ExplorationConfig(), 4, supervisor=guard.supervisor)
