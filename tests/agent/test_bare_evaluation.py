@@ -16,7 +16,7 @@ from clients.cli.eval import evaluate
 from clients.cli.export import load_source, snapshot_of
 from controllers.tasks import GymTask
 from service.jobs.collection import LocalCollector, ProcessCollector
-from service.jobs.compose import supervisor_for, start_run
+from service.jobs.compose import start_run, supervisor_for
 from tests.conftest import tiny_config
 
 TASK = "FetchPush-v4"
