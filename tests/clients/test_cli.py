@@ -194,7 +194,7 @@ def test_guide_eval_prints_the_success_rate(capsys):
     assert main(["guide", "eval", "--task", "FetchPickAndPlace-v4", "--episodes", "5"]) == 0
     out = capsys.readouterr().out
     assert (
-        "FetchPickAndPlace-v4, guide FetchPickAndPlace v2: success rate 1.00 on 5 test pairs" in out
+        "FetchPickAndPlace-v4, guide FetchPickAndPlace v3: success rate 1.00 on 5 test pairs" in out
     )
     none = "object off the table 0, gripper outside its workspace 0, gripper into the table 0"
     assert f"unsafe in 0 of 5 ({none})" in out
