@@ -214,6 +214,20 @@ def _method_schema(schema: dict[str, Any]) -> None:
 class TrainConfig(_Frozen):
     """One training run: task, method, budget, seed and every component's settings."""
 
+    # What _precision_needs_compiled refuses, as JSON Schema says it: bf16 with the eager
+    # update named (bf16 alone brings the compiled update).
+    model_config = ConfigDict(
+        json_schema_extra={
+            "not": {
+                "required": ["td3_precision", "td3_update"],
+                "properties": {
+                    "td3_precision": {"const": "bf16"},
+                    "td3_update": {"const": "eager"},
+                },
+            }
+        }
+    )
+
     task: str = Field("FetchReach-v4", min_length=1, description="Gymnasium environment id.")
     method: str = Field(
         "none",
@@ -251,7 +265,8 @@ class TrainConfig(_Frozen):
         "fp32",
         description="Number format of the compiled update's matrix products: 'fp32', or "
         "'bf16' (bfloat16 through autocast; weights, gradients, Adam and losses stay "
-        "float32). Needs td3_update 'compiled'. bf16 is not yet checked against fp32 for "
+        "float32). Runs in the compiled update: bf16 brings td3_update 'compiled' unless the "
+        "spec names the eager one, which is refused. bf16 is not yet checked against fp32 for "
         "what is learned; it changes what is learned, so a run resumes only with its own.",
     )
     td3: TD3Config = Field(default_factory=TD3Config)
@@ -290,8 +305,14 @@ class TrainConfig(_Frozen):
 
     @model_validator(mode="after")
     def _precision_needs_compiled(self) -> TrainConfig:
-        if self.td3_precision != "fp32" and self.td3_update != "compiled":
+        """bf16 runs in the compiled update only: a spec that asks for it and names no
+        update gets the compiled one; one that names the eager update is refused."""
+        if self.td3_precision == "fp32" or self.td3_update == "compiled":
+            return self
+        if "td3_update" in self.model_fields_set:
             raise ValueError(f"td3_precision '{self.td3_precision}' needs td3_update 'compiled'")
+        object.__setattr__(self, "td3_update", "compiled")  # frozen
+        self.model_fields_set.add("td3_update")
         return self
 
     @field_validator("method")
@@ -325,6 +346,8 @@ class TrainConfig(_Frozen):
         data = self.model_dump()
         if "method" not in self.model_fields_set and "method" not in overrides:
             del data["method"]
+        if "td3_update" not in self.model_fields_set and "td3_update" not in overrides:
+            del data["td3_update"]  # still unnamed: td3_precision may bring 'compiled'
         # The estimator first, in any order of the keys: its own settings come with it.
         estimator = self._estimator_with(overrides)
         if estimator is None:

@@ -199,7 +199,12 @@ def test_bf16_matrix_products_stay_near_fp32_for_20_steps(method):
 
 def test_bf16_needs_the_compiled_update():
     with pytest.raises(ConfigError, match="td3_precision 'bf16' needs td3_update 'compiled'"):
-        TrainConfig.build({"td3_precision": "bf16"})
+        TrainConfig.build({"td3_precision": "bf16", "td3_update": "eager"})
+    # Named alone, bf16 brings the compiled update, by spec and by flag.
+    assert TrainConfig.build({"td3_precision": "bf16"}).td3_update == "compiled"
+    flagged = TrainConfig.build({}).with_overrides({"td3_precision": "bf16"})
+    assert flagged.td3_update == "compiled"
+    assert TrainConfig.build({}).with_overrides({"seed": 3}).td3_update == "eager"
     with pytest.raises(ValueError, match="needs td3_update 'compiled'"):
         TD3Learner(tiny_config().td3, IN, ACT, None, precision="bf16")
     assert TrainConfig.build({"td3_update": "compiled", "td3_precision": "bf16"}).td3_precision

@@ -53,14 +53,18 @@ def _check(case: Any, server: ThreadServer) -> None:
     case.call_and_validate(base_url=server.url, headers=auth())  # every check
 
 
+# Derandomized: the same cases on every run, so that CI fails for a change, not for a draw;
+# the slow schemathesis CLI test (test_schemathesis_cli.py) draws new ones.
 @schema.parametrize()
-@settings(max_examples=20, deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=20, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
 def test_every_check_passes(case, server):
     _check(case, server)
 
 
 @schema.include(path="/jobs", method="POST").parametrize()
-@settings(max_examples=150, deadline=None, suppress_health_check=list(HealthCheck))
+@settings(
+    max_examples=150, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True
+)
 def test_every_check_passes_on_job_specs_with_a_supervisor_section(case, server):
     """More specs than above, every one with a supervisor section (any estimator's)."""
     body = case.body if isinstance(case.body, dict) else {}
