@@ -11,6 +11,19 @@ from agent.config import TrainConfig
 
 torch.set_num_threads(1)
 
+SMALL_RISK_FIT: dict[str, Any] = {
+    "supervisor.enabled": True,
+    "supervisor.estimator": "risk",
+    "supervisor.risk_collect_steps": 1000,
+    "supervisor.risk_gradient_steps": 200,
+    "supervisor.risk_eval_episodes": 30,
+    "supervisor.risk_hidden": [32, 32],
+    "supervisor.risk_batch_size": 64,
+    "supervisor.risk_online_steps": 20,
+}
+"""A supervised run's risk critic fitted small: for tests of the loop around it, not of its
+quality (``tiny_config(**SMALL_RISK_FIT)``)."""
+
 
 def tiny_config(**overrides: Any) -> TrainConfig:
     """FetchReach with small networks and a short schedule: real MuJoCo, seconds to run."""

@@ -17,18 +17,11 @@ from clients.cli.export import load_source, snapshot_of
 from controllers.tasks import GymTask
 from service.jobs.collection import LocalCollector, ProcessCollector
 from service.jobs.compose import start_run, supervisor_for
-from tests.conftest import tiny_config
+from tests.conftest import SMALL_RISK_FIT, tiny_config
 
 TASK = "FetchPush-v4"
 SMALL_FIT = {
-    "supervisor.enabled": True,
-    "supervisor.estimator": "risk",
-    "supervisor.risk_collect_steps": 1000,
-    "supervisor.risk_gradient_steps": 200,
-    "supervisor.risk_eval_episodes": 30,
-    "supervisor.risk_hidden": [32, 32],
-    "supervisor.risk_batch_size": 64,
-    "supervisor.risk_online_steps": 20,
+    **SMALL_RISK_FIT,
     # The guide takes over at almost any risk and never hands back: the supervised
     # evaluation is the guide's, unlike the policy alone.
     "supervisor.takeover_margin": 0.99,

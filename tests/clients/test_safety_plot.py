@@ -12,17 +12,10 @@ import pytest
 
 from clients.cli import main
 from service.jobs.compose import start_run
-from tests.conftest import tiny_config
+from tests.conftest import SMALL_RISK_FIT, tiny_config
 
 SUPERVISED = {
-    "supervisor.enabled": True,
-    "supervisor.estimator": "risk",
-    "supervisor.risk_collect_steps": 1000,
-    "supervisor.risk_gradient_steps": 200,
-    "supervisor.risk_eval_episodes": 30,
-    "supervisor.risk_hidden": [32, 32],
-    "supervisor.risk_batch_size": 64,
-    "supervisor.risk_online_steps": 20,
+    **SMALL_RISK_FIT,
     "supervisor.takeover_margin": 0.5,
 }
 SHORT = {"schedule.eval_every": 100, "schedule.test_set_size": 3}

@@ -15,20 +15,9 @@ from service.jobs.compose import start_run
 from supervisor.kinds import roa_report
 from supervisor.kinds.risk import RISK_DATA_FILE, RISK_FILE, RiskReport
 from supervisor.risk import RiskEstimate
-from tests.conftest import tiny_config
+from tests.conftest import SMALL_RISK_FIT, tiny_config
 
 TASK = "FetchPush-v4"
-# A small fit: the test's point is the loop, not the critic's quality.
-SMALL_FIT = {
-    "supervisor.enabled": True,
-    "supervisor.estimator": "risk",
-    "supervisor.risk_collect_steps": 1000,
-    "supervisor.risk_gradient_steps": 200,
-    "supervisor.risk_eval_episodes": 30,
-    "supervisor.risk_hidden": [32, 32],
-    "supervisor.risk_batch_size": 64,
-    "supervisor.risk_online_steps": 20,
-}
 
 
 @pytest.fixture(autouse=True)
@@ -56,7 +45,7 @@ def test_a_risk_supervised_run_updates_its_critic_online_and_resumes_from_its_ow
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     run = tmp_path / "run"
-    estimate = train(run, 200, **SMALL_FIT)
+    estimate = train(run, 200, **SMALL_RISK_FIT)
     assert estimate is not None
     report = roa_report(json.loads((run / "roa.json").read_text()))
     assert isinstance(report, RiskReport) and report.cache == "miss"
@@ -94,7 +83,7 @@ def learning_rows(run: Path) -> list[dict]:
 def test_a_risk_run_on_a_worker_equals_the_local_run(tmp_path: Path) -> None:
     """The online updates reach the worker with the rounds after them: every metric of a
     run on one worker equals the local run's (the critic's losses and risks included)."""
-    settings = {**SMALL_FIT, "schedule.train_every": 100, "schedule.learning_starts": 100,
+    settings = {**SMALL_RISK_FIT, "schedule.train_every": 100, "schedule.learning_starts": 100,
                 "schedule.gradient_steps": 20, "schedule.test_set_size": 3,
                 "td3.hidden": "[16]", "td3.batch_size": 32}  # fmt: skip
     argv = ["train", "--task", TASK, "--supervisor", "on", "--steps", "300",
@@ -121,7 +110,7 @@ def test_a_short_risk_supervised_fetch_run_has_no_more_violations_than_unsupervi
     critic (a small fit) against without, on the same seed."""
     schedule = {"schedule.train_every": 1000, "schedule.gradient_steps": 200,
                 "schedule.eval_every": 1000, "schedule.checkpoint_every": 1000}  # fmt: skip
-    fit = {**SMALL_FIT, "supervisor.risk_collect_steps": 3000,
+    fit = {**SMALL_RISK_FIT, "supervisor.risk_collect_steps": 3000,
            "supervisor.risk_gradient_steps": 1000, "supervisor.risk_eval_episodes": 60,
            "supervisor.risk_hidden": [128, 128], "supervisor.risk_batch_size": 256,
            "supervisor.risk_online_steps": 100}  # fmt: skip

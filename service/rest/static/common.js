@@ -35,6 +35,17 @@ const shepherd = {
     return value === null || value === undefined ? "–" : Number(value).toFixed(digits);
   },
 
+  // The step before training that a running job is in (Q^G's fit, the RoA calibration),
+  // with its count, rate and ETA; "" once it trains.
+  phaseText(job) {
+    const p = job.progress;
+    if (job.status !== "running" || !p.phase || p.phase === "training") return "";
+    const count = p.phase_total === null ? `${p.phase_done}` : `${p.phase_done} / ${p.phase_total}`;
+    const rate = p.phase_rate === null ? "" : ` · ${shepherd.number(p.phase_rate, 1)} /s`;
+    const eta = p.phase_eta_seconds === null ? "" : ` · ETA ${shepherd.duration(p.phase_eta_seconds)}`;
+    return `${p.phase} ${count}${rate}${eta}`;
+  },
+
   duration(seconds) {
     if (seconds === null || seconds === undefined) return "–";
     const s = Math.round(seconds);

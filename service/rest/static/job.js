@@ -32,17 +32,6 @@ function scheduleDraw() {
   }
 }
 
-// The step before training that a running job is in (Q^G's fit, the RoA calibration),
-// with its count, rate and ETA; "" once it trains.
-function phaseText(job) {
-  const p = job.progress;
-  if (job.status !== "running" || !p.phase || p.phase === "training") return "";
-  const count = p.phase_total === null ? `${p.phase_done}` : `${p.phase_done} / ${p.phase_total}`;
-  const rate = p.phase_rate === null ? "" : ` · ${shepherd.number(p.phase_rate, 1)} /s`;
-  const eta = p.phase_eta_seconds === null ? "" : ` · ETA ${shepherd.duration(p.phase_eta_seconds)}`;
-  return `${p.phase} ${count}${rate}${eta}`;
-}
-
 function showJob(current) {
   job = current;
   const p = job.progress;
@@ -53,7 +42,7 @@ function showJob(current) {
   status.textContent = job.status;
   status.className = `status status-${job.status}`;
   document.getElementById("reason").textContent = job.reason || "";
-  const phase = phaseText(job);
+  const phase = shepherd.phaseText(job);
   document.getElementById("progress").textContent = (phase ? `${phase} · ` : "") +
     `${p.env_steps} / ${p.total_steps} env steps · ${shepherd.number(p.steps_per_second, 1)} /s` +
     ` · ETA ${job.status === "running" ? shepherd.duration(p.eta_seconds) : "–"}` +

@@ -6,17 +6,6 @@
 const LIMIT = 200;
 const SLOW_POLL_MS = 15000;
 
-// The step before training that a running job is in (Q^G's fit, the RoA calibration),
-// with its count, rate and ETA; "" once it trains.
-function phaseText(job) {
-  const p = job.progress;
-  if (job.status !== "running" || !p.phase || p.phase === "training") return "";
-  const count = p.phase_total === null ? `${p.phase_done}` : `${p.phase_done} / ${p.phase_total}`;
-  const rate = p.phase_rate === null ? "" : ` · ${shepherd.number(p.phase_rate, 1)} /s`;
-  const eta = p.phase_eta_seconds === null ? "" : ` · ETA ${shepherd.duration(p.phase_eta_seconds)}`;
-  return `${p.phase} ${count}${rate}${eta}`;
-}
-
 function jobRow(job) {
   const p = job.progress;
   const row = document.createElement("tr");
@@ -38,7 +27,7 @@ function jobRow(job) {
   shepherd.cell(row, shepherd.supervisor(job.spec));
   const steps = shepherd.cell(row, `${p.env_steps} / ${p.total_steps}`, "num env-steps");
   steps.dataset.steps = String(p.env_steps);
-  const phase = phaseText(job);
+  const phase = shepherd.phaseText(job);
   if (phase) {
     const line = document.createElement("div");
     line.className = "phase muted";
