@@ -14,7 +14,6 @@ import csv
 import io
 import json
 import os
-import shutil
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -27,16 +26,8 @@ import pytest
 from service.runner import run_dir_of
 from tests.service.live import REPO, TOKEN, ServiceProcess, ThreadServer, tiny_spec, wait_for
 from tests.service.rest.stored_runs import store_job
+from tests.service.rest.test_dashboard_browser import ARGS, CHROMIUM
 
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 PAGE_BUDGET_S = 10.0
 """The large job's page must draw all its curves within this (measured and printed)."""
 BIG_STEPS, BIG_EVAL_EVERY, BIG_TRAIN_EVERY = 300_000, 1000, 50
