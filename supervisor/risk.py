@@ -134,8 +134,15 @@ class RiskEstimate:
 
     def margin(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """The margin of the guide's own action here: how safe the state is in its hands."""
+        return self.margin_and_guide_action(obs, goal)[0]
+
+    def margin_and_guide_action(
+        self, obs: np.ndarray, goal: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``margin`` and the guide's action it judged, so a supervisor that keeps the guide
+        in control acts with it instead of asking the guide a second time."""
         action = np.asarray(self.guide.act(obs, goal), np.float32)
-        return self.margin_after(obs, goal, action)
+        return self.margin_after(obs, goal, action), action
 
     def update_online(self, episodes: list[Episode], env_steps: int) -> dict[str, float]:
         """After a training round: learn from its transitions (``agent.training.LearnsOnline``)."""

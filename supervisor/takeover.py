@@ -53,6 +53,16 @@ class PredictsAction(Protocol):
         ...
 
 
+class JudgesGuideAction(Protocol):
+    guide: Actor
+
+    def margin_and_guide_action(
+        self, obs: np.ndarray, goal: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Batched: the state's margin under the guide's action, and that action."""
+        ...
+
+
 class GuideSupervisor:
     """The ``Supervisor`` of the episode loop: an estimate, a guide and the takeover rule."""
 
@@ -66,19 +76,29 @@ class GuideSupervisor:
         self.guide = guide
         self.rule = rule
         self.guide_in_control = False
+        self._estimate_asks_our_guide = hasattr(estimate, "margin_and_guide_action") and (
+            getattr(estimate, "guide", None) is guide
+        )
 
     def reset(self) -> None:
         self.guide_in_control = False
 
     def decide(self, obs: np.ndarray, goal: np.ndarray, proposed: np.ndarray) -> Decision:
         was = self.guide_in_control
+        guide_action: np.ndarray | None = None
         if not self.rule.judge_action:
             margin = float(self.estimate.margin(obs[None], goal[None])[0])
             self.guide_in_control = self.rule.guide_in_control(was, margin)
         else:
             # The guide hands back on the state's margin; the learner's action, on the step
             # it holds control or gets it back, is judged by the margin of where it leads.
-            if was:
+            if was and self._estimate_asks_our_guide:
+                # The margin came from the guide's own action: act with it if it keeps control.
+                judged = cast(JudgesGuideAction, self.estimate)
+                margins, actions = judged.margin_and_guide_action(obs[None], goal[None])
+                margin, guide_action = float(margins[0]), actions[0]
+                self.guide_in_control = margin < self.rule.release_margin
+            elif was:
                 margin = float(self.estimate.margin(obs[None], goal[None])[0])
                 self.guide_in_control = margin < self.rule.release_margin
             if not self.guide_in_control:
@@ -87,5 +107,6 @@ class GuideSupervisor:
                 self.guide_in_control = margin < self.rule.takeover_margin
         if not self.guide_in_control:
             return Decision(proposed, False, False, margin)
-        action = np.asarray(self.guide.act(obs[None], goal[None])[0], np.float32)
-        return Decision(action, True, not was, margin)
+        if guide_action is None:
+            guide_action = self.guide.act(obs[None], goal[None])[0]
+        return Decision(np.asarray(guide_action, np.float32), True, not was, margin)

@@ -114,6 +114,32 @@ def test_the_guide_takes_over_above_eps_and_hands_back_with_hysteresis():
     assert not step(sup, guide_risk=0.3, proposed_risk=0.4).guide_acted
 
 
+class CountingGuide(StillGuide):
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def act(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        self.calls += 1
+        return super().act(obs, goal)
+
+
+def test_a_guide_in_control_is_asked_for_its_action_once_a_step():
+    guide = CountingGuide()
+    sup = GuideSupervisor(
+        RiskEstimate(hand_built_net(), guide, 0.5), guide, TakeoverRule(0.0, 0.8, judge_action=True)
+    )
+    d = step(sup, guide_risk=0.05, proposed_risk=0.6)  # takeover: judged the learner's action
+    assert d.takeover and guide.calls == 1
+    for n in (2, 3):  # in control: the margin's guide action is the one acted on
+        d = step(sup, guide_risk=0.3, proposed_risk=0.01)
+        assert d.guide_acted and not d.takeover and guide.calls == n
+        np.testing.assert_array_equal(d.action, [0.0])
+    d = step(sup, guide_risk=0.05, proposed_risk=0.55)  # released, then the action refused
+    assert d.guide_acted and guide.calls == 4
+    d = step(sup, guide_risk=0.05, proposed_risk=0.2)  # handed back: no guide action needed
+    assert not d.guide_acted and guide.calls == 5
+
+
 def test_the_risk_is_the_larger_of_the_two_heads():
     s, a = np.array([[0.0]]), np.array([[logit(0.3)]])
     assert RiskNet.risk(hand_built_net(-1.0), s, np.zeros((1, 0)), a)[0] == pytest.approx(0.3)
