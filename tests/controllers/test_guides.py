@@ -79,6 +79,24 @@ def test_proficiency_degrades_but_keeps_the_guide_pure():
         Proficiency(random_prob=1.5)
 
 
+@pytest.mark.parametrize("task", ["FetchReach-v4", "CartPoleGoal-v0"])
+def test_the_slow_guide_family_scales_the_guides_action_by_its_gain(task):
+    fast = resolve_guide(task)
+    obs, goal = states_and_goals(task, n=40)
+    for gain in (0.07, 0.2, 0.5):
+        slow = resolve_guide(task, proficiency=Proficiency(gain_scale=gain))
+        a = fast.act(obs, goal)
+        np.testing.assert_allclose(slow.act(obs, goal), np.clip(gain * a, -1.0, 1.0), rtol=1e-6)
+        assert np.abs(a).max() > 0.05  # the states are ones where the guide acts
+
+
+def test_a_slow_reach_guide_solves_fewer_pairs_than_the_full_gain_one():
+    task = GymTask("FetchReach-v4")
+    full = evaluate_guide(task, resolve_guide(task.env_id), 20).success_rate
+    slow = resolve_guide(task.env_id, proficiency=Proficiency(gain_scale=0.05))
+    assert full == 1.0 and evaluate_guide(task, slow, 20).success_rate <= 0.5
+
+
 def test_user_guides_load_by_import_path():
     guide = resolve_guide("FetchReach-v4", "tests.controllers.example_user_guide:straight_to_goal")
     assert evaluate_guide(GymTask("FetchReach-v4"), guide, 3).success_rate == 1.0
