@@ -266,8 +266,9 @@ class TrainConfig(_Frozen):
         description="Number format of the compiled update's matrix products: 'fp32', or "
         "'bf16' (bfloat16 through autocast; weights, gradients, Adam and losses stay "
         "float32). Runs in the compiled update: bf16 brings td3_update 'compiled' unless the "
-        "spec names the eager one, which is refused. bf16 is not yet checked against fp32 for "
-        "what is learned; it changes what is learned, so a run resumes only with its own.",
+        "spec names the eager one, which is refused. bf16 changes what is learned (on FetchPush, "
+        "2 seeds, test success up to 0.20 from fp32's at an evaluation; agent/README.md), so "
+        "a run resumes only with its own.",
     )
     td3: TD3Config = Field(default_factory=TD3Config)
     replay: ReplayConfig = Field(default_factory=ReplayConfig)

@@ -14,7 +14,7 @@ each in its own process, at 1 torch thread:
 - ``shepherd_qfilter``: the same with the paper's guidance (the guide's action for every
   sample of every batch, Q^G's forward pass), for the guidance overhead;
 - ``shepherd_bf16`` (only when named in ``--configs``): ``shepherd_compiled`` with
-  ``td3_precision=bf16`` (matrix products in bfloat16; what it learns is not checked yet);
+  ``td3_precision=bf16`` (matrix products in bfloat16; off by default, see agent/README.md);
 - ``shepherd_overlap``: ``--overlap``: a second process collects the next round on the other
   core, with the actor one round staler than the paper's schedule. It uses two cores and
   changes what is learned, so it is reported on its own line, never as the headline.
@@ -214,7 +214,7 @@ def report(rates: dict[str, dict], peak: float, flops: float) -> None:
     print(f"compiled_vs_sync={rate('shepherd_compiled') / rate('shepherd'):.2f}")
     compiled_grad = field("shepherd_compiled", "grad_steps_per_s")
     print(f"peak_fraction_compiled={compiled_grad * flops / 1e9 / peak:.2f}")
-    if "shepherd_bf16" in rates:  # against the fp32 peak; its learning is not checked
+    if "shepherd_bf16" in rates:  # against the fp32 peak; off by default (agent/README.md)
         print(f"bf16_vs_compiled={rate('shepherd_bf16') / rate('shepherd_compiled'):.2f}")
     print(f"sync_vs_sb3={rate('shepherd') / rate('sb3'):.2f}")
     print(f"sync_vs_sb3_tuned={rate('shepherd') / rate('sb3_tuned'):.2f}")
