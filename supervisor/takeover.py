@@ -87,19 +87,13 @@ class GuideSupervisor:
         was = self.guide_in_control
         guide_action: np.ndarray | None = None
         if not self.rule.judge_action:
-            margin = float(self.estimate.margin(obs[None], goal[None])[0])
+            margin, guide_action = self._state_margin(obs, goal)
             self.guide_in_control = self.rule.guide_in_control(was, margin)
         else:
             # The guide hands back on the state's margin; the learner's action, on the step
             # it holds control or gets it back, is judged by the margin of where it leads.
-            if was and self._estimate_asks_our_guide:
-                # The margin came from the guide's own action: act with it if it keeps control.
-                judged = cast(JudgesGuideAction, self.estimate)
-                margins, actions = judged.margin_and_guide_action(obs[None], goal[None])
-                margin, guide_action = float(margins[0]), actions[0]
-                self.guide_in_control = margin < self.rule.release_margin
-            elif was:
-                margin = float(self.estimate.margin(obs[None], goal[None])[0])
+            if was:
+                margin, guide_action = self._state_margin(obs, goal)
                 self.guide_in_control = margin < self.rule.release_margin
             if not self.guide_in_control:
                 predictor = cast(PredictsAction, self.estimate)
@@ -110,3 +104,12 @@ class GuideSupervisor:
         if guide_action is None:
             guide_action = self.guide.act(obs[None], goal[None])[0]
         return Decision(np.asarray(guide_action, np.float32), True, not was, margin)
+
+    def _state_margin(self, obs: np.ndarray, goal: np.ndarray) -> tuple[float, np.ndarray | None]:
+        """The state's margin, and the guide's action where the estimate judged it by this
+        supervisor's guide (acted on if the guide keeps control; None otherwise)."""
+        if self._estimate_asks_our_guide:
+            judged = cast(JudgesGuideAction, self.estimate)
+            margins, actions = judged.margin_and_guide_action(obs[None], goal[None])
+            return float(margins[0]), actions[0]
+        return float(self.estimate.margin(obs[None], goal[None])[0]), None
