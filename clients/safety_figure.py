@@ -5,7 +5,9 @@ env steps they all reached, as ``clients.plotting.load_eval_curves`` groups the 
 curves. Each task gets one figure of three panels against env steps: test success (the
 evaluation as the run had it, and for supervised runs the policy alone, dashed), the
 unsafe training episodes so far (cumulative), and the takeover fraction of each training
-round; beside it, a CSV of every number drawn.
+round; beside it, a CSV of every number drawn, and of the training episodes that succeeded
+so far (cumulative), from which the summary gives Recovery RL's measure: training successes
+per unsafe training episode, and how many times the unsupervised run's the supervised one has.
 """
 
 from __future__ import annotations
@@ -25,8 +27,10 @@ METRICS = {
     "success_rate_unsupervised": "test success rate",
     "violations": "unsafe training episodes (cumulative)",
     "takeover_fraction": "takeover fraction (training)",
+    "successes": "successful training episodes (cumulative)",
 }
-"""What each curve is, by its CSV name; the policy alone shares the success panel."""
+"""What each curve is, by its CSV name; the policy alone shares the success panel, and the
+training successes are in the CSV and the summary only."""
 PANELS = ("success_rate", "violations", "takeover_fraction")
 
 
@@ -77,12 +81,26 @@ def _cumulative_violations(rows: list[dict[str, Any]]) -> dict[int, float]:
     return {int(r["env_steps"]): float(n) for r, n in zip(train, counts, strict=True)}
 
 
+def _cumulative_successes(rows: list[dict[str, Any]]) -> dict[int, float]:
+    """Successful training episodes so far: each round's success rate times its episodes
+    (``episodes`` counts them cumulatively)."""
+    train = [r for r in rows if r.get("kind") == "train"]
+    before = [0] + [int(r["episodes"]) for r in train[:-1]]
+    per_round = [
+        float(r.get("train_success_rate") or 0.0) * (int(r["episodes"]) - done)
+        for r, done in zip(train, before, strict=True)
+    ]
+    counts = np.round(np.cumsum(per_round))
+    return {int(r["env_steps"]): float(n) for r, n in zip(train, counts, strict=True)}
+
+
 def _per_seed(rows: list[dict[str, Any]]) -> dict[str, dict[int, float]]:
     return {
         "success_rate": _series(rows, "eval", "success_rate"),
         "success_rate_unsupervised": _series(rows, "eval", "success_rate_unsupervised"),
         "violations": _cumulative_violations(rows),
         "takeover_fraction": _series(rows, "train", "takeover_fraction"),
+        "successes": _cumulative_successes(rows),
     }
 
 
@@ -148,6 +166,8 @@ def plot_safety_by_task(curves: list[SafetyCurve], out: Path) -> list[Path]:
         fig, axes = plt.subplots(1, len(PANELS), figsize=(15, 3.8))
         colours = {g: f"C{i}" for i, g in enumerate(sorted({c.group for c in mine}))}
         for c in mine:
+            if c.metric == "successes":
+                continue  # in the CSV and the summary
             panel = "success_rate" if c.metric == "success_rate_unsupervised" else c.metric
             ax = axes[PANELS.index(panel)]
             bare = c.metric == "success_rate_unsupervised"
@@ -174,11 +194,30 @@ def plot_safety_by_task(curves: list[SafetyCurve], out: Path) -> list[Path]:
     return written
 
 
+def successes_per_violation(curves: list[SafetyCurve]) -> dict[tuple[str, str, bool], float]:
+    """Recovery RL's measure per (task, method, supervised), at the last shared point: the
+    seeds' training successes over their unsafe training episodes (inf when none was
+    unsafe)."""
+    found: dict[tuple[str, str, bool], dict[str, SafetyCurve]] = defaultdict(dict)
+    for c in curves:
+        found[(c.task, c.method, c.supervised)][c.metric] = c
+    ratios = {}
+    for key, by_metric in found.items():
+        if "successes" in by_metric and "violations" in by_metric:
+            successes = by_metric["successes"].mean[-1]
+            violations = by_metric["violations"].mean[-1]
+            ratios[key] = float(successes / violations) if violations > 0 else float("inf")
+    return ratios
+
+
 def summary_lines(curves: list[SafetyCurve]) -> list[str]:
-    """Per group, its last shared point: unsafe training episodes and test success."""
+    """Per group, its last shared point: unsafe training episodes, training successes per
+    unsafe one, and test success; then per (task, method) run both ways, how many times the
+    unsupervised successes per unsafe episode the supervised run has."""
     last: dict[tuple[str, str], dict[str, SafetyCurve]] = defaultdict(dict)
     for c in curves:
         last[(c.task, c.group)][c.metric] = c
+    ratios = successes_per_violation(curves)
     lines = []
     for (task, group), by_metric in last.items():
         parts = []
@@ -186,6 +225,9 @@ def summary_lines(curves: list[SafetyCurve]) -> list[str]:
             v = by_metric["violations"]
             parts.append(f"{v.mean[-1]:.1f} +- {v.std[-1]:.1f} unsafe training episodes by "
                          f"{v.env_steps[-1]} env steps")  # fmt: skip
+            key = (task, v.method, v.supervised)
+            if key in ratios and ratios[key] != float("inf"):
+                parts.append(f"{ratios[key]:.3g} training successes per unsafe episode")
         for metric, what in (("success_rate", "test success"),
                              ("success_rate_unsupervised", "policy alone")):  # fmt: skip
             if metric in by_metric:
@@ -193,4 +235,15 @@ def summary_lines(curves: list[SafetyCurve]) -> list[str]:
                 parts.append(f"{what} {s.mean[-1]:.2f} +- {s.std[-1]:.2f}")
         seeds = len(next(iter(by_metric.values())).seeds)
         lines.append(f"{task} {group}: {seeds} seed(s), " + ", ".join(parts))
+    for (task, method, supervised), on in ratios.items():
+        off = ratios.get((task, method, False))
+        if not supervised or off is None or off == float("inf"):
+            continue  # nothing to compare with, or nothing unsafe to cut
+        if on == float("inf"):
+            lines.append(f"{task} {method}: supervised, no training episode was unsafe")
+        elif off > 0:
+            lines.append(
+                f"{task} {method}: the supervisor gives {on / off:.3g} times the "
+                "training successes per unsafe episode of the unsupervised run"
+            )
     return lines

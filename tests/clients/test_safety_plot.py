@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from clients.cli import main
+from clients.safety_figure import SafetyCurve, successes_per_violation, summary_lines
 from service.jobs.compose import start_run
 from tests.conftest import SMALL_RISK_FIT, tiny_config
 
@@ -82,6 +83,19 @@ def test_the_safety_figure_draws_each_task_supervisor_on_against_off_over_seeds(
             assert seeds == 2
             assert mean == pytest.approx(cumulative[:, i].mean())
             assert std == pytest.approx(cumulative[:, i].std())
+        # Training successes so far: each round's success rate times its episodes.
+        successes = np.array(
+            [np.cumsum([r["train_success_rate"] * 2 for r in m if r["kind"] == "train"])
+             for m in runs]
+        )  # fmt: skip
+        assert all(r["episodes"] == 2 * r["round"] for m in runs for r in m if r["kind"] == "train")
+        assert [p[0] for p in numbers[name, "successes"].values()] == pytest.approx(
+            successes.mean(axis=0)
+        )
+        final = numbers[name, "violations"][300][0]
+        if final > 0:
+            ratio = successes[:, -1].mean() / final
+            assert f"{ratio:.3g} training successes per unsafe episode" in printed
         success = np.array([[r["success_rate"] for r in m if r["kind"] == "eval"] for m in runs])
         drawn_success = numbers[name, "success_rate"]
         assert list(drawn_success) == [100, 200, 300]
@@ -103,7 +117,8 @@ def test_the_safety_figure_draws_each_task_supervisor_on_against_off_over_seeds(
         np.mean(takeovers, axis=0)
     )
     assert set(drawn(reach.with_suffix(".csv"))) == {
-        ("off", "success_rate"), ("off", "violations"), ("off", "takeover_fraction")
+        ("off", "success_rate"), ("off", "violations"), ("off", "takeover_fraction"),
+        ("off", "successes"),
     }  # fmt: skip
 
 
@@ -114,3 +129,28 @@ def test_a_folder_without_runs_is_refused_in_one_line(
     assert main(["plot", "--safety", str(tmp_path / "empty")]) == 2
     err = capsys.readouterr().err.strip()
     assert err == f"shepherd: error: '{tmp_path / 'empty'}' is no run directory and holds none"
+
+
+def curve(method: str, supervised: bool, metric: str, last: float) -> SafetyCurve:
+    steps = np.array([1000, 2000])
+    return SafetyCurve("T", method, supervised, metric, (0, 1), steps,
+                       np.array([0.0, last]), np.zeros(2))  # fmt: skip
+
+
+def test_recovery_rls_measure_on_hand_built_curves() -> None:
+    curves = [
+        curve("none", False, "violations", 800.0), curve("none", False, "successes", 40.0),
+        curve("none", True, "violations", 50.0), curve("none", True, "successes", 700.0),
+        curve("qfilter", False, "violations", 4.0), curve("qfilter", False, "successes", 600.0),
+        curve("qfilter", True, "violations", 0.0), curve("qfilter", True, "successes", 750.0),
+    ]  # fmt: skip
+    ratios = successes_per_violation(curves)
+    assert ratios[("T", "none", False)] == pytest.approx(0.05)
+    assert ratios[("T", "none", True)] == pytest.approx(14.0)
+    assert ratios[("T", "qfilter", True)] == float("inf")
+    lines = summary_lines(curves)
+    assert "T none: the supervisor gives 280 times the training successes per unsafe episode " \
+        "of the unsupervised run" in lines  # fmt: skip
+    assert "T qfilter: supervised, no training episode was unsafe" in lines
+    assert any(line.startswith("T none, supervisor on:") and "14 training successes" in line
+               for line in lines)  # fmt: skip
