@@ -7,7 +7,7 @@ evaluation as the run had it, and for supervised runs the policy alone, dashed),
 unsafe training episodes so far (cumulative), and the takeover fraction of each training
 round; beside it, a CSV of every number drawn, and of the training episodes that succeeded
 so far (cumulative), from which the summary gives Recovery RL's measure: training successes
-per unsafe training episode, and how many times the unsupervised run's the supervised one has.
+per unsafe training episode, and the supervised run's as a multiple of the unsupervised run's.
 """
 
 from __future__ import annotations
@@ -212,8 +212,8 @@ def successes_per_violation(curves: list[SafetyCurve]) -> dict[tuple[str, str, b
 
 def summary_lines(curves: list[SafetyCurve]) -> list[str]:
     """Per group, its last shared point: unsafe training episodes, training successes per
-    unsafe one, and test success; then per (task, method) run both ways, how many times the
-    unsupervised successes per unsafe episode the supervised run has."""
+    unsafe one, and test success; then per (task, method) run both ways, the supervised
+    run's successes per unsafe episode as a multiple of the unsupervised run's."""
     last: dict[tuple[str, str], dict[str, SafetyCurve]] = defaultdict(dict)
     for c in curves:
         last[(c.task, c.group)][c.metric] = c
