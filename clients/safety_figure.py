@@ -182,6 +182,8 @@ def plot_safety_by_task(curves: list[SafetyCurve], out: Path) -> list[Path]:
             ax.set_ylabel(METRICS[metric])
             ax.grid(alpha=0.3)
         axes[0].set_ylim(-0.02, 1.02)
+        # Unsupervised counts run to thousands, supervised ones to tens: both must show.
+        axes[1].set_yscale("symlog", linthresh=10)
         axes[2].set_ylim(-0.02, 1.02)
         axes[0].legend(loc="best", fontsize=8)
         fig.suptitle(f"{task}: supervisor on against off, mean +- 1 std over seeds")
