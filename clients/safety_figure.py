@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import csv
 from collections import defaultdict
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -75,32 +76,35 @@ def _series(rows: list[dict[str, Any]], kind: str, key: str) -> dict[int, float]
     }
 
 
-def _cumulative_violations(rows: list[dict[str, Any]]) -> dict[int, float]:
-    train = [r for r in rows if r.get("kind") == "train"]
-    counts = np.cumsum([int(r.get("safety_violations", 0)) for r in train])
+def _running_total(train: list[dict[str, Any]], per_round: Sequence[float]) -> dict[int, float]:
+    """Env steps of each training round -> the sum of ``per_round`` up to it."""
+    counts = np.cumsum(per_round)
     return {int(r["env_steps"]): float(n) for r, n in zip(train, counts, strict=True)}
 
 
-def _cumulative_successes(rows: list[dict[str, Any]]) -> dict[int, float]:
+def _cumulative_violations(train: list[dict[str, Any]]) -> dict[int, float]:
+    return _running_total(train, [int(r.get("safety_violations", 0)) for r in train])
+
+
+def _cumulative_successes(train: list[dict[str, Any]]) -> dict[int, float]:
     """Successful training episodes so far: each round's success rate times its episodes
     (``episodes`` counts them cumulatively)."""
-    train = [r for r in rows if r.get("kind") == "train"]
     before = [0] + [int(r["episodes"]) for r in train[:-1]]
     per_round = [
-        float(r.get("train_success_rate") or 0.0) * (int(r["episodes"]) - done)
+        round(float(r.get("train_success_rate") or 0.0) * (int(r["episodes"]) - done))
         for r, done in zip(train, before, strict=True)
     ]
-    counts = np.round(np.cumsum(per_round))
-    return {int(r["env_steps"]): float(n) for r, n in zip(train, counts, strict=True)}
+    return _running_total(train, per_round)
 
 
 def _per_seed(rows: list[dict[str, Any]]) -> dict[str, dict[int, float]]:
+    train = [r for r in rows if r.get("kind") == "train"]
     return {
         "success_rate": _series(rows, "eval", "success_rate"),
         "success_rate_unsupervised": _series(rows, "eval", "success_rate_unsupervised"),
-        "violations": _cumulative_violations(rows),
+        "violations": _cumulative_violations(train),
         "takeover_fraction": _series(rows, "train", "takeover_fraction"),
-        "successes": _cumulative_successes(rows),
+        "successes": _cumulative_successes(train),
     }
 
 
@@ -196,15 +200,23 @@ def plot_safety_by_task(curves: list[SafetyCurve], out: Path) -> list[Path]:
     return written
 
 
-def successes_per_violation(curves: list[SafetyCurve]) -> dict[tuple[str, str, bool], float]:
+GroupKey = tuple[str, str, bool]
+"""(task, method, supervised)."""
+
+
+def _by_group(curves: list[SafetyCurve]) -> dict[GroupKey, dict[str, SafetyCurve]]:
+    found: dict[GroupKey, dict[str, SafetyCurve]] = defaultdict(dict)
+    for c in curves:
+        found[(c.task, c.method, c.supervised)][c.metric] = c
+    return found
+
+
+def successes_per_violation(curves: list[SafetyCurve]) -> dict[GroupKey, float]:
     """Recovery RL's measure per (task, method, supervised), at the last shared point: the
     seeds' training successes over their unsafe training episodes (inf when none was
     unsafe)."""
-    found: dict[tuple[str, str, bool], dict[str, SafetyCurve]] = defaultdict(dict)
-    for c in curves:
-        found[(c.task, c.method, c.supervised)][c.metric] = c
     ratios = {}
-    for key, by_metric in found.items():
+    for key, by_metric in _by_group(curves).items():
         if "successes" in by_metric and "violations" in by_metric:
             successes = by_metric["successes"].mean[-1]
             violations = by_metric["violations"].mean[-1]
@@ -216,27 +228,24 @@ def summary_lines(curves: list[SafetyCurve]) -> list[str]:
     """Per group, its last shared point: unsafe training episodes, training successes per
     unsafe one, and test success; then per (task, method) run both ways, the supervised
     run's successes per unsafe episode as a multiple of the unsupervised run's."""
-    last: dict[tuple[str, str], dict[str, SafetyCurve]] = defaultdict(dict)
-    for c in curves:
-        last[(c.task, c.group)][c.metric] = c
     ratios = successes_per_violation(curves)
     lines = []
-    for (task, group), by_metric in last.items():
+    for key, by_metric in _by_group(curves).items():
         parts = []
         if "violations" in by_metric:
             v = by_metric["violations"]
             parts.append(f"{v.mean[-1]:.1f} +- {v.std[-1]:.1f} unsafe training episodes by "
                          f"{v.env_steps[-1]} env steps")  # fmt: skip
-            key = (task, v.method, v.supervised)
-            if key in ratios and ratios[key] != float("inf"):
+            if ratios.get(key, float("inf")) != float("inf"):
                 parts.append(f"{ratios[key]:.3g} training successes per unsafe episode")
         for metric, what in (("success_rate", "test success"),
                              ("success_rate_unsupervised", "policy alone")):  # fmt: skip
             if metric in by_metric:
                 s = by_metric[metric]
                 parts.append(f"{what} {s.mean[-1]:.2f} +- {s.std[-1]:.2f}")
-        seeds = len(next(iter(by_metric.values())).seeds)
-        lines.append(f"{task} {group}: {seeds} seed(s), " + ", ".join(parts))
+        any_curve = next(iter(by_metric.values()))
+        lines.append(f"{any_curve.task} {any_curve.group}: {len(any_curve.seeds)} seed(s), "
+                     + ", ".join(parts))  # fmt: skip
     for (task, method, supervised), on in ratios.items():
         off = ratios.get((task, method, False))
         if not supervised or off is None or off == float("inf"):

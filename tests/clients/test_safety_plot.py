@@ -93,9 +93,13 @@ def test_the_safety_figure_draws_each_task_supervisor_on_against_off_over_seeds(
             successes.mean(axis=0)
         )
         final = numbers[name, "violations"][300][0]
+        group_line = next(line for line in printed.splitlines()
+                          if line.startswith(f"FetchPush-v4 none, supervisor {name}:"))  # fmt: skip
         if final > 0:
             ratio = successes[:, -1].mean() / final
-            assert f"{ratio:.3g} training successes per unsafe episode" in printed
+            assert f"{ratio:.3g} training successes per unsafe episode" in group_line
+        else:  # no unsafe episode: no measure to print
+            assert "training successes per unsafe episode" not in group_line
         success = np.array([[r["success_rate"] for r in m if r["kind"] == "eval"] for m in runs])
         drawn_success = numbers[name, "success_rate"]
         assert list(drawn_success) == [100, 200, 300]
