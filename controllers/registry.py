@@ -30,7 +30,7 @@ from types import MappingProxyType
 
 import gymnasium as gym
 
-from controllers import cartpole, fetch_guides, safety
+from controllers import cartpole, fetch_guides, fetch_speed, safety
 from controllers.protocols import GuideFn
 from controllers.safety import UnsafeFn
 
@@ -98,6 +98,10 @@ class TaskFamily:
     supervisor_estimator: str | None = None
     """The RoA estimator a supervised run uses when it names none: the best measured on
     this task. None: ``model`` for a task with a model, else ``risk``."""
+    speed_up: Callable[[gym.Env], None] | None = None
+    """Applied in place to every environment of the family once it is made, to step it
+    faster; it must leave every observation, reward and state as they were, to the bit
+    (the Fetch tasks resolve gymnasium-robotics' per-step name lookups once)."""
 
     def __post_init__(self) -> None:
         strays = [i for i in self.env_ids if family_of(i) != self.family]
@@ -143,6 +147,7 @@ BUILTIN_TASKS = (
         register_robotics,
         guide=fetch_guides.reach,
         unsafe=_fetch_unsafe(safety.REACH_WORKSPACE, moves_object=False),
+        speed_up=fetch_speed.address_fetch_lookups,
     ),
     TaskFamily(
         "FetchPush",
@@ -152,6 +157,7 @@ BUILTIN_TASKS = (
         guide_version=2,
         unsafe=_fetch_unsafe(safety.PUSH_WORKSPACE, moves_object=True),
         supervisor_estimator="risk",
+        speed_up=fetch_speed.address_fetch_lookups,
     ),
     TaskFamily(
         "FetchSlide",
@@ -161,6 +167,7 @@ BUILTIN_TASKS = (
         guide_version=2,
         unsafe=_fetch_unsafe(safety.SLIDE_WORKSPACE, moves_object=True),
         supervisor_estimator="risk",
+        speed_up=fetch_speed.address_fetch_lookups,
     ),
     TaskFamily(
         "FetchPickAndPlace",
@@ -170,6 +177,7 @@ BUILTIN_TASKS = (
         guide_version=3,
         unsafe=_fetch_unsafe(safety.PICK_AND_PLACE_WORKSPACE, moves_object=True),
         supervisor_estimator="risk",
+        speed_up=fetch_speed.address_fetch_lookups,
     ),
     # Its environment reports its own unsafe set (the pole down, the cart at the rail's end).
     TaskFamily(

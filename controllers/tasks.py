@@ -26,7 +26,13 @@ import gymnasium as gym
 import numpy as np
 
 from controllers.protocols import StepResult, TaskShape
-from controllers.registry import TaskModuleError, gym_id, make_known, unsafe_predicates
+from controllers.registry import (
+    TaskModuleError,
+    gym_id,
+    make_known,
+    task_family,
+    unsafe_predicates,
+)
 
 TEST_SET_SIZE = 100
 TEST_SET_BASE_SEED = 2_000_000_000
@@ -194,7 +200,8 @@ def _sparse_reward(task: GymTask) -> bool:
 def make_env(env_id: str, max_episode_steps: int | None = None) -> gym.Env:
     """``gym.make(env_id)`` with Shepherd's checks: a clear error for unknown ids.
 
-    ``max_episode_steps`` replaces the task's own time limit (None keeps it).
+    ``max_episode_steps`` replaces the task's own time limit (None keeps it). The task's
+    registry entry may make it step faster (``TaskFamily.speed_up``), never differently.
     """
     try:
         make_known(env_id)
@@ -211,6 +218,9 @@ def make_env(env_id: str, max_episode_steps: int | None = None) -> gym.Env:
     except Exception as exc:  # a registered id whose dependencies are missing, for example
         raise UnknownTaskError(f"task '{env_id}' could not be created: {exc}") from None
     _check_observation_space(env_id, env.observation_space)
+    entry = task_family(env_id)
+    if entry is not None and entry.speed_up is not None:
+        entry.speed_up(env)
     return env
 
 

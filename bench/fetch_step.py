@@ -1,0 +1,137 @@
+"""Collection on a Fetch task: gymnasium-robotics' own lookups against Shepherd's by address.
+
+The episode loop of training (``run_episode``, exploration noise on, a 400-300 actor of
+seeded random weights, as ``bench/transport.py`` uses) on one ``GymTask`` per side:
+
+- ``stock``: the environment as gymnasium-robotics makes it, every joint and site found
+  by name on every step;
+- ``address``: as ``GymTask`` makes it, the registry's ``speed_up``
+  (``controllers.fetch_speed``): the same reads at addresses resolved once.
+
+Both run the same episodes (the same reset seeds and noise), and first the observations
+of both are checked to be equal to the bit. Each side times ``--episodes`` episodes with
+``time.perf_counter`` (the process's CPU time beside it), the sides interleaved
+``--repeats`` times; the medians are reported, with ``mj_step``'s own share: a step
+cannot cost less than its physics.
+
+    python bench/fetch_step.py                       # FetchPush-v4, 40 episodes x 5
+    python bench/fetch_step.py --task FetchPickAndPlace-v4
+
+Its last line is ``address_vs_stock=X``: env steps/s by address over stock.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import statistics
+import time
+
+import numpy as np
+from tqdm import tqdm
+
+from agent.config import ExplorationConfig
+from agent.policy import PolicySnapshot
+from agent.rollout import episode_seeds, run_episode
+from controllers.tasks import GymTask
+
+
+def random_actor(task: GymTask, seed: int = 0) -> PolicySnapshot:
+    shape = task.info().shape
+    sizes = [shape.obs_dim + shape.goal_dim, 400, 300, shape.act_dim]
+    rng = np.random.default_rng(seed)
+    weights: list[np.ndarray] = []
+    for n_in, n_out in itertools.pairwise(sizes):
+        weights += [
+            (rng.standard_normal((n_in, n_out)) / np.sqrt(n_in)).astype(np.float32),
+            np.zeros(n_out, np.float32),
+        ]
+    ones = np.ones(shape.obs_dim, np.float32)
+    goal_ones = np.ones(shape.goal_dim, np.float32)
+    return PolicySnapshot(0, tuple(weights), 0 * ones, ones, 0 * goal_ones, goal_ones, 5.0)
+
+
+def stock_task(env_id: str) -> GymTask:
+    """A ``GymTask`` whose environment uses gymnasium-robotics' own methods again: the
+    instance attributes ``speed_up`` set are removed, so the class's methods show."""
+    task = GymTask(env_id)
+    fetch = task.env.unwrapped
+    for name in ("generate_mujoco_observations", "_step_callback"):
+        vars(fetch).pop(name, None)
+    return task
+
+
+def collect(task: GymTask, actor: PolicySnapshot, episodes: range) -> tuple[int, list]:
+    exploration = ExplorationConfig()
+    steps, finals = 0, []
+    for episode_id in episodes:
+        reset_seed, rng = episode_seeds(0, episode_id)
+        episode = run_episode(
+            task, actor, episode_id=episode_id, reset_seed=reset_seed,
+            exploration=exploration, rng=rng,
+        )  # fmt: skip
+        steps += len(episode.actions)
+        finals.append(episode.obs)
+    return steps, finals
+
+
+def physics_seconds(task: GymTask, actor: PolicySnapshot, episodes: range) -> tuple[int, float]:
+    """Env steps, and the seconds spent in the environment's ``_mujoco_step`` (its
+    ``n_substeps`` calls of ``mj_step``), over the same episodes the sides ran."""
+    fetch = task.env.unwrapped
+    stock_step = fetch._mujoco_step
+    spent = [0.0]
+
+    def timed(action: np.ndarray) -> None:
+        start = time.perf_counter()
+        stock_step(action)
+        spent[0] += time.perf_counter() - start
+
+    fetch._mujoco_step = timed
+    try:
+        steps, _ = collect(task, actor, episodes)
+    finally:
+        del fetch._mujoco_step
+    return steps, spent[0]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", default="FetchPush-v4")
+    parser.add_argument("--episodes", type=int, default=40)
+    parser.add_argument("--repeats", type=int, default=5)
+    args = parser.parse_args()
+
+    sides = {"stock": stock_task(args.task), "address": GymTask(args.task)}
+    actor = random_actor(sides["address"])
+    _, stock_obs = collect(sides["stock"], actor, range(3))
+    _, fast_obs = collect(sides["address"], actor, range(3))
+    if not all(np.array_equal(a, b) for a, b in zip(stock_obs, fast_obs, strict=True)):
+        raise SystemExit("the observations by address differ from the stock ones")
+    print("observations: identical to the bit over 3 episodes")
+
+    rates: dict[str, list[float]] = {name: [] for name in sides}
+    cpu: dict[str, list[float]] = {name: [] for name in sides}
+    with tqdm(total=args.repeats * len(sides), desc="timing", unit="side") as bar:
+        for repeat in range(args.repeats):
+            first = 3 + repeat * args.episodes
+            for name, task in sides.items():
+                wall, cpu0 = time.perf_counter(), time.process_time()
+                steps, _ = collect(task, actor, range(first, first + args.episodes))
+                rates[name].append(steps / (time.perf_counter() - wall))
+                cpu[name].append(1000 * (time.process_time() - cpu0) / steps)
+                bar.update()
+    steps, seconds = physics_seconds(sides["address"], actor, range(3, 3 + args.episodes))
+    physics = 1000 * seconds / steps
+    for name in sides:
+        print(
+            f"{name}: {statistics.median(rates[name]):.1f} env steps/s, "
+            f"{statistics.median(cpu[name]):.3f} CPU ms a step"
+        )
+    print(f"mj_step alone: {physics:.3f} ms a step")
+    ratio = statistics.median(rates["address"]) / statistics.median(rates["stock"])
+    print(f"address_vs_stock={ratio:.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,146 @@
+"""The Fetch environments' per-step name lookups done once, when the environment is made.
+
+gymnasium-robotics builds every Fetch observation by name: ``robot_get_obs`` looks up all
+fifteen robot joints by name on every step (twice: positions, then velocities) to keep
+the two finger joints, and every site is looked up again on every read. That is about a
+fifth of a Fetch step's time on this project's CPUs, as much as a third of what is not
+``mj_step`` itself. ``address_fetch_lookups`` swaps two methods of one environment for ones
+that read the same arrays at addresses resolved once: the observation and the finger
+reset of the tasks with a blocked gripper (Push, Slide, Reach).
+
+Nothing else changes: every value is computed by the same operations in the same order,
+so observations, rewards and states stay identical to the last bit. That is checked
+when the environment is made (the fast observation against the stock one, in the
+state the scene is made in); where it differs, as with a gymnasium-robotics that builds
+its observation otherwise, the environment keeps its own methods and a warning says so.
+"""
+
+from __future__ import annotations
+
+import types
+import warnings
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+
+def address_fetch_lookups(env: gym.Env) -> None:
+    """Give a MuJoCo Fetch environment lookups by address; any other env is left as it is."""
+    fetch: Any = env.unwrapped
+    if not _is_mujoco_fetch(fetch):
+        return
+    stock_obs = fetch.generate_mujoco_observations
+    stock_callback = fetch._step_callback
+    fetch.generate_mujoco_observations = types.MethodType(_observations_by_address(fetch), fetch)
+    fetch._step_callback = types.MethodType(_step_callback_by_address(fetch), fetch)
+    # The state gymnasium-robotics leaves after making the scene (its arm settled), so that
+    # no reset, and no draw from the environment's generator, is spent on the check.
+    if not _same(fetch.generate_mujoco_observations(), stock_obs()):
+        fetch.generate_mujoco_observations = stock_obs
+        fetch._step_callback = stock_callback
+        warnings.warn(
+            f"{type(fetch).__name__}: the observation by address differs from the "
+            "environment's own; keeping its own (slower) lookups",
+            stacklevel=2,
+        )
+
+
+def _is_mujoco_fetch(env: Any) -> bool:
+    try:
+        from gymnasium_robotics.envs.fetch.fetch_env import MujocoFetchEnv
+    except ImportError:
+        return False
+    return isinstance(env, MujocoFetchEnv)
+
+
+def _same(a: tuple[np.ndarray, ...], b: tuple[np.ndarray, ...]) -> bool:
+    return len(a) == len(b) and all(
+        x.shape == y.shape and x.dtype == y.dtype and np.array_equal(x, y)
+        for x, y in zip(a, b, strict=True)
+    )
+
+
+def _site(model: mujoco.MjModel, name: str) -> int:
+    return mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, name)
+
+
+def _finger_addresses(fetch: Any) -> tuple[np.ndarray, np.ndarray]:
+    """The qpos and qvel addresses of the last two robot joints: the fingers, which are all
+    of ``robot_get_obs`` that the observation keeps (``robot_qpos[-2:]``)."""
+    model = fetch.model
+    names = [n for n in fetch._model_names.joint_names if n.startswith("robot")]
+    ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in names[-2:]]
+    # One-dimensional joints, as the stock lookup asserts for a robot joint.
+    kinds = {int(model.jnt_type[i]) for i in ids}
+    if not kinds <= {int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)}:
+        raise ValueError("the Fetch finger joints are not hinge or slide joints")
+    return model.jnt_qposadr[ids].copy(), model.jnt_dofadr[ids].copy()
+
+
+def _observations_by_address(fetch: Any) -> Any:
+    """``MujocoFetchEnv.generate_mujoco_observations`` (gymnasium-robotics 1.4), reading by
+    address: the same operations in the same order."""
+    model = fetch.model
+    grip = _site(model, "robot0:grip")
+    obj = _site(model, "object0") if fetch.has_object else -1
+    qpos_at, qvel_at = _finger_addresses(fetch)
+    from gymnasium_robotics.utils import rotations
+
+    def velocity(self: Any, site: int, *, rotational: bool) -> np.ndarray:
+        # get_site_jacp / get_site_jacr, then ``@ qvel``: the stock get_site_xvel* reads.
+        jacobian = np.zeros((3, self.model.nv))
+        if rotational:
+            mujoco.mj_jacSite(self.model, self.data, None, jacobian, site)
+        else:
+            mujoco.mj_jacSite(self.model, self.data, jacobian, None, site)
+        return jacobian @ self.data.qvel
+
+    def generate(self: Any) -> tuple[np.ndarray, ...]:
+        data = self.data
+        grip_pos = data.site_xpos[grip]
+        dt = self.n_substeps * self.model.opt.timestep
+        grip_velp = velocity(self, grip, rotational=False) * dt
+        if self.has_object:
+            object_pos = data.site_xpos[obj]
+            object_rot = rotations.mat2euler(data.site_xmat[obj].reshape(3, 3))
+            object_velp = velocity(self, obj, rotational=False) * dt
+            object_velr = velocity(self, obj, rotational=True) * dt
+            object_rel_pos = object_pos - grip_pos
+            object_velp -= grip_velp
+        else:
+            object_pos = object_rot = object_velp = object_velr = object_rel_pos = np.zeros(0)
+        gripper_state = data.qpos[qpos_at]
+        gripper_vel = data.qvel[qvel_at] * dt
+        return (
+            grip_pos,
+            object_pos,
+            object_rel_pos,
+            gripper_state,
+            object_rot,
+            object_velp,
+            object_velr,
+            grip_velp,
+            gripper_vel,
+        )
+
+    return generate
+
+
+def _step_callback_by_address(fetch: Any) -> Any:
+    """``MujocoFetchEnv._step_callback``: with a blocked gripper, both fingers back to 0
+    after every step, then ``mj_forward``."""
+    model = fetch.model
+    fingers = ("robot0:l_gripper_finger_joint", "robot0:r_gripper_finger_joint")
+    ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in fingers]
+    if min(ids) < 0:
+        raise ValueError("the Fetch model has no finger joints")
+    qpos_at = model.jnt_qposadr[ids].copy()
+
+    def step_callback(self: Any) -> None:
+        if self.block_gripper:
+            self.data.qpos[qpos_at] = 0.0
+            mujoco.mj_forward(self.model, self.data)
+
+    return step_callback
