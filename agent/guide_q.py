@@ -50,7 +50,7 @@ class GuideQ:
         """``Q^G(s, a)`` (first head), batched over any leading dims."""
         with torch.no_grad():
             x = torch.cat([self.inputs(obs, goal), torch.from_numpy(action)], dim=-1)
-            return self.critic.q1(x.reshape(-1, x.shape[-1])).reshape(action.shape[:-1])
+            return self.critic.q1_inference(x.reshape(-1, x.shape[-1])).reshape(action.shape[:-1])
 
     def state_dict(self) -> dict:
         return {

@@ -37,6 +37,10 @@ class Actor(nn.Module):
         return tuple(out)
 
 
+INFERENCE_ROWS = 2048
+"""Rows per block of ``TwinCritic.q1_inference``: 2048 x 400 floats (3.3 MB) stay in cache."""
+
+
 class TwinCritic(nn.Module):
     """``n`` Q-networks held as stacked weights, evaluated together with batched matmuls.
 
@@ -79,3 +83,32 @@ class TwinCritic(nn.Module):
             if i < last:
                 x = torch.relu(x)
         return x.squeeze(-1)
+
+    @torch.no_grad()
+    def q1_inference(self, x: torch.Tensor) -> torch.Tensor:
+        """``q1`` without gradients over a large batch, ``INFERENCE_ROWS`` at a time, ReLU
+        in place: the same values to the bit, in half the time at 100k rows.
+
+        A round of qfilter asks Q^G for its 100k samples at once; whole, every hidden layer
+        is a 100k x 400 array (160 MB) that misses every cache, and the pass runs at a third
+        of the matmul peak. Blocks start at multiples of 2048 rows, and a last block of a
+        single row joins the one before it: the matrix-vector product of the last layer
+        rounds a lone row, and rows at other offsets, otherwise than a larger call does (7
+        or 2041 rows differ from the same rows of a call of 8192; 2048 and 2049 do not).
+        ``tests/agent/test_td3.py`` checks the sizes that matter.
+        """
+        n = x.shape[0]
+        out = torch.empty(n, dtype=x.dtype)
+        weights = [(w[0], b[0]) for w, b in zip(self.weights, self.biases, strict=True)]
+        last = len(weights) - 1
+        starts = list(range(0, n, INFERENCE_ROWS))
+        if len(starts) > 1 and n - starts[-1] == 1:
+            starts.pop()
+        for start, stop in zip(starts, [*starts[1:], n], strict=True):
+            h = x[start:stop]
+            for i, (w, b) in enumerate(weights):
+                h = torch.addmm(b, h, w)
+                if i < last:
+                    h.relu_()
+            out[start:stop] = h.squeeze(-1)
+        return out

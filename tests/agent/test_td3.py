@@ -164,6 +164,19 @@ def test_twin_critic_equals_two_separate_mlps():
     torch.testing.assert_close(critic.q1(x), ref[0](x).squeeze(-1))
 
 
+def test_q1_inference_in_blocks_is_q1_to_the_bit():
+    torch.manual_seed(3)
+    critic = TwinCritic(32, (400, 300))  # the paper's sizes, as Q^G has them
+    # One block, a ragged last block, a last row that joins the block before it (alone
+    # it rounds otherwise), and qfilter's round of 100k samples.
+    for n in (1, 700, 5000, 2049, 4097, 100_000):
+        x = torch.randn(n, 32)
+        whole = critic.q1(x).detach()
+        blocks = critic.q1_inference(x)
+        assert torch.equal(blocks, whole), n
+        assert blocks.requires_grad is False
+
+
 def test_one_update_moves_critics_by_adam_first_step_and_delays_the_actor():
     torch.manual_seed(2)
     cfg = TD3Config(hidden=(16, 16), policy_delay=2, tau=0.1, critic_lr=1e-3, actor_lr=1e-3)
