@@ -76,22 +76,30 @@ class Learner:
             self.goal_norm.update(episode.desired_goal)
             self.goal_norm.update(episode.achieved_goal)
 
-    def to_tensors(self, batch: Batch) -> TensorBatch:
+    def to_tensors(self, batch: Batch, actor_steps: np.ndarray | None = None) -> TensorBatch:
         """Normalise and concatenate a (possibly stacked) batch into network inputs; with a
-        guide, add its action for every sample under the sample's (relabelled) goal."""
+        guide, add its action for every sample under the sample's (relabelled) goal.
+
+        ``actor_steps`` (``[n]`` bools, for a stacked batch of ``n`` minibatches) names the
+        minibatches whose update has an actor step. The guide's actions and Q^G's values
+        are read in the actor step only (the BC term is the actor's), so they are computed
+        for those alone and left zero elsewhere: with TD3's policy delay of 2, half the
+        round's guide actions and Q^G passes, for the same updates.
+        """
         obs = self.obs_norm.normalize(batch.obs)
         goal = self.goal_norm.normalize(batch.goal)
         next_obs = self.obs_norm.normalize(batch.next_obs)
         guide_action = q_guide = None
         if self.guide is not None:
-            flat = self.guide.act(
-                batch.obs.reshape(-1, batch.obs.shape[-1]),
-                batch.goal.reshape(-1, batch.goal.shape[-1]),
-            )
-            actions = np.ascontiguousarray(flat, np.float32).reshape(*batch.action.shape)
+            chosen = slice(None) if actor_steps is None else actor_steps
+            s, g = batch.obs[chosen], batch.goal[chosen]
+            flat = self.guide.act(s.reshape(-1, s.shape[-1]), g.reshape(-1, g.shape[-1]))
+            actions = np.zeros(batch.action.shape, np.float32)
+            actions[chosen] = np.asarray(flat, np.float32).reshape(*s.shape[:-1], -1)
             guide_action = torch.from_numpy(actions)
             if self.guide_q is not None:
-                q_guide = self.guide_q.q(batch.obs, batch.goal, actions)
+                q_guide = torch.zeros(batch.action.shape[:-1])
+                q_guide[chosen] = self.guide_q.q(s, g, actions[chosen])
         return TensorBatch(
             x=torch.from_numpy(np.concatenate([obs, goal], axis=-1)),
             action=torch.from_numpy(batch.action),
@@ -107,8 +115,12 @@ class Learner:
         if gradient_steps == 0:
             return {}
         weight = self.bc_filter.bc_weight(self.cfg.guidance, env_steps)
+        # Which of the round's updates step the actor too (TD3's counter, as it will run).
+        delay = self.cfg.td3.policy_delay
+        actor_steps = (self.td3.updates + np.arange(1, gradient_steps + 1)) % delay == 0
         stacked = self.to_tensors(
-            self.buffer.sample(self.cfg.td3.batch_size, self.rng, n_batches=gradient_steps)
+            self.buffer.sample(self.cfg.td3.batch_size, self.rng, n_batches=gradient_steps),
+            actor_steps,
         )
         sums = self.td3.update_stacked(stacked, weight, self.bc_filter)
         self.version += 1

@@ -137,6 +137,53 @@ def test_guide_action_is_recomputed_under_the_relabelled_goal():
     assert not np.allclose(tensors.guide_action.numpy()[0][relabelled], stale[relabelled])
 
 
+def reach_learner(method: str) -> Learner:
+    """A learner on FetchReach's shapes with 30 steps of hand-built episodes in its buffer."""
+    learner = Learner(tiny_config(method=method), GymTask("FetchReach-v4").info().shape,
+                      resolve_guide("FetchReach-v4"))  # fmt: skip
+    rng = np.random.default_rng(1)
+    for i in range(3):
+        e = make_episode(i, steps=10, goal_dim=2)
+        learner.add_episodes([type(e)(
+            episode_id=i, policy_version=0, obs=rng.normal(size=(11, 10)).astype(np.float32),
+            achieved_goal=np.pad(e.achieved_goal, ((0, 0), (0, 1))).astype(np.float32),
+            desired_goal=np.pad(e.desired_goal, ((0, 0), (0, 1))).astype(np.float32),
+            actions=rng.uniform(-1, 1, (10, 4)).astype(np.float32), rewards=e.rewards,
+            terminated=False, success=0.0,
+        )])  # fmt: skip
+    return learner
+
+
+def test_guide_actions_are_computed_for_the_actor_steps_minibatches_alone():
+    learner = reach_learner("naive")
+    batch = learner.buffer.sample(16, np.random.default_rng(0), n_batches=4)
+    actor_steps = np.array([False, True, False, True])
+    every = learner.to_tensors(batch).guide_action
+    chosen = learner.to_tensors(batch, actor_steps).guide_action
+    assert every is not None and chosen is not None
+    torch.testing.assert_close(chosen[actor_steps], every[actor_steps], rtol=0, atol=0)
+    assert torch.count_nonzero(chosen[~actor_steps]) == 0
+    assert torch.count_nonzero(every[~actor_steps]) > 0
+
+
+def test_a_round_trains_the_same_whether_or_not_critic_only_steps_get_guide_actions():
+    """The BC term is the actor's: guide actions on the critic-only steps are never read."""
+    trained = []
+    for skip in (True, False):
+        learner = reach_learner("naive")
+        if not skip:
+            full = learner.to_tensors
+            learner.to_tensors = lambda batch, _actor_steps=None, full=full: full(batch)
+        metrics = learner.train(7)  # odd, so the next round starts on the other parity
+        metrics2 = learner.train(6)
+        trained.append((metrics, metrics2, learner.td3.actor.state_dict()))
+    (m_a, m2_a, actor_a), (m_b, m2_b, actor_b) = trained
+    assert m_a == m_b and m2_a == m2_b
+    assert "qfilter_fraction" in m_a
+    for name, value in actor_a.items():
+        torch.testing.assert_close(value, actor_b[name], rtol=0, atol=0)
+
+
 def test_method_none_ignores_a_guide_and_guided_methods_need_one():
     shape = GymTask("FetchReach-v4").info().shape
     assert Learner(tiny_config(), shape, resolve_guide("FetchReach-v4")).guide is None
