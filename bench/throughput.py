@@ -39,9 +39,11 @@ and ``overlap_vs_sync=W`` (the overlapped env-step rate over the synchronous lea
 gradient-step rate: 1 means collection is fully hidden behind training). Above them:
 ``guidance_overhead=Z``, qfilter's training-round time over none's minus 1 (the median of
 the long runs' per-round ``train_seconds``, the learner's own clock around a round's
-sampling, guide actions, Q^G and updates), and ``compiled_vs_sync=V`` and
-``peak_fraction_compiled=P`` for the compiled update. Needs ``pip install -e ".[bench]"``
-(stable-baselines3).
+sampling, guide actions, Q^G and updates; two processes, so it moves by the 5-10% that one
+process's update speed differs from another's here), ``guidance_work=G`` (the guide's
+actions and Q^G of a round, timed alone in qfilter's process, over its round time), and
+``compiled_vs_sync=V`` and ``peak_fraction_compiled=P`` for the compiled update. Needs
+``pip install -e ".[bench]"`` (stable-baselines3).
 """
 
 from __future__ import annotations
@@ -131,14 +133,50 @@ def run_shepherd(
             grad = gradient_step_rate(trainer.learner)
             rounds = [r["train_seconds"] for r in trainer.run.read_metrics()
                       if r["kind"] == "train" and r["gradient_steps"] > 0]  # fmt: skip
+            guidance = guidance_seconds(trainer.learner)
         finally:
             trainer.close()
-    return {
+    result = {
         "env_steps": steps,
         "seconds": seconds,
         "grad_steps_per_s": grad,
         "train_round_s": statistics.median(rounds) if rounds else float("nan"),
     }
+    if guidance is not None:
+        result["guidance_round_s"] = guidance
+    return result
+
+
+def guidance_seconds(learner, steps: int = 1000, repeats: int = 5) -> float | None:
+    """A round's guidance work alone, in this process: building the round's tensors with
+    the guide's actions and Q^G's values (for the actor steps' minibatches, as a round
+    does) less building them without; the median of ``repeats``. None without a guide.
+
+    The round-against-round ``guidance_overhead`` compares two processes, and on this
+    machine one process's updates run up to 10% faster than another's for no reason of
+    the method's; this figure does not depend on that."""
+    import numpy as np
+
+    if learner.guide is None:
+        return None
+    rng = np.random.default_rng(0)
+    actor_steps = np.arange(1, steps + 1) % learner.cfg.td3.policy_delay == 0
+    guide, guide_q = learner.guide, learner.guide_q
+    spent = []
+    for _ in range(repeats):
+        batch = learner.buffer.sample(100, rng, n_batches=steps)
+        started = time.perf_counter()
+        learner.to_tensors(batch, actor_steps)
+        guided = time.perf_counter() - started
+        learner.guide, learner.guide_q = None, None
+        try:
+            started = time.perf_counter()
+            learner.to_tensors(batch, actor_steps)
+            plain = time.perf_counter() - started
+        finally:
+            learner.guide, learner.guide_q = guide, guide_q
+        spent.append(guided - plain)
+    return statistics.median(spent)
 
 
 def gradient_step_rate(learner, steps: int = 1000) -> float:
@@ -184,7 +222,7 @@ def measure(which: str, short: int, long: int, seed: int) -> dict:
     """Env steps per second over the span between a short and a long run."""
     a, b = child(which, short, seed), child(which, long, seed)
     result = {"env_steps_per_s": (long - short) / (b["seconds"] - a["seconds"])}
-    for key in ("grad_steps_per_s", "train_round_s"):
+    for key in ("grad_steps_per_s", "train_round_s", "guidance_round_s"):
         if key in b:
             result[key] = b[key]
     return result
@@ -211,6 +249,11 @@ def report(rates: dict[str, dict], peak: float, flops: float) -> None:
     print(f"training round (median, learner's clock): none {per_round['shepherd']:.2f} s, "
           f"qfilter {per_round['shepherd_qfilter']:.2f} s")  # fmt: skip
     print(f"guidance_overhead={per_round['shepherd_qfilter'] / per_round['shepherd'] - 1.0:.3f}")
+    work = field("shepherd_qfilter", "guidance_round_s")
+    print(
+        f"guidance_work={work / per_round['shepherd_qfilter']:.3f}  "
+        f"({work:.3f} s of qfilter's round: the guide's actions and Q^G, in one process)"
+    )
     print(f"compiled_vs_sync={rate('shepherd_compiled') / rate('shepherd'):.2f}")
     compiled_grad = field("shepherd_compiled", "grad_steps_per_s")
     print(f"peak_fraction_compiled={compiled_grad * flops / 1e9 / peak:.2f}")
