@@ -58,6 +58,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from tqdm import tqdm
+
 TASK = "FetchPush-v4"
 CONFIGS = (
     "sb3",
@@ -218,9 +220,16 @@ def child(which: str, steps: int, seed: int) -> dict:
     return json.loads(lines[-1].removeprefix("RESULT "))
 
 
-def measure(which: str, short: int, long: int, seed: int) -> dict:
+def measure(which: str, short: int, long: int, seed: int, bar: tqdm | None = None) -> dict:
     """Env steps per second over the span between a short and a long run."""
-    a, b = child(which, short, seed), child(which, long, seed)
+    results = []
+    for steps in (short, long):
+        if bar is not None:
+            bar.set_postfix_str(f"{which}, {steps} env steps")
+        results.append(child(which, steps, seed))
+        if bar is not None:
+            bar.update()
+    a, b = results
     result = {"env_steps_per_s": (long - short) / (b["seconds"] - a["seconds"])}
     for key in ("grad_steps_per_s", "train_round_s", "guidance_round_s"):
         if key in b:
@@ -291,9 +300,11 @@ def main() -> None:
           f"step = {flops / 1e9:.3f} GFLOP; this CPU's fp32 peak at 1 thread "
           f"{peak:.1f} GFLOP/s (2048^2 matmul)", flush=True)  # fmt: skip
     runs: dict[str, list[dict]] = {c: [] for c in configs}
-    for _ in range(args.repeats):  # interleaved, so drift in the machine's load hits all alike
-        for which in configs:
-            runs[which].append(measure(which, args.short, args.long, args.seed))
+    # On stderr, so the printed figures stay as they are.
+    with tqdm(total=2 * args.repeats * len(configs), desc="training runs", unit="run") as bar:
+        for _ in range(args.repeats):  # interleaved: drift in the machine's load hits all alike
+            for which in configs:
+                runs[which].append(measure(which, args.short, args.long, args.seed, bar))
     rates = {
         which: {k: statistics.median(r[k] for r in rs) for k in rs[0]} for which, rs in runs.items()
     }
