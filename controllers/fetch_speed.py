@@ -3,7 +3,7 @@
 gymnasium-robotics builds every Fetch observation by name: ``robot_get_obs`` looks up all
 fifteen robot joints by name on every step (twice: positions, then velocities) to keep
 the two finger joints, and every site is looked up again on every read. That is about a
-fifth of a Fetch step's time on this project's CPUs, as much as a third of what is not
+fifth of a Fetch step's time on this project's CPUs, nearly half of what is not
 ``mj_step`` itself. ``address_fetch_lookups`` swaps two methods of one environment for ones
 that read the same arrays at addresses resolved once: the observation and the finger
 reset of the tasks with a blocked gripper (Push, Slide, Reach).
@@ -12,7 +12,8 @@ Nothing else changes: every value is computed by the same operations in the same
 so observations, rewards and states stay identical to the last bit. That is checked
 when the environment is made (the fast observation against the stock one, in the
 state the scene is made in); where it differs, as with a gymnasium-robotics that builds
-its observation otherwise, the environment keeps its own methods and a warning says so.
+its observation otherwise, or names its joints and sites otherwise, the environment
+keeps its own methods and a warning says so.
 """
 
 from __future__ import annotations
@@ -33,18 +34,24 @@ def address_fetch_lookups(env: gym.Env) -> None:
         return
     stock_obs = fetch.generate_mujoco_observations
     stock_callback = fetch._step_callback
-    fetch.generate_mujoco_observations = types.MethodType(_observations_by_address(fetch), fetch)
-    fetch._step_callback = types.MethodType(_step_callback_by_address(fetch), fetch)
+    try:
+        fast_obs = _observations_by_address(fetch)
+        fast_callback = _step_callback_by_address(fetch)
+    except (ValueError, AttributeError) as exc:  # a model or env laid out otherwise
+        _keep_stock(fetch, str(exc))
+        return
+    fetch.generate_mujoco_observations = types.MethodType(fast_obs, fetch)
+    fetch._step_callback = types.MethodType(fast_callback, fetch)
     # The state gymnasium-robotics leaves after making the scene (its arm settled), so that
     # no reset, and no draw from the environment's generator, is spent on the check.
     if not _same(fetch.generate_mujoco_observations(), stock_obs()):
         fetch.generate_mujoco_observations = stock_obs
         fetch._step_callback = stock_callback
-        warnings.warn(
-            f"{type(fetch).__name__}: the observation by address differs from the "
-            "environment's own; keeping its own (slower) lookups",
-            stacklevel=2,
-        )
+        _keep_stock(fetch, "the observation by address differs from the environment's own")
+
+
+def _keep_stock(fetch: Any, why: str) -> None:
+    warnings.warn(f"{type(fetch).__name__}: {why}; keeping its own (slower) lookups", stacklevel=3)
 
 
 def _is_mujoco_fetch(env: Any) -> bool:
@@ -63,7 +70,10 @@ def _same(a: tuple[np.ndarray, ...], b: tuple[np.ndarray, ...]) -> bool:
 
 
 def _site(model: mujoco.MjModel, name: str) -> int:
-    return mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, name)
+    site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, name)
+    if site < 0:
+        raise ValueError(f"the model has no site '{name}'")
+    return site
 
 
 def _finger_addresses(fetch: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -72,6 +82,8 @@ def _finger_addresses(fetch: Any) -> tuple[np.ndarray, np.ndarray]:
     model = fetch.model
     names = [n for n in fetch._model_names.joint_names if n.startswith("robot")]
     ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in names[-2:]]
+    if len(ids) != 2:
+        raise ValueError("the model has fewer than two robot joints")
     # One-dimensional joints, as the stock lookup asserts for a robot joint.
     kinds = {int(model.jnt_type[i]) for i in ids}
     if not kinds <= {int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)}:

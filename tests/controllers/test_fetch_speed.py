@@ -62,6 +62,17 @@ def test_an_environment_with_its_own_observation_keeps_it() -> None:
     assert fetch._step_callback.__name__ == "_step_callback"
 
 
+def test_an_environment_laid_out_otherwise_keeps_its_own_lookups() -> None:
+    env = _stock("FetchPush-v4")
+    fetch = env.unwrapped
+    # Joint names that have no robot joint: the finger addresses cannot be found.
+    fetch._model_names = type("Names", (), {"joint_names": ("object0:joint",)})()
+    with pytest.warns(UserWarning, match="fewer than two robot joints"):
+        fetch_speed.address_fetch_lookups(env)
+    assert "generate_mujoco_observations" not in vars(fetch)
+    assert "_step_callback" not in vars(fetch)
+
+
 def test_other_environments_are_left_as_they_are() -> None:
     env = make_env("Pendulum-v1")
     before = dict(vars(env.unwrapped))
