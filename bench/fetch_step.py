@@ -33,7 +33,7 @@ from tqdm import tqdm
 from agent.config import ExplorationConfig
 from agent.policy import PolicySnapshot
 from agent.rollout import episode_seeds, run_episode
-from controllers.tasks import GymTask
+from controllers.tasks import GymTask, UnknownTaskError
 
 
 def random_actor(task: GymTask, seed: int = 0) -> PolicySnapshot:
@@ -102,7 +102,12 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
 
-    sides = {"stock": stock_task(args.task), "address": GymTask(args.task)}
+    try:
+        sides = {"stock": stock_task(args.task), "address": GymTask(args.task)}
+    except UnknownTaskError as exc:
+        raise SystemExit(str(exc)) from None
+    if "generate_mujoco_observations" not in vars(sides["address"].env.unwrapped):
+        raise SystemExit(f"{args.task} is not a MuJoCo Fetch task: it has no lookups to time")
     actor = random_actor(sides["address"])
     _, stock_obs = collect(sides["stock"], actor, range(3))
     _, fast_obs = collect(sides["address"], actor, range(3))
