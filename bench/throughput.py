@@ -41,7 +41,9 @@ gradient-step rate: 1 means collection is fully hidden behind training). Above t
 the long runs' per-round ``train_seconds``, the learner's own clock around a round's
 sampling, guide actions, Q^G and updates; two processes, so it moves by the 5-10% that one
 process's update speed differs from another's here), ``guidance_work=G`` (the guide's
-actions and Q^G of a round, timed alone in qfilter's process, over its round time), and
+actions and Q^G of a round, timed alone in qfilter's process, over its round time),
+``guidance_overhead_in_process=I`` (qfilter's whole round, BC term included, over the same
+learner's round without guidance, alternated in qfilter's process), and
 ``compiled_vs_sync=V`` and ``peak_fraction_compiled=P`` for the compiled update. Needs
 ``pip install -e ".[bench]"`` (stable-baselines3).
 """
@@ -136,6 +138,7 @@ def run_shepherd(
             rounds = [r["train_seconds"] for r in trainer.run.read_metrics()
                       if r["kind"] == "train" and r["gradient_steps"] > 0]  # fmt: skip
             guidance = guidance_seconds(trainer.learner)
+            in_process = guided_round_ratio(trainer.learner, trainer.counters.env_steps)
         finally:
             trainer.close()
     result = {
@@ -146,7 +149,33 @@ def run_shepherd(
     }
     if guidance is not None:
         result["guidance_round_s"] = guidance
+    if in_process is not None:
+        result["guided_round_ratio"] = in_process
     return result
+
+
+def guided_round_ratio(learner, env_steps: int, steps: int = 1000, repeats: int = 3):
+    """A whole training round of this learner with its guidance (the guide's actions, Q^G,
+    the BC term in the actor's update) over the same learner's round without any (TD3
+    alone), alternated ``repeats`` times in this process; the ratio of the medians. None
+    without a guide. The round against round of ``guidance_overhead`` without the variance
+    between two processes; it trains the learner on, after the timed run."""
+    if learner.guide is None:
+        return None
+    guide, guide_q = learner.guide, learner.guide_q
+    guided, plain = [], []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        learner.train(steps, env_steps)
+        guided.append(time.perf_counter() - started)
+        learner.guide, learner.guide_q = None, None  # no guide action: no BC term either
+        try:
+            started = time.perf_counter()
+            learner.train(steps, env_steps)
+            plain.append(time.perf_counter() - started)
+        finally:
+            learner.guide, learner.guide_q = guide, guide_q
+    return statistics.median(guided) / statistics.median(plain)
 
 
 def guidance_seconds(learner, steps: int = 1000, repeats: int = 5) -> float | None:
@@ -231,7 +260,7 @@ def measure(which: str, short: int, long: int, seed: int, bar: tqdm | None = Non
             bar.update()
     a, b = results
     result = {"env_steps_per_s": (long - short) / (b["seconds"] - a["seconds"])}
-    for key in ("grad_steps_per_s", "train_round_s", "guidance_round_s"):
+    for key in ("grad_steps_per_s", "train_round_s", "guidance_round_s", "guided_round_ratio"):
         if key in b:
             result[key] = b[key]
     return result
@@ -263,6 +292,9 @@ def report(rates: dict[str, dict], peak: float, flops: float) -> None:
         f"guidance_work={work / per_round['shepherd_qfilter']:.3f}  "
         f"({work:.3f} s of qfilter's round: the guide's actions and Q^G, in one process)"
     )
+    in_process = field("shepherd_qfilter", "guided_round_ratio") - 1.0
+    print(f"guidance_overhead_in_process={in_process:.3f}  (qfilter's round over the same "
+          "learner's round without guidance, alternated in one process)")  # fmt: skip
     print(f"compiled_vs_sync={rate('shepherd_compiled') / rate('shepherd'):.2f}")
     compiled_grad = field("shepherd_compiled", "grad_steps_per_s")
     print(f"peak_fraction_compiled={compiled_grad * flops / 1e9 / peak:.2f}")
