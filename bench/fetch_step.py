@@ -23,32 +23,17 @@ Its last line is ``address_vs_stock=X``: env steps/s by address over stock.
 from __future__ import annotations
 
 import argparse
-import itertools
 import statistics
 import time
 
 import numpy as np
 from tqdm import tqdm
+from transport import random_policy
 
 from agent.config import ExplorationConfig
 from agent.policy import PolicySnapshot
-from agent.rollout import episode_seeds, run_episode
 from controllers.tasks import GymTask, UnknownTaskError
-
-
-def random_actor(task: GymTask, seed: int = 0) -> PolicySnapshot:
-    shape = task.info().shape
-    sizes = [shape.obs_dim + shape.goal_dim, 400, 300, shape.act_dim]
-    rng = np.random.default_rng(seed)
-    weights: list[np.ndarray] = []
-    for n_in, n_out in itertools.pairwise(sizes):
-        weights += [
-            (rng.standard_normal((n_in, n_out)) / np.sqrt(n_in)).astype(np.float32),
-            np.zeros(n_out, np.float32),
-        ]
-    ones = np.ones(shape.obs_dim, np.float32)
-    goal_ones = np.ones(shape.goal_dim, np.float32)
-    return PolicySnapshot(0, tuple(weights), 0 * ones, ones, 0 * goal_ones, goal_ones, 5.0)
+from service.jobs.collection import LocalCollector
 
 
 def stock_task(env_id: str) -> GymTask:
@@ -62,17 +47,11 @@ def stock_task(env_id: str) -> GymTask:
 
 
 def collect(task: GymTask, actor: PolicySnapshot, episodes: range) -> tuple[int, list]:
-    exploration = ExplorationConfig()
-    steps, finals = 0, []
-    for episode_id in episodes:
-        reset_seed, rng = episode_seeds(0, episode_id)
-        episode = run_episode(
-            task, actor, episode_id=episode_id, reset_seed=reset_seed,
-            exploration=exploration, rng=rng,
-        )  # fmt: skip
-        steps += len(episode.actions)
-        finals.append(episode.obs)
-    return steps, finals
+    """Training's collection (``LocalCollector``, exploration noise on) of ``episodes``:
+    env steps, and each episode's observations."""
+    steps = len(episodes) * task.info().max_episode_steps
+    done = LocalCollector(task, 0, ExplorationConfig()).collect(actor, episodes.start, steps)
+    return sum(len(e.actions) for e in done), [e.obs for e in done]
 
 
 def physics_seconds(task: GymTask, actor: PolicySnapshot, episodes: range) -> tuple[int, float]:
@@ -108,7 +87,8 @@ def main() -> None:
         raise SystemExit(str(exc)) from None
     if "generate_mujoco_observations" not in vars(sides["address"].env.unwrapped):
         raise SystemExit(f"{args.task} is not a MuJoCo Fetch task: it has no lookups to time")
-    actor = random_actor(sides["address"])
+    shape = sides["address"].info().shape
+    actor = random_policy(shape.obs_dim, shape.goal_dim, shape.act_dim)
     _, stock_obs = collect(sides["stock"], actor, range(3))
     _, fast_obs = collect(sides["address"], actor, range(3))
     if not all(np.array_equal(a, b) for a, b in zip(stock_obs, fast_obs, strict=True)):
