@@ -51,6 +51,7 @@ learner's round without guidance, alternated in qfilter's process), and
 from __future__ import annotations
 
 import argparse
+import contextlib
 import itertools
 import json
 import statistics
@@ -154,6 +155,17 @@ def run_shepherd(
     return result
 
 
+@contextlib.contextmanager
+def unguided(learner):
+    """The learner without its guide and Q^G for the block: TD3 alone."""
+    guide, guide_q = learner.guide, learner.guide_q
+    learner.guide, learner.guide_q = None, None
+    try:
+        yield
+    finally:
+        learner.guide, learner.guide_q = guide, guide_q
+
+
 def guided_round_ratio(learner, env_steps: int, steps: int = 1000, repeats: int = 3):
     """A whole training round of this learner with its guidance (the guide's actions, Q^G,
     the BC term in the actor's update) over the same learner's round without any (TD3
@@ -162,19 +174,15 @@ def guided_round_ratio(learner, env_steps: int, steps: int = 1000, repeats: int 
     between two processes; it trains the learner on, after the timed run."""
     if learner.guide is None:
         return None
-    guide, guide_q = learner.guide, learner.guide_q
     guided, plain = [], []
     for _ in range(repeats):
         started = time.perf_counter()
         learner.train(steps, env_steps)
         guided.append(time.perf_counter() - started)
-        learner.guide, learner.guide_q = None, None  # no guide action: no BC term either
-        try:
+        with unguided(learner):  # no guide action: no BC term either
             started = time.perf_counter()
             learner.train(steps, env_steps)
             plain.append(time.perf_counter() - started)
-        finally:
-            learner.guide, learner.guide_q = guide, guide_q
     return statistics.median(guided) / statistics.median(plain)
 
 
@@ -192,20 +200,16 @@ def guidance_seconds(learner, steps: int = 1000, repeats: int = 5) -> float | No
         return None
     rng = np.random.default_rng(0)
     actor_steps = np.arange(1, steps + 1) % learner.cfg.td3.policy_delay == 0
-    guide, guide_q = learner.guide, learner.guide_q
     spent = []
     for _ in range(repeats):
         batch = learner.buffer.sample(100, rng, n_batches=steps)
         started = time.perf_counter()
         learner.to_tensors(batch, actor_steps)
         guided = time.perf_counter() - started
-        learner.guide, learner.guide_q = None, None
-        try:
+        with unguided(learner):
             started = time.perf_counter()
             learner.to_tensors(batch, actor_steps)
             plain = time.perf_counter() - started
-        finally:
-            learner.guide, learner.guide_q = guide, guide_q
         spent.append(guided - plain)
     return statistics.median(spent)
 
