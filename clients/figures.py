@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from agent.run_dir import RunDirectory
+from clients.seed_tables import write_seed_tables
 from service.jobs.experiment import Cell, GridSpec, ablation_of, guide_success_by_point, variants
 
 METRICS = {
@@ -409,6 +410,8 @@ def render(spec: GridSpec, cells: list[Cell], out: Path) -> list[str]:
     if (png := figure2(series, figures / "figure2.png")) is not None:
         csv_path = write_csv(ablations, figures / "figure2.csv", "2")
         lines.append(f"figure 2: {png} ({csv_path})")
+    if (tables := write_seed_tables(cells, figures / "seeds.md")) is not None:
+        lines.append(f"per-seed tables: {tables}")
     if spec.sweep_key is not None:
         points = sweep_points(cells)
         if points:

@@ -73,8 +73,11 @@ def test_grid_runs_every_cell_and_draws_figures_1_and_2(tmp_path, capsys):
     assert (
         spec["variants"] == ["none", "linear", "qfilter", "qfilter-nobc"] and spec["steps"] == 200
     )
+    tables = (out / "figures" / "seeds.md").read_text()
+    assert tables.startswith("## FetchReach-v4") and "| qfilter-nobc | 1 | " in tables
     printed = capsys.readouterr().out
     assert "FetchReach-v4 qfilter: 2 seed(s), success" in printed
+    assert f"per-seed tables: {out / 'figures' / 'seeds.md'}" in printed
 
 
 def test_rerun_skips_complete_cells_and_resumes_a_larger_budget(tmp_path, capsys):
