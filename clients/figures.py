@@ -19,8 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from agent.run_dir import RunDirectory
-from clients.seed_tables import write_seed_tables
+from clients.seed_tables import Rows, read_rows, success_by_step, write_seed_tables
 from service.jobs.experiment import Cell, GridSpec, ablation_of, guide_success_by_point, variants
 
 METRICS = {
@@ -55,11 +54,7 @@ def _bin_width(cell: Cell) -> int:
 def _per_seed(cell: Cell, rows: list[dict[str, Any]], metric: str) -> dict[int, float]:
     """The cell's metric by env step: evaluations as they are, training rows binned."""
     if metric == "success_rate":
-        return {
-            int(r["env_steps"]): float(r["success_rate"])
-            for r in rows
-            if r.get("kind") == "eval" and r.get("success_rate") is not None
-        }
+        return success_by_step(rows)
     width = _bin_width(cell)
     bins: dict[int, list[float]] = defaultdict(list)
     for r in rows:
@@ -68,17 +63,17 @@ def _per_seed(cell: Cell, rows: list[dict[str, Any]], metric: str) -> dict[int, 
     return {step: float(np.mean(v)) for step, v in bins.items()}
 
 
-def collect_series(cells: list[Cell], metrics: tuple[str, ...] = tuple(METRICS)) -> list[Series]:
+def collect_series(
+    cells: list[Cell],
+    metrics: tuple[str, ...] = tuple(METRICS),
+    rows_of: dict[Path, Rows] | None = None,
+) -> list[Series]:
     """Mean and std over seeds per (task, variant, sweep point, metric).
 
     Seeds are aligned on the steps they all reached, so a run still going shortens its
     group's curve rather than distorting the mean.
     """
-    rows_of = {
-        c.run_dir: RunDirectory(c.run_dir).read_metrics()
-        for c in cells
-        if (c.run_dir / "metrics.jsonl").exists()
-    }
+    rows_of = read_rows(cells) if rows_of is None else rows_of
     groups: dict[tuple[str, str, str], list[Cell]] = defaultdict(list)
     for c in cells:
         if c.run_dir in rows_of:
@@ -246,16 +241,17 @@ class SweepPoint:
     """The mean over the last quarter of the run: how much it still imitates."""
 
 
-def sweep_points(cells: list[Cell]) -> list[SweepPoint]:
+def sweep_points(cells: list[Cell], rows_of: dict[Path, Rows] | None = None) -> list[SweepPoint]:
+    rows_of = read_rows(cells) if rows_of is None else rows_of
     groups: dict[tuple[str, str, Any], list[Cell]] = defaultdict(list)
     for c in cells:
-        if c.sweep is not None and (c.run_dir / "metrics.jsonl").exists():
+        if c.sweep is not None and c.run_dir in rows_of:
             groups[(c.task, c.variant, c.sweep[1])].append(c)
     points = []
     for (task, variant, _), members in groups.items():
         finals, fractions, late = [], [], []
         for c in members:
-            rows = RunDirectory(c.run_dir).read_metrics()
+            rows = rows_of[c.run_dir]
             evals = [
                 r for r in rows if r.get("kind") == "eval" and r.get("success_rate") is not None
             ]
@@ -393,7 +389,8 @@ def write_sweep(
 def render(spec: GridSpec, cells: list[Cell], out: Path) -> list[str]:
     """Write every figure the grid's runs support; return lines summarising them."""
     lines = []
-    series = collect_series(cells)
+    rows_of = read_rows(cells)  # every figure and table below reads from these
+    series = collect_series(cells, rows_of=rows_of)
     figures = out / "figures"
     main = [s for s in series if s.variant in main_variants() and not s.sweep]
     if (png := figure1(series, figures / "figure1.png")) is not None:
@@ -410,10 +407,10 @@ def render(spec: GridSpec, cells: list[Cell], out: Path) -> list[str]:
     if (png := figure2(series, figures / "figure2.png")) is not None:
         csv_path = write_csv(ablations, figures / "figure2.csv", "2")
         lines.append(f"figure 2: {png} ({csv_path})")
-    if (tables := write_seed_tables(cells, figures / "seeds.md")) is not None:
+    if (tables := write_seed_tables(cells, figures / "seeds.md", rows_of)) is not None:
         lines.append(f"per-seed tables: {tables}")
     if spec.sweep_key is not None:
-        points = sweep_points(cells)
+        points = sweep_points(cells, rows_of)
         if points:
             guide = guide_success_by_point(cells, out, cells[0].cfg.schedule.test_set_size)
             png, csv_path = write_sweep(

@@ -45,6 +45,27 @@ def filter_fraction_bins(rows: list[dict[str, Any]], budget: int) -> list[float 
     return [float(np.mean(b)) if b else None for b in bins]
 
 
+Rows = list[dict[str, Any]]
+
+
+def read_rows(cells: list[Cell]) -> dict[Path, Rows]:
+    """Each run's metrics rows, read once for every figure and table of a render."""
+    return {
+        c.run_dir: RunDirectory(c.run_dir).read_metrics()
+        for c in cells
+        if (c.run_dir / "metrics.jsonl").exists()
+    }
+
+
+def success_by_step(rows: Rows) -> dict[int, float]:
+    """A run's test success by env step, from its evaluation rows."""
+    return {
+        int(r["env_steps"]): float(r["success_rate"])
+        for r in rows
+        if r.get("kind") == "eval" and r.get("success_rate") is not None
+    }
+
+
 def _row(cell: Cell, rows: list[dict[str, Any]], shown: list[int]) -> str:
     evals = {int(r["env_steps"]): r for r in rows if r.get("kind") == "eval"}
     success = []
@@ -65,13 +86,7 @@ def _summary(members: list[tuple[Cell, list[dict[str, Any]]]]) -> str:
     """``variant mean +- std (n seeds)`` at the last evaluation every seed of it reached."""
     by_variant: dict[str, list[dict[int, float]]] = defaultdict(list)
     for cell, rows in members:
-        by_variant[cell.variant].append(
-            {
-                int(r["env_steps"]): float(r["success_rate"])
-                for r in rows
-                if r.get("kind") == "eval" and r.get("success_rate") is not None
-            }
-        )
+        by_variant[cell.variant].append(success_by_step(rows))
     parts = []
     for variant, per_seed in by_variant.items():
         shared = set.intersection(*(set(p) for p in per_seed))
@@ -86,15 +101,17 @@ def _summary(members: list[tuple[Cell, list[dict[str, Any]]]]) -> str:
     return "Test success, mean +- std over the seeds: " + "; ".join(parts) + "."
 
 
-def seed_tables(cells: list[Cell]) -> str:
-    """The Markdown of every task's (and sweep point's) table; empty if no run has rows."""
-    groups: dict[tuple[str, str], list[tuple[Cell, list[dict[str, Any]]]]] = defaultdict(list)
+def seed_tables(cells: list[Cell], rows_of: dict[Path, Rows] | None = None) -> str:
+    """The Markdown of every task's (and sweep point's) table; empty if no run has rows.
+
+    ``rows_of`` is ``read_rows(cells)`` where the caller has it already.
+    """
+    rows_of = read_rows(cells) if rows_of is None else rows_of
+    groups: dict[tuple[str, str], list[tuple[Cell, Rows]]] = defaultdict(list)
     for c in cells:
-        if (c.run_dir / "metrics.jsonl").exists():
-            rows = RunDirectory(c.run_dir).read_metrics()
-            if rows:
-                sweep = "" if c.sweep is None else f" {c.sweep[0]}={c.sweep[1]}"
-                groups[(c.task, sweep)].append((c, rows))
+        if rows := rows_of.get(c.run_dir):
+            sweep = "" if c.sweep is None else f" {c.sweep[0]}={c.sweep[1]}"
+            groups[(c.task, sweep)].append((c, rows))
     parts = []
     for (task, sweep), members in groups.items():
         steps = sorted(
@@ -116,8 +133,10 @@ def seed_tables(cells: list[Cell]) -> str:
     return "\n".join(parts)
 
 
-def write_seed_tables(cells: list[Cell], path: Path) -> Path | None:
-    text = seed_tables(cells)
+def write_seed_tables(
+    cells: list[Cell], path: Path, rows_of: dict[Path, Rows] | None = None
+) -> Path | None:
+    text = seed_tables(cells, rows_of)
     if not text:
         return None
     path.parent.mkdir(parents=True, exist_ok=True)
