@@ -66,6 +66,13 @@ def test_roa_estimate_reports_and_draws_the_slice(tmp_path: Path, capsys) -> Non
                 "on",
                 "--set",
                 "supervisor.release_margin=0.1",
+                # The estimate the margins are checked against, measured small.
+                "--set",
+                "supervisor.starts=4",
+                "--set",
+                "supervisor.check_samples=30",
+                "--set",
+                "supervisor.conservatism_samples=30",
                 "--run-dir",
                 "RUN",
             ],
