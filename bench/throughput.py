@@ -279,6 +279,8 @@ def report(rates: dict[str, dict], peak: float, flops: float) -> None:
         if "grad_steps_per_s" in r:
             g = r["grad_steps_per_s"]
             line += f"  grad_steps/s={g:6.1f} ({g * flops / 1e9:5.1f} GFLOP/s)"
+        if "train_round_s" in r:  # the learner's own clock: a median round, outliers aside
+            line += f"  round={r['train_round_s']:.2f} s"
         if which == "shepherd_overlap":
             line += "  [2 cores; collects with the actor one round staler than the paper]"
         print(line, flush=True)
