@@ -252,12 +252,10 @@ def sweep_points(cells: list[Cell], rows_of: dict[Path, Rows] | None = None) -> 
         finals, fractions, late = [], [], []
         for c in members:
             rows = rows_of[c.run_dir]
-            evals = [
-                r for r in rows if r.get("kind") == "eval" and r.get("success_rate") is not None
-            ]
-            if not evals:
+            success = success_by_step(rows)
+            if not success:
                 continue
-            finals.append(float(evals[-1]["success_rate"]))
+            finals.append(success[max(success)])  # at the run's last evaluation
             ff = [
                 (int(r["env_steps"]), float(r["qfilter_fraction"]))
                 for r in rows
