@@ -8,6 +8,13 @@ import pytest
 
 from clients.cli import main
 
+SMALL_ESTIMATE = [
+    *("--set", "supervisor.starts=4"),
+    *("--set", "supervisor.check_samples=30"),
+    *("--set", "supervisor.conservatism_samples=30"),
+]
+"""The RoA estimate of a supervised CartPoleGoal run, measured small: seconds, not a minute."""
+
 
 @pytest.fixture(autouse=True)
 def own_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -66,13 +73,7 @@ def test_roa_estimate_reports_and_draws_the_slice(tmp_path: Path, capsys) -> Non
                 "on",
                 "--set",
                 "supervisor.release_margin=0.1",
-                # The estimate the margins are checked against, measured small.
-                "--set",
-                "supervisor.starts=4",
-                "--set",
-                "supervisor.check_samples=30",
-                "--set",
-                "supervisor.conservatism_samples=30",
+                *SMALL_ESTIMATE,  # the estimate the margins are checked against
                 "--run-dir",
                 "RUN",
             ],
@@ -92,14 +93,6 @@ def test_bad_supervisor_input_ends_in_one_line(tmp_path: Path, capsys, argv, mes
 
 
 def test_plot_safety_compares_runs_with_the_supervisor_on_and_off(tmp_path: Path, capsys) -> None:
-    fast = [
-        "--set",
-        "supervisor.starts=4",
-        "--set",
-        "supervisor.check_samples=30",
-        "--set",
-        "supervisor.conservatism_samples=30",
-    ]
     tiny = [
         "--steps",
         "200",
@@ -125,7 +118,7 @@ def test_plot_safety_compares_runs_with_the_supervisor_on_and_off(tmp_path: Path
                     "--supervisor",
                     mode,
                     *tiny,
-                    *fast,
+                    *SMALL_ESTIMATE,
                     "--run-dir",
                     str(run),
                 ]
