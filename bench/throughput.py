@@ -44,7 +44,8 @@ process's update speed differs from another's here), ``guidance_work=G`` (the gu
 actions and Q^G of a round, timed alone in qfilter's process, over its round time),
 ``guidance_overhead_in_process=I`` (qfilter's whole round, BC term included, over the same
 learner's round without guidance, alternated in qfilter's process), and
-``compiled_vs_sync=V`` and ``peak_fraction_compiled=P`` for the compiled update. Needs
+``compiled_vs_sync=V``, ``peak_fraction_compiled=P``, ``compiled_vs_sb3=C`` and
+``compiled_vs_sb3_tuned=T`` for the compiled update. Needs
 ``pip install -e ".[bench]"`` (stable-baselines3).
 """
 
@@ -306,6 +307,10 @@ def report(rates: dict[str, dict], peak: float, flops: float) -> None:
     print(f"peak_fraction_compiled={compiled_grad * flops / 1e9 / peak:.2f}")
     if "shepherd_bf16" in rates:  # against the fp32 peak; off by default (agent/README.md)
         print(f"bf16_vs_compiled={rate('shepherd_bf16') / rate('shepherd_compiled'):.2f}")
+    # The compiled update against SB3 in the same run: the figure the goals would read if
+    # it were the default (it is not: README, Speed).
+    print(f"compiled_vs_sb3={rate('shepherd_compiled') / rate('sb3'):.2f}")
+    print(f"compiled_vs_sb3_tuned={rate('shepherd_compiled') / rate('sb3_tuned'):.2f}")
     print(f"sync_vs_sb3={rate('shepherd') / rate('sb3'):.2f}")
     print(f"sync_vs_sb3_tuned={rate('shepherd') / rate('sb3_tuned'):.2f}")
     print(f"peak_fraction={grad * flops / 1e9 / peak:.2f}")
