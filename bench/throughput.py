@@ -45,7 +45,10 @@ actions and Q^G of a round, timed alone in qfilter's process, over its round tim
 ``guidance_overhead_in_process=I`` (qfilter's whole round, BC term included, over the same
 learner's round without guidance, alternated in qfilter's process), and
 ``compiled_vs_sync=V``, ``peak_fraction_compiled=P``, ``compiled_vs_sb3=C`` and
-``compiled_vs_sb3_tuned=T`` for the compiled update. Needs
+``compiled_vs_sb3_tuned=T`` for the compiled update, and ``ceiling_vs_sb3=M`` and
+``ceiling_vs_sb3_tuned=N``: the env-step rate with every gradient step at the measured
+peak and collection costing MuJoCo's physics alone (timed here over 40 episodes), over
+SB3's. Needs
 ``pip install -e ".[bench]"`` (stable-baselines3).
 """
 
@@ -103,6 +106,24 @@ def peak_gflops(n: int = 2048, repeats: int = 10) -> float:
         torch.mm(a, b)
         best = min(best, time.perf_counter() - started)
     return 2 * n**3 / best / 1e9
+
+
+def physics_ms_per_step(episodes: int = 40) -> float:
+    """MuJoCo's own time per env step of the task (its ``n_substeps`` calls of
+    ``mj_step``) over ``episodes`` of the episode loop: no learner collects faster."""
+    from fetch_step import physics_seconds
+    from transport import random_policy
+
+    from controllers.tasks import GymTask
+
+    task = GymTask(TASK)
+    try:
+        shape = task.info().shape
+        actor = random_policy(shape.obs_dim, shape.goal_dim, shape.act_dim)
+        steps, seconds = physics_seconds(task, actor, range(episodes))
+    finally:
+        task.env.close()
+    return 1000 * seconds / steps
 
 
 def run_sb3(steps: int, seed: int, tuned: bool) -> dict:
@@ -271,7 +292,7 @@ def measure(which: str, short: int, long: int, seed: int, bar: tqdm | None = Non
     return result
 
 
-def report(rates: dict[str, dict], peak: float, flops: float) -> None:
+def report(rates: dict[str, dict], peak: float, flops: float, physics_ms: float) -> None:
     def rate(which: str) -> float:
         return rates[which]["env_steps_per_s"] if which in rates else float("nan")
 
@@ -311,6 +332,15 @@ def report(rates: dict[str, dict], peak: float, flops: float) -> None:
     # it were the default (it is not: README, Speed).
     print(f"compiled_vs_sb3={rate('shepherd_compiled') / rate('sb3'):.2f}")
     print(f"compiled_vs_sb3_tuned={rate('shepherd_compiled') / rate('sb3_tuned'):.2f}")
+    # The paper's schedule takes one gradient step per env step: at best the step runs at
+    # the measured peak and collection costs only the physics.
+    step_ms = flops / 1e9 / peak * 1000
+    ceiling = 1000 / (step_ms + physics_ms)
+    print(f"ceiling: a gradient step at the peak {step_ms:.2f} ms + MuJoCo's physics "
+          f"{physics_ms:.2f} ms per env step = {ceiling:.1f} env steps/s, the most a "
+          "synchronous fp32 learner on one core reaches here")  # fmt: skip
+    print(f"ceiling_vs_sb3={ceiling / rate('sb3'):.2f}")
+    print(f"ceiling_vs_sb3_tuned={ceiling / rate('sb3_tuned'):.2f}")
     print(f"sync_vs_sb3={rate('shepherd') / rate('sb3'):.2f}")
     print(f"sync_vs_sb3_tuned={rate('shepherd') / rate('sb3_tuned'):.2f}")
     print(f"peak_fraction={grad * flops / 1e9 / peak:.2f}")
@@ -338,6 +368,7 @@ def main() -> None:
         raise SystemExit(f"unknown configs {unknown}; choose from {', '.join(CONFIGS + OPTIONAL)}")
     flops = td3_step_flops(25, 3, 4)
     peak = peak_gflops()
+    physics_ms = physics_ms_per_step()
     print(f"{TASK}, paper schedule (1000 x batch 100 per 1000 env steps), 400-300, 1 thread; "
           f"span {args.short} -> {args.long} env steps, {args.repeats} repeat(s); one TD3 "
           f"step = {flops / 1e9:.3f} GFLOP; this CPU's fp32 peak at 1 thread "
@@ -351,7 +382,7 @@ def main() -> None:
     rates = {
         which: {k: statistics.median(r[k] for r in rs) for k in rs[0]} for which, rs in runs.items()
     }
-    report(rates, peak, flops)
+    report(rates, peak, flops, physics_ms)
 
 
 if __name__ == "__main__":
