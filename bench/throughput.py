@@ -48,8 +48,7 @@ learner's round without guidance, alternated in qfilter's process), and
 ``compiled_vs_sb3_tuned=T`` for the compiled update, and ``ceiling_vs_sb3=M`` and
 ``ceiling_vs_sb3_tuned=N``: the env-step rate with every gradient step at the measured
 peak and collection costing MuJoCo's physics alone (timed here over 40 episodes), over
-SB3's. Needs
-``pip install -e ".[bench]"`` (stable-baselines3).
+SB3's. Needs ``pip install -e ".[bench]"`` (stable-baselines3).
 """
 
 from __future__ import annotations
