@@ -153,13 +153,27 @@ def test_sigkilled_run_resumes_to_the_same_metrics(tmp_path):
     assert RunDirectory.open(killed).read_metrics()[-1]["env_steps"] < 600
 
     subprocess.run([*base, "--resume", str(killed), "--no-progress"], check=True, timeout=300)
-
-    def learning(path):
-        timing = {"wall_time", "steps_per_second", "train_seconds"}
-        rows = RunDirectory.open(path).read_metrics()
-        return [{k: v for k, v in r.items() if k not in timing} for r in rows]
-
     assert learning(killed) == learning(tmp_path / "full")
+
+
+def test_a_compiled_run_repeats_its_metrics_in_another_process(tmp_path):
+    """The compiled update's rounding is not eager's, but it is its own every time: the
+    same seeded run, in two processes (the second compiles from inductor's cache)."""
+    args = ["--task", "FetchReach-v4", *TINY, "--set", "td3_update=compiled"]
+    for name in ("first", "second"):
+        subprocess.run([sys.executable, "-m", "clients.cli", "train", *args,
+                        "--run-dir", str(tmp_path / name)], check=True, timeout=600)  # fmt: skip
+    first = learning(tmp_path / "first")
+    assert any("critic_loss" in r for r in first)  # it trained
+    assert RunDirectory.open(tmp_path / "first").load_config().td3_update == "compiled"
+    assert learning(tmp_path / "second") == first
+
+
+def learning(path):
+    """A run's metrics without its timings: what a rerun must repeat."""
+    timing = {"wall_time", "steps_per_second", "train_seconds"}
+    rows = RunDirectory.open(path).read_metrics()
+    return [{k: v for k, v in r.items() if k not in timing} for r in rows]
 
 
 def test_sigint_stops_a_run_started_with_sigint_ignored(tmp_path):
