@@ -4,7 +4,8 @@
   each minibatch where the BC indicator is true) against env steps; methods overlaid,
   mean +- 1 std over seeds.
 - Figure 2: each ablation against its counterpart (qfilter without BC against qfilter,
-  naive with Q^G initialisation against naive).
+  naive with Q^G initialisation against naive), with the unguided method's curve where
+  the grid ran it: the paper's "a level comparable to having no guiding controller".
 - The proficiency sweep: each variant's final success rate and mean filter fraction
   against the swept guide setting, beside the guide's own success rate.
 """
@@ -19,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from agent.guidance import filters
 from clients.seed_tables import Rows, read_rows, success_by_step, write_seed_tables
 from service.jobs.experiment import Cell, GridSpec, ablation_of, guide_success_by_point, variants
 
@@ -32,6 +34,11 @@ METRICS = {
 def main_variants() -> tuple[str, ...]:
     """The variants of figure 1: every registered method, without its ablations."""
     return tuple(v.name for v in variants().values() if v.ablation_of is None)
+
+
+def unguided_variants() -> tuple[str, ...]:
+    """The methods that train without a guide: figure 2's floor."""
+    return tuple(f.name for f in filters() if not f.needs_guide)
 
 
 @dataclass(frozen=True)
@@ -196,8 +203,10 @@ def figure1(series: list[Series], out: Path) -> Path | None:
 
 
 def figure2(series: list[Series], out: Path) -> Path | None:
-    """Rows: tasks; one success-rate panel per ablation present, beside its counterpart."""
+    """Rows: tasks; one success-rate panel per ablation present, beside its counterpart
+    and, where the grid ran one, the unguided method."""
     counterpart = ablation_of()
+    unguided = unguided_variants()
     present = sorted({s.variant for s in series if s.variant in counterpart and not s.sweep})
     tasks = sorted({s.task for s in series if s.variant in present})
     if not present:
@@ -208,7 +217,11 @@ def figure2(series: list[Series], out: Path) -> Path | None:
     )
     for row, task in zip(axes, tasks, strict=True):
         for ax, ablation in zip(row, present, strict=True):
-            for variant, dashed in ((counterpart[ablation], False), (ablation, True)):
+            drawn = [(v, False) for v in unguided] + [
+                (counterpart[ablation], False),
+                (ablation, True),
+            ]
+            for variant, dashed in drawn:
                 for s in series:
                     if (s.task, s.variant, s.metric, s.sweep) == (
                         task,
@@ -400,7 +413,11 @@ def render(spec: GridSpec, cells: list[Cell], out: Path) -> list[str]:
         for s in series
         if not s.sweep
         and s.metric == "success_rate"
-        and (s.variant in counterpart or s.variant in counterpart.values())
+        and (
+            s.variant in counterpart
+            or s.variant in counterpart.values()
+            or s.variant in unguided_variants()
+        )
     ]
     if (png := figure2(series, figures / "figure2.png")) is not None:
         csv_path = write_csv(ablations, figures / "figure2.csv", "2")

@@ -66,7 +66,7 @@ def test_grid_runs_every_cell_and_draws_figures_1_and_2(tmp_path, capsys):
     ]
     assert linear_fraction and all(f == 1.0 for f in linear_fraction)  # linear always imitates
     fig2 = rows(out / "figures" / "figure2.csv")
-    assert {r["variant"] for r in fig2} == {"qfilter", "qfilter-nobc"}
+    assert {r["variant"] for r in fig2} == {"qfilter", "qfilter-nobc", "none"}  # none: the floor
     for name in ("figure1.png", "figure2.png"):
         assert (out / "figures" / name).stat().st_size > 5000
     spec = json.loads((out / "experiment.json").read_text())
