@@ -6,8 +6,7 @@
 - Figure 2: each ablation against its counterpart (qfilter without BC against qfilter,
   naive with Q^G initialisation against naive), with the unguided method's curve where
   the grid ran it: the paper's "a level comparable to having no guiding controller".
-- The proficiency sweep: each variant's final success rate and mean filter fraction
-  against the swept guide setting, beside the guide's own success rate.
+- The proficiency sweep (`clients/sweep_figure.py`).
 """
 
 from __future__ import annotations
@@ -22,7 +21,7 @@ import numpy as np
 
 from agent.guidance import filters
 from clients.seed_tables import Rows, read_rows, success_by_step, write_seed_tables
-from service.jobs.experiment import Cell, GridSpec, ablation_of, guide_success_by_point, variants
+from service.jobs.experiment import Cell, GridSpec, ablation_of, variants
 
 METRICS = {
     "success_rate": "test success rate",
@@ -137,7 +136,7 @@ def write_csv(series: list[Series], path: Path, figure: str) -> Path:
     return path
 
 
-def _plt() -> Any:
+def pyplot() -> Any:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -146,7 +145,7 @@ def _plt() -> Any:
     return plt
 
 
-def _save(plt: Any, fig: Any, out: Path) -> Path:
+def save_figure(plt: Any, fig: Any, out: Path) -> Path:
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
@@ -184,7 +183,7 @@ def figure1(series: list[Series], out: Path) -> Path | None:
     tasks = sorted({s.task for s in chosen})
     if not tasks:
         return None
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(len(tasks), 3, figsize=(14, 3.4 * len(tasks)), squeeze=False)
     for row, task in zip(axes, tasks, strict=True):
         for ax, metric in zip(row, METRICS, strict=True):
@@ -199,7 +198,7 @@ def figure1(series: list[Series], out: Path) -> Path | None:
                 ax.set_ylim(-0.02, 1.02)
             if ax.lines:
                 ax.legend(fontsize=8, loc="best")
-    return _save(plt, fig, out)
+    return save_figure(plt, fig, out)
 
 
 def figure2(series: list[Series], out: Path) -> Path | None:
@@ -211,7 +210,7 @@ def figure2(series: list[Series], out: Path) -> Path | None:
     tasks = sorted({s.task for s in series if s.variant in present})
     if not present:
         return None
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(
         len(tasks), len(present), figsize=(5.5 * len(present), 3.4 * len(tasks)), squeeze=False
     )
@@ -237,164 +236,7 @@ def figure2(series: list[Series], out: Path) -> Path | None:
             ax.grid(alpha=0.3)
             if ax.lines:
                 ax.legend(fontsize=8, loc="best")
-    return _save(plt, fig, out)
-
-
-@dataclass(frozen=True)
-class SweepPoint:
-    task: str
-    variant: str
-    value: Any
-    seeds: tuple[int, ...]
-    final_success: float
-    final_success_std: float
-    filter_fraction: float | None
-    """The mean filter fraction over the run's training rounds."""
-    late_filter_fraction: float | None
-    """The mean over the last quarter of the run: how much it still imitates."""
-
-
-def sweep_points(cells: list[Cell], rows_of: dict[Path, Rows] | None = None) -> list[SweepPoint]:
-    rows_of = read_rows(cells) if rows_of is None else rows_of
-    groups: dict[tuple[str, str, Any], list[Cell]] = defaultdict(list)
-    for c in cells:
-        if c.sweep is not None and c.run_dir in rows_of:
-            groups[(c.task, c.variant, c.sweep[1])].append(c)
-    points = []
-    for (task, variant, _), members in groups.items():
-        finals, fractions, late = [], [], []
-        for c in members:
-            rows = rows_of[c.run_dir]
-            success = success_by_step(rows)
-            if not success:
-                continue
-            finals.append(success[max(success)])  # at the run's last evaluation
-            ff = [
-                (int(r["env_steps"]), float(r["qfilter_fraction"]))
-                for r in rows
-                if r.get("kind") == "train" and r.get("qfilter_fraction") is not None
-            ]
-            if ff:
-                fractions.append(float(np.mean([v for _, v in ff])))
-                cut = 0.75 * c.cfg.steps
-                late.append(float(np.mean([v for s, v in ff if s >= cut] or [ff[-1][1]])))
-        if not finals:
-            continue
-        assert members[0].sweep is not None
-        points.append(
-            SweepPoint(
-                task,
-                variant,
-                members[0].sweep[1],
-                tuple(c.seed for c in members),
-                float(np.mean(finals)),
-                float(np.std(finals)),
-                float(np.mean(fractions)) if fractions else None,
-                float(np.mean(late)) if late else None,
-            )
-        )
-    return sorted(points, key=lambda p: (p.task, p.variant, float(p.value)))
-
-
-def _write_sweep_csv(
-    points: list[SweepPoint],
-    guide_success: dict[tuple[str, Any], float],
-    key: str,
-    out_csv: Path,
-) -> None:
-    """The numbers behind the sweep figure, one row per task, variant and swept value."""
-    out_csv.parent.mkdir(parents=True, exist_ok=True)
-    with open(out_csv, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(
-            [
-                "task",
-                "variant",
-                key,
-                "seeds",
-                "final_success_mean",
-                "final_success_std",
-                "filter_fraction_mean",
-                "late_filter_fraction_mean",
-                "guide_success",
-            ]
-        )
-        for p in points:
-            w.writerow(
-                [
-                    p.task,
-                    p.variant,
-                    p.value,
-                    " ".join(map(str, p.seeds)),
-                    f"{p.final_success:.4g}",
-                    f"{p.final_success_std:.4g}",
-                    "" if p.filter_fraction is None else f"{p.filter_fraction:.4g}",
-                    "" if p.late_filter_fraction is None else f"{p.late_filter_fraction:.4g}",
-                    guide_success.get((p.task, p.value), ""),
-                ]
-            )
-
-
-def write_sweep(
-    points: list[SweepPoint],
-    guide_success: dict[tuple[str, Any], float],
-    key: str,
-    out_png: Path,
-    out_csv: Path,
-) -> tuple[Path, Path]:
-    """Final success and filter fraction against the swept setting, one panel per task."""
-    _write_sweep_csv(points, guide_success, key, out_csv)
-    plt = _plt()
-    tasks = sorted({p.task for p in points})
-    fig, axes = plt.subplots(len(tasks), 2, figsize=(11, 3.6 * len(tasks)), squeeze=False)
-    for (ax_s, ax_f), task in zip(axes, tasks, strict=True):
-        task_variants = sorted({p.variant for p in points if p.task == task})
-        for variant in task_variants:
-            mine = [p for p in points if p.task == task and p.variant == variant]
-            xs = [float(p.value) for p in mine]
-            color = variants()[variant].color
-            ax_s.errorbar(
-                xs,
-                [p.final_success for p in mine],
-                [p.final_success_std for p in mine],
-                marker="o",
-                capsize=3,
-                color=color,
-                label=variant,
-            )
-            if any(p.filter_fraction is not None for p in mine):
-                ax_f.plot(
-                    xs,
-                    [p.filter_fraction for p in mine],
-                    marker="o",
-                    color=color,
-                    label=f"{variant}: whole run",
-                )
-                ax_f.plot(
-                    xs,
-                    [p.late_filter_fraction for p in mine],
-                    marker="s",
-                    ls="--",
-                    color=color,
-                    label=f"{variant}: last quarter",
-                )
-        guide = sorted((float(v), g) for (t, v), g in guide_success.items() if t == task)
-        if guide:
-            ax_s.plot(
-                [v for v, _ in guide],
-                [g for _, g in guide],
-                "k:",
-                marker="x",
-                label="the guide itself",
-            )
-        for ax, title in ((ax_s, "final test success"), (ax_f, "filter fraction")):
-            ax.set_title(f"{task}: {title}", fontsize=10)
-            ax.set_xlabel(key)
-            ax.set_ylim(-0.02, 1.02)
-            ax.grid(alpha=0.3)
-            if ax.lines:
-                ax.legend(fontsize=8, loc="best")
-    return _save(plt, fig, out_png), out_csv
+    return save_figure(plt, fig, out)
 
 
 def render(spec: GridSpec, cells: list[Cell], out: Path) -> list[str]:
@@ -425,29 +267,9 @@ def render(spec: GridSpec, cells: list[Cell], out: Path) -> list[str]:
     if (tables := write_seed_tables(cells, figures / "seeds.md", rows_of)) is not None:
         lines.append(f"per-seed tables: {tables}")
     if spec.sweep_key is not None:
-        points = sweep_points(cells, rows_of)
-        if points:
-            guide = guide_success_by_point(cells, out, cells[0].cfg.schedule.test_set_size)
-            png, csv_path = write_sweep(
-                points, guide, spec.sweep_key, figures / "sweep.png", figures / "sweep.csv"
-            )
-            lines.append(f"sweep: {png} ({csv_path})")
-            for p in points:
-                ff = (
-                    ""
-                    if p.filter_fraction is None
-                    else (
-                        f", filter fraction {p.filter_fraction:.2f} (last quarter "
-                        f"{p.late_filter_fraction:.2f})"
-                    )
-                )
-                g = guide.get((p.task, p.value))
-                lines.append(
-                    f"  {p.task} {p.variant} {spec.sweep_key}={p.value}"
-                    + ("" if g is None else f" (guide {g:.2f})")
-                    + f": final success {p.final_success:.2f} +- "
-                    f"{p.final_success_std:.2f}{ff}"
-                )
+        from clients.sweep_figure import render_sweep  # imports this module's plot helpers
+
+        lines += render_sweep(spec, cells, rows_of, out)
     for s in sorted(series, key=lambda s: (s.task, s.sweep, s.variant)):
         if s.metric == "success_rate" and len(s.env_steps):
             swept = f" {s.sweep}" if s.sweep else ""
