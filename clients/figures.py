@@ -216,11 +216,8 @@ def figure2(series: list[Series], out: Path) -> Path | None:
     )
     for row, task in zip(axes, tasks, strict=True):
         for ax, ablation in zip(row, present, strict=True):
-            drawn = [(v, False) for v in unguided] + [
-                (counterpart[ablation], False),
-                (ablation, True),
-            ]
-            for variant, dashed in drawn:
+            drawn = [*((v, False) for v in unguided), (counterpart[ablation], False)]
+            for variant, dashed in [*drawn, (ablation, True)]:
                 for s in series:
                     if (s.task, s.variant, s.metric, s.sweep) == (
                         task,
@@ -250,16 +247,9 @@ def render(spec: GridSpec, cells: list[Cell], out: Path) -> list[str]:
         csv_path = write_csv(main, figures / "figure1.csv", "1")
         lines.append(f"figure 1: {png} ({csv_path})")
     counterpart = ablation_of()
+    in_figure2 = {*counterpart, *counterpart.values(), *unguided_variants()}
     ablations = [
-        s
-        for s in series
-        if not s.sweep
-        and s.metric == "success_rate"
-        and (
-            s.variant in counterpart
-            or s.variant in counterpart.values()
-            or s.variant in unguided_variants()
-        )
+        s for s in series if not s.sweep and s.metric == "success_rate" and s.variant in in_figure2
     ]
     if (png := figure2(series, figures / "figure2.png")) is not None:
         csv_path = write_csv(ablations, figures / "figure2.csv", "2")
