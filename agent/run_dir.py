@@ -9,11 +9,13 @@
                        (``RunFailure``); removed when the run starts again
 
 Every write is atomic (a temporary file, then a rename), so a run killed at any
-moment leaves the previous checkpoint whole.
+moment leaves the previous checkpoint whole. One process at a time trains a run: it
+holds a lock on the directory itself (``RunDirectory.hold``).
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 from dataclasses import asdict, dataclass
@@ -119,6 +121,31 @@ def _from_storable(obj: Any, numpy_keys: bool) -> Any:
 class RunDirectory:
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
+        self._hold: int | None = None
+
+    def hold(self) -> None:
+        """Take the run for this process's training, until ``release``. A second trainer
+        on the same directory (a resume started while the run still trains) would write
+        every metrics row twice and overwrite the first one's checkpoints, so it is
+        refused. The lock is on the directory, which adds no file to it, and it goes with
+        the process that holds it, even when that process is SIGKILLed."""
+        if self._hold is not None:
+            return
+        fd = os.open(self.path, os.O_RDONLY)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise RunDirError(
+                f"'{self.path}' is being trained by another process; "
+                "wait for it to end, or stop it, before resuming"
+            ) from None
+        self._hold = fd
+
+    def release(self) -> None:
+        if self._hold is not None:
+            os.close(self._hold)
+            self._hold = None
 
     @property
     def config_path(self) -> Path:

@@ -378,8 +378,11 @@ class Trainer:
         }
 
     def close(self) -> None:
-        """Release the collector (a child process, for example)."""
-        self.collector.close()
+        """Release the collector (a child process, for example), then the run."""
+        try:
+            self.collector.close()
+        finally:
+            self.run.release()
 
     def evaluate(self) -> dict[str, Any]:
         """The test set as the run's evaluations have it (supervised where the supervisor

@@ -4,14 +4,32 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
+import signal
 import sys
+import threading
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 from agent import guidance
 from agent.config import ConfigError
 from clients.cli.spec import parse_sets
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM (``kill``, a scheduler's stop) ends the grid as Ctrl-C does: its children
+    are stopped with their checkpoints instead of being left to train on their own."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signal handlers belong to the main thread
+        return
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
@@ -75,7 +93,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
                     + (f", {len(p.failed)} failed" if p.failed else "")
                 )
 
-            failed = run_grid(cells, parallel, on_update=show, on_event=tqdm.write)
+            with _sigterm_as_interrupt():
+                failed = run_grid(cells, parallel, on_update=show, on_event=tqdm.write)
     for line in render(spec, cells, out):
         print(line)
     if failed:

@@ -6,6 +6,7 @@ job process (and the experiment grid as a cell): all build the same ``TrainConfi
 
 from __future__ import annotations
 
+import contextlib
 import json
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -217,49 +218,55 @@ def start_run(
     before training (Q^G, the RoA estimate) report their phases to ``on_phase``.
 
     With ``workers``, episodes are collected by simulator workers over Zenoh (local
-    processes, remote machines, or both); the results are those of local collection."""
-    if resume:
-        run = RunDirectory.open(run_dir)
-        cfg = resolve_resume(run.load_config(), dict(overrides or {}))
-    else:
-        if cfg is None:
-            raise ConfigError("a new run needs a config")
-        run = RunDirectory(run_dir)
-    use_threads(cfg.torch_threads)  # the fits below run on the run's own thread count too
-    task = GymTask(cfg.task)
-    info = task.info()
-    guide = None
-    if filter_of(cfg.method).needs_guide:
-        g = cfg.guidance
-        guide = resolve_guide(
-            cfg.task, g.guide, Proficiency(g.gain_scale, g.noise_std, g.random_prob)
+    processes, remote machines, or both); the results are those of local collection.
+
+    The run is held (``RunDirectory.hold``) from the moment it is opened or created until
+    the trainer is closed, so a second trainer on the same directory is refused."""
+    with contextlib.ExitStack() as on_failure:  # undone unless the trainer is built
+        if resume:
+            run = RunDirectory.open(run_dir)
+            run.hold()  # before the stored run is read: one that still trains is refused
+            on_failure.callback(run.release)
+            cfg = resolve_resume(run.load_config(), dict(overrides or {}))
+        else:
+            if cfg is None:
+                raise ConfigError("a new run needs a config")
+            run = RunDirectory(run_dir)
+        use_threads(cfg.torch_threads)  # the fits below run on the run's own thread count too
+        task = GymTask(cfg.task)
+        info = task.info()
+        guide = None
+        if filter_of(cfg.method).needs_guide:
+            g = cfg.guidance
+            guide = resolve_guide(
+                cfg.task, g.guide, Proficiency(g.gain_scale, g.noise_std, g.random_prob)
+            )
+        if cfg.supervisor.enabled:
+            precheck(cfg.supervisor.estimator, cfg.task)  # before anything is run or fitted
+        if not resume:  # each guide alone on the test set, once; refuses an unsafe one
+            check_guides(cfg, task, guide, on_phase=on_phase)
+        parts = None
+        if cfg.supervisor.enabled:
+            # Built before the run directory is written: margins that contradict the
+            # estimate fail here.
+            parts = supervisor_for(run.path if resume else None, cfg, task, info.shape, on_phase)
+        if not resume:
+            run = RunDirectory.create(run_dir, cfg)
+            run.hold()
+            on_failure.callback(run.release)
+        elif cfg != run.load_config():
+            run.write_config(cfg)
+        if parts is not None:
+            parts.fitted.keep(run.path)
+        supervisor = None if parts is None else parts.supervisor
+        guide_q = (
+            _guide_q_for(run, cfg, task, info.shape, guide, on_phase) if cfg.uses_guide_q else None
         )
-    if cfg.supervisor.enabled:
-        precheck(cfg.supervisor.estimator, cfg.task)  # before anything is run or fitted
-    if not resume:  # each guide alone on the test set, once; refuses an unsafe one
-        check_guides(cfg, task, guide, on_phase=on_phase)
-    parts = None
-    if cfg.supervisor.enabled:
-        # Built before the run directory is written: margins that contradict the
-        # estimate fail here.
-        parts = supervisor_for(run.path if resume else None, cfg, task, info.shape, on_phase)
-    if not resume:
-        run = RunDirectory.create(run_dir, cfg)
-    elif cfg != run.load_config():
-        run.write_config(cfg)
-    if parts is not None:
-        parts.fitted.keep(run.path)
-    supervisor = None if parts is None else parts.supervisor
-    guide_q = (
-        _guide_q_for(run, cfg, task, info.shape, guide, on_phase) if cfg.uses_guide_q else None
-    )
-    # Started last, so that no check above can leave a collector process behind.
-    collector = _collector_for(cfg, task, info, run, workers, supervisor)
-    online = _online_for(parts, collector, cfg.task)
-    try:
+        # Started last, so that no check above can leave a collector process behind.
+        collector = _collector_for(cfg, task, info, run, workers, supervisor)
+        on_failure.callback(collector.close)
+        online = _online_for(parts, collector, cfg.task)
         trainer = Trainer(cfg, info.shape, collector, run, on_progress, guide, guide_q, online)
         resumed = trainer.resume() if resume else False
-    except BaseException:
-        collector.close()
-        raise
+        on_failure.pop_all()
     return trainer, resumed

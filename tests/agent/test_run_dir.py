@@ -37,6 +37,20 @@ def test_open_rejects_foreign_and_unreadable_directories(tmp_path):
         RunDirectory.open(tmp_path).load_config()
 
 
+def test_a_held_run_refuses_a_second_holder_until_released(tmp_path):
+    RunDirectory.create(tmp_path / "r", TrainConfig())
+    first = RunDirectory.open(tmp_path / "r")
+    first.hold()
+    files = sorted(p.name for p in (tmp_path / "r").iterdir())
+    second = RunDirectory.open(tmp_path / "r")
+    with pytest.raises(RunDirError, match="'.*r' is being trained by another process"):
+        second.hold()
+    assert sorted(p.name for p in (tmp_path / "r").iterdir()) == files == ["config.json"]
+    first.release()
+    second.hold()
+    second.release()
+
+
 def test_checkpoint_round_trip_keeps_numpy_and_torch_state(tmp_path):
     run = RunDirectory.create(tmp_path / "r", TrainConfig())
     state = {

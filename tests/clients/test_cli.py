@@ -176,9 +176,10 @@ def learning(path):
     return [{k: v for k, v in r.items() if k not in timing} for r in rows]
 
 
-def test_sigint_stops_a_run_started_with_sigint_ignored(tmp_path):
+def test_sigint_stops_a_run_started_with_sigint_ignored(tmp_path, capsys):
     """`cmd &` in a script starts the process with SIGINT ignored; the service and the
-    grid still stop its runs with SIGINT, and the run must end with its checkpoint."""
+    grid still stop its runs with SIGINT, and the run must end with its checkpoint.
+    While it trains, a resume of the same run from another process is refused."""
     import signal
     import time
 
@@ -195,6 +196,12 @@ def test_sigint_stops_a_run_started_with_sigint_ignored(tmp_path):
         while not (run / "checkpoint.pt").exists():
             assert time.monotonic() < deadline and proc.poll() is None, "no checkpoint"
             time.sleep(0.05)
+        config = (run / "config.json").read_bytes()
+        assert main(["train", "--resume", str(run), "--steps", "200000", "--no-progress"]) == 2
+        refused = capsys.readouterr().err
+        assert f"'{run}' is being trained by another process" in refused
+        assert (run / "config.json").read_bytes() == config  # the new budget was not stored
+        assert proc.poll() is None  # the run trains on
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=60)
     finally:

@@ -2,6 +2,10 @@
 
 import csv
 import json
+import signal
+import subprocess
+import sys
+import time
 
 import pytest
 
@@ -94,6 +98,31 @@ def test_rerun_skips_complete_cells_and_resumes_a_larger_budget(tmp_path, capsys
     assert [s for k, s in after if k == "train"] == [100, 200, 300]  # continued, not restarted
     assert RunDirectory.open(run).load_config().steps == 300
     assert env_steps(out / "runs" / "FetchReach-v4" / "linear" / "seed0")[-1] == ("eval", 300)
+
+
+def test_sigterm_stops_the_grid_and_its_runs_with_their_checkpoints(tmp_path):
+    """`kill PID` of `shepherd experiment`: its children must not train on without it."""
+    out = tmp_path / "grid"
+    argv = ["experiment", "--tasks", "FetchReach-v4", "--methods", "none", "--seeds", "0",
+            "--steps", "100000", "--eval-every", "100000", "--out", str(out), *TINY]  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "clients.cli", *argv], stderr=subprocess.PIPE, text=True
+    )
+    run = out / "runs" / "FetchReach-v4" / "none" / "seed0"
+    try:
+        deadline = time.monotonic() + 300
+        while not (run / "checkpoint.pt").exists():
+            assert time.monotonic() < deadline and proc.poll() is None, "no checkpoint"
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=90)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err
+    stopped = RunDirectory.open(run)
+    stopped.hold()  # refused if the run's process still trained
+    stopped.release()
+    assert 0 < stopped.load_checkpoint()["counters"]["env_steps"] < 100000
 
 
 def test_a_stored_cell_with_other_settings_is_refused_untouched(tmp_path, capsys):

@@ -83,9 +83,14 @@ def test_resumed_run_equals_uninterrupted_run(tmp_path, overlap):
 def test_resume_can_extend_a_finished_run(tmp_path, tiny):
     trainer, _ = start_run(tmp_path / "r", tiny.with_overrides({"steps": 200}))
     trainer.train()
+    with pytest.raises(RunDirError, match="being trained by another process"):
+        start_run(tmp_path / "r", resume=True, overrides={"steps": 400})  # still held
+    assert json.loads((tmp_path / "r" / "config.json").read_text())["config"]["steps"] == 200
+    trainer.close()  # which releases the run
     more, _ = start_run(tmp_path / "r", resume=True, overrides={"steps": 400})
     assert more.counters.env_steps == 200 and more.cfg.steps == 400
     assert more.train()["env_steps"] == 400
+    more.close()
     assert json.loads((tmp_path / "r" / "config.json").read_text())["config"]["steps"] == 400
 
 
@@ -93,10 +98,12 @@ def test_resume_after_kill_between_checkpoints_drops_later_rows(tmp_path, tiny):
     cfg = tiny.with_overrides({"steps": 400, "schedule.checkpoint_every": 200})
     trainer, _ = start_run(tmp_path / "r", cfg)
     trainer.train()
+    trainer.close()
     # Simulate a kill after a later round: an extra row beyond the checkpoint's steps.
     with open(tmp_path / "r" / "metrics.jsonl", "a") as f:
         f.write(json.dumps({"kind": "train", "env_steps": 500}) + "\n")
     again, _ = start_run(tmp_path / "r", resume=True)
+    again.close()
     assert again.counters.env_steps == 400
     assert max(r["env_steps"] for r in learning_rows(tmp_path / "r")) == 400
 
@@ -104,6 +111,7 @@ def test_resume_after_kill_between_checkpoints_drops_later_rows(tmp_path, tiny):
 def test_resume_that_disagrees_is_refused_and_changes_nothing(tmp_path, tiny):
     trainer, _ = start_run(tmp_path / "r", tiny)
     trainer.train()
+    trainer.close()
     before = {p.name: p.read_bytes() for p in (tmp_path / "r").iterdir()}
     with pytest.raises(ResumeMismatchError, match="seed=5"):
         start_run(tmp_path / "r", resume=True, overrides={"seed": 5})
