@@ -379,10 +379,8 @@ class Trainer:
 
     def close(self) -> None:
         """Release the collector (a child process, for example), then the run."""
-        try:
-            self.collector.close()
-        finally:
-            self.run.release()
+        self.collector.close()
+        self.run.release()
 
     def evaluate(self) -> dict[str, Any]:
         """The test set as the run's evaluations have it (supervised where the supervisor
