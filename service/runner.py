@@ -20,7 +20,6 @@ queues the jobs that were running so they resume from their last checkpoints.
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import json
 import logging
 import os
@@ -30,7 +29,6 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -38,28 +36,11 @@ from typing import IO, Any
 from agent.run_dir import FAILURE_FILE, RunFailure
 from service.progress import PhaseRecord, read_phase
 from service.store import Job, JobStore
+from service.transport.lifetime import dying_with
 from service.transport.router import SupervisedRouter
 from service.transport.worker_status import read_status, status_path
 
-_PR_SET_PDEATHSIG = 1
 logger = logging.getLogger("shepherd.jobs")
-
-
-def _dying_with(parent: int) -> Callable[[], None]:
-    """For the child before exec: SIGKILL when the thread that started it ends, which is
-    the runner thread, alive as long as the service (Linux; elsewhere a no-op)."""
-    if not sys.platform.startswith("linux"):
-        return lambda: None
-    # Resolved here, in the parent: loading a library between fork and exec of a threaded
-    # process could wait forever on a loader lock that another thread held at the fork.
-    prctl = ctypes.CDLL(None, use_errno=True).prctl
-
-    def arm() -> None:
-        prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
-        if os.getppid() != parent:
-            os._exit(1)  # the service died between fork and prctl: no orphan either
-
-    return arm
 
 
 def run_dir_of(data_dir: Path, job_id: str) -> Path:
@@ -199,7 +180,7 @@ class JobProcesses:
             # Its own session: a Ctrl-C at the service's terminal reaches the service, which
             # then decides what its children do.
             start_new_session=True,
-            preexec_fn=_dying_with(os.getpid()),
+            preexec_fn=dying_with(os.getpid()),
         )
 
     def simulators(self, child: _Child) -> list[dict[str, Any]]:
@@ -229,7 +210,7 @@ class JobRunner:
             SupervisedRouter(
                 settings.worker_listen,
                 settings.data_dir / "router.log",
-                preexec_fn=_dying_with(os.getpid()),
+                preexec_fn=dying_with(os.getpid()),
             )
             if settings.worker_listen
             else None

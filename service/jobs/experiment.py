@@ -27,6 +27,7 @@ from controllers.guides import Proficiency, resolve_guide
 from controllers.tasks import GymTask
 from service.jobs.compose import flatten, resolve_resume
 from service.jobs.guide_eval import evaluate_guide
+from service.transport.lifetime import dying_with
 
 
 @dataclass(frozen=True)
@@ -215,6 +216,9 @@ class _Child:
             stdout=self.log,
             stderr=subprocess.STDOUT,
             env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            # A grid killed outright (SIGKILL, the OOM killer) must not leave its cells
+            # training with nobody to stop them or to start the next.
+            preexec_fn=dying_with(os.getpid()),
         )
         assert self.proc.stdin is not None
         if state == "new":

@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from agent.run_dir import RunDirectory
+from agent.run_dir import RunDirectory, RunDirError
 from clients.cli import main
 
 TINY = [
@@ -123,6 +123,34 @@ def test_sigterm_stops_the_grid_and_its_runs_with_their_checkpoints(tmp_path):
     stopped.hold()  # refused if the run's process still trained
     stopped.release()
     assert 0 < stopped.load_checkpoint()["counters"]["env_steps"] < 100000
+
+
+def test_a_grid_killed_outright_takes_its_runs_with_it(tmp_path):
+    """`kill -9 PID` of `shepherd experiment` runs no handler: the kernel must end its cells."""
+    out = tmp_path / "grid"
+    argv = ["experiment", "--tasks", "FetchReach-v4", "--methods", "none", "--seeds", "0",
+            "--steps", "100000", "--eval-every", "100000", "--out", str(out), *TINY]  # fmt: skip
+    proc = subprocess.Popen([sys.executable, "-m", "clients.cli", *argv])
+    run = out / "runs" / "FetchReach-v4" / "none" / "seed0"
+    try:
+        deadline = time.monotonic() + 300
+        while not (run / "checkpoint.pt").exists():
+            assert time.monotonic() < deadline and proc.poll() is None, "no checkpoint"
+            time.sleep(0.05)
+        proc.kill()
+        proc.wait(timeout=30)
+        held = RunDirectory.open(run)
+        deadline = time.monotonic() + 30  # the child's end and its lock's release are prompt
+        while True:
+            try:
+                held.hold()  # refused while the orphaned cell trained on
+                break
+            except RunDirError:
+                assert time.monotonic() < deadline, "the cell trains on without its grid"
+                time.sleep(0.1)
+        held.release()
+    finally:
+        proc.kill()
 
 
 def test_a_stored_cell_with_other_settings_is_refused_untouched(tmp_path, capsys):
