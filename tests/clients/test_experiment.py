@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -100,20 +101,27 @@ def test_rerun_skips_complete_cells_and_resumes_a_larger_budget(tmp_path, capsys
     assert env_steps(out / "runs" / "FetchReach-v4" / "linear" / "seed0")[-1] == ("eval", 300)
 
 
-def test_sigterm_stops_the_grid_and_its_runs_with_their_checkpoints(tmp_path):
-    """`kill PID` of `shepherd experiment`: its children must not train on without it."""
-    out = tmp_path / "grid"
+def grid_process_with_a_checkpoint(out: Path) -> tuple[subprocess.Popen[str], Path]:
+    """A real `shepherd experiment` process of one long cell, once the cell has checkpointed."""
     argv = ["experiment", "--tasks", "FetchReach-v4", "--methods", "none", "--seeds", "0",
             "--steps", "100000", "--eval-every", "100000", "--out", str(out), *TINY]  # fmt: skip
     proc = subprocess.Popen(
         [sys.executable, "-m", "clients.cli", *argv], stderr=subprocess.PIPE, text=True
     )
     run = out / "runs" / "FetchReach-v4" / "none" / "seed0"
+    deadline = time.monotonic() + 300
+    while not (run / "checkpoint.pt").exists():
+        if time.monotonic() > deadline or proc.poll() is not None:
+            proc.kill()
+            pytest.fail(f"no checkpoint: {proc.communicate()[1]}")
+        time.sleep(0.05)
+    return proc, run
+
+
+def test_sigterm_stops_the_grid_and_its_runs_with_their_checkpoints(tmp_path):
+    """`kill PID` of `shepherd experiment`: its children must not train on without it."""
+    proc, run = grid_process_with_a_checkpoint(tmp_path / "grid")
     try:
-        deadline = time.monotonic() + 300
-        while not (run / "checkpoint.pt").exists():
-            assert time.monotonic() < deadline and proc.poll() is None, "no checkpoint"
-            time.sleep(0.05)
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=90)
     finally:
@@ -127,30 +135,19 @@ def test_sigterm_stops_the_grid_and_its_runs_with_their_checkpoints(tmp_path):
 
 def test_a_grid_killed_outright_takes_its_runs_with_it(tmp_path):
     """`kill -9 PID` of `shepherd experiment` runs no handler: the kernel must end its cells."""
-    out = tmp_path / "grid"
-    argv = ["experiment", "--tasks", "FetchReach-v4", "--methods", "none", "--seeds", "0",
-            "--steps", "100000", "--eval-every", "100000", "--out", str(out), *TINY]  # fmt: skip
-    proc = subprocess.Popen([sys.executable, "-m", "clients.cli", *argv])
-    run = out / "runs" / "FetchReach-v4" / "none" / "seed0"
-    try:
-        deadline = time.monotonic() + 300
-        while not (run / "checkpoint.pt").exists():
-            assert time.monotonic() < deadline and proc.poll() is None, "no checkpoint"
-            time.sleep(0.05)
-        proc.kill()
-        proc.wait(timeout=30)
-        held = RunDirectory.open(run)
-        deadline = time.monotonic() + 30  # the child's end and its lock's release are prompt
-        while True:
-            try:
-                held.hold()  # refused while the orphaned cell trained on
-                break
-            except RunDirError:
-                assert time.monotonic() < deadline, "the cell trains on without its grid"
-                time.sleep(0.1)
-        held.release()
-    finally:
-        proc.kill()
+    proc, run = grid_process_with_a_checkpoint(tmp_path / "grid")
+    proc.kill()
+    proc.communicate(timeout=30)
+    held = RunDirectory.open(run)
+    deadline = time.monotonic() + 30  # the child's end and its lock's release are prompt
+    while True:
+        try:
+            held.hold()  # refused while the orphaned cell trained on
+            break
+        except RunDirError:
+            assert time.monotonic() < deadline, "the cell trains on without its grid"
+            time.sleep(0.1)
+    held.release()
 
 
 def test_a_stored_cell_with_other_settings_is_refused_untouched(tmp_path, capsys):
