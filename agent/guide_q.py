@@ -18,18 +18,20 @@ import torch
 
 from agent.config import TrainConfig
 from agent.episode import Episode
-from agent.networks import TwinCritic
+from agent.networks import CriticWeights, TwinCritic
 from agent.normalizer import Normalizer
 from agent.progress import FITTING_QG, ProgressFn, no_progress
 from agent.replay import HerReplayBuffer
 from agent.td3 import (
+    AdamMoments,
+    AdamSettings,
     TensorBatch,
-    adam_step,
-    clear_grads,
+    adam_,
     critic_loss,
     guide_q_target,
     polyak_update,
     return_bounds,
+    value_and_grad,
 )
 from controllers.protocols import Actor, TaskShape
 
@@ -151,7 +153,8 @@ def fit_guide_q(
     bounds = return_bounds(task.reward_range, gamma) if cfg.td3.clip_target else None
     target = copy.deepcopy(qg.critic).requires_grad_(False)
     opt = torch.optim.Adam(qg.critic.parameters(), lr=cfg.td3.critic_lr, fused=True)
-    online: list[torch.Tensor] = list(qg.critic.parameters())
+    settings = AdamSettings.of(opt)
+    online: list[torch.Tensor] = [p.detach() for p in qg.critic.parameters()]
     targets: list[torch.Tensor] = list(target.parameters())
     losses: list[float] = []
     chunk = 1000  # sample and normalise a thousand minibatches at a time
@@ -174,10 +177,11 @@ def fit_guide_q(
             # is TD3's critic loss.
             y = guide_q_target(target, nx[k], reward[k], terminated[k], gamma=gamma, bounds=bounds)
             batch = TensorBatch(x[k], action[k], reward[k], nx[k, :, : x.shape[-1]], terminated[k])
-            loss, _ = critic_loss(qg.critic, batch, y)
-            clear_grads(opt)
-            loss.backward()
-            adam_step(opt)
+            grads, (loss, _) = value_and_grad(
+                lambda params: critic_loss(CriticWeights.of(params), batch, y),  # noqa: B023
+                online,
+            )
+            adam_(online, grads, AdamMoments.of(opt), settings)
             polyak_update(targets, online, cfg.td3.tau)
             if k % 100 == 0:
                 losses.append(float(loss.detach()))

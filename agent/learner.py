@@ -12,7 +12,8 @@ from agent.guide_q import GuideQ
 from agent.normalizer import Normalizer
 from agent.policy import PolicySnapshot
 from agent.replay import Batch, HerReplayBuffer
-from agent.td3 import TD3Learner, TensorBatch, return_bounds
+from agent.td3 import TensorBatch, actor_steps, return_bounds
+from agent.td3_learner import TD3Learner
 from controllers.protocols import Actor, TaskShape
 
 
@@ -64,7 +65,7 @@ class Learner:
         if self.td3.compiled is not None:
             # Compile now, once per process, rather than inside the first round's timing.
             uses_bc = self.guide is not None and self.bc_filter.bc_weight(cfg.guidance, 0) > 0
-            self.td3.compiled.warm_up(
+            self.td3.warm_up(
                 cfg.td3.batch_size, self.bc_filter if uses_bc else None, self.guide_q is not None
             )
 
@@ -116,15 +117,14 @@ class Learner:
             return {}
         weight = self.bc_filter.bc_weight(self.cfg.guidance, env_steps)
         # Which of the round's updates step the actor too (TD3's counter, as it will run).
-        delay = self.cfg.td3.policy_delay
-        actor_steps = (self.td3.updates + np.arange(1, gradient_steps + 1)) % delay == 0
+        with_actor = actor_steps(self.td3.updates, gradient_steps, self.cfg.td3.policy_delay)
         stacked = self.to_tensors(
             self.buffer.sample(self.cfg.td3.batch_size, self.rng, n_batches=gradient_steps),
-            actor_steps,
+            with_actor,
         )
         sums = self.td3.update_stacked(stacked, weight, self.bc_filter)
         self.version += 1
-        # One value per step (eager) or per unit of steps (compiled), in the steps' order.
+        # One value per unit of steps (a step eagerly), in the steps' order.
         metrics = {
             name: float(torch.cat([v.reshape(-1) for v in values]).mean())
             for name, values in sums.items()

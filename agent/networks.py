@@ -1,13 +1,103 @@
-"""Actor and twin critics, built from sizes (a spec), never from an environment."""
+"""Actor and twin critics, built from sizes (a spec), never from an environment.
+
+The networks' maths is written once, on plain tensors (``ActorWeights``,
+``CriticWeights``), so that the TD3 update (``agent.td3``) can run it on the learner's
+parameters, eagerly or inside a compiled graph; the modules evaluate the same functions
+on their own parameters.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
+from collections.abc import Sequence
+from contextlib import AbstractContextManager
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import nn
+
+Tensors = list[torch.Tensor]
+
+
+def matmul_precision(bf16: bool) -> AbstractContextManager[None]:
+    """bfloat16 autocast for the networks' matrix products where ``bf16``, else nothing."""
+    if bf16:
+        return torch.autocast("cpu", dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+@dataclass(frozen=True)
+class ActorWeights:
+    """The actor's maths on given parameters ``(W0, b0, W1, b1, ...)``, ``W`` as ``[out, in]``
+    (``Actor.parameters()`` order)."""
+
+    params: Sequence[torch.Tensor]
+    bf16: bool = False
+    """Matrix products in bfloat16; the output is float32 either way."""
+
+    def pre_activation(self, x: torch.Tensor) -> torch.Tensor:
+        """Output before tanh; the paper's L2 penalty acts on it."""
+        last = len(self.params) // 2 - 1
+        with matmul_precision(self.bf16):
+            for i in range(last + 1):
+                x = nn.functional.linear(x, self.params[2 * i], self.params[2 * i + 1])
+                if i < last:
+                    x = torch.relu(x)
+        return x.float()
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.pre_activation(x))
+
+
+@dataclass(frozen=True)
+class CriticWeights:
+    """The twin critics' maths on given stacked weights: one ``baddbmm`` per layer
+    computes every critic at once."""
+
+    weights: tuple[torch.Tensor, ...]
+    """``[n, in, out]`` per layer."""
+    biases: tuple[torch.Tensor, ...]
+    """``[n, 1, out]`` per layer."""
+    bf16: bool = False
+    """Matrix products in bfloat16; the values are float32 either way."""
+
+    @classmethod
+    def of(cls, params: Sequence[torch.Tensor], bf16: bool = False) -> CriticWeights:
+        """From parameters in ``TwinCritic.parameters()`` order: the weights, then the biases."""
+        half = len(params) // 2
+        return cls(tuple(params[:half]), tuple(params[half:]), bf16)
+
+    def detached(self) -> CriticWeights:
+        """The same weights without autograd: gradients reach a critic's input only."""
+        return CriticWeights(
+            tuple(w.detach() for w in self.weights),
+            tuple(b.detach() for b in self.biases),
+            self.bf16,
+        )
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        """``x [B, in]`` to ``[n, B]``: every critic's Q-value."""
+        last = len(self.weights) - 1
+        with matmul_precision(self.bf16):
+            h = x.unsqueeze(0).expand(self.weights[0].shape[0], -1, -1)
+            for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+                h = torch.baddbmm(b, h, w)
+                if i < last:
+                    h = torch.relu(h)
+        return h.squeeze(-1).float()
+
+    def q1(self, x: torch.Tensor) -> torch.Tensor:
+        """``x [B, in]`` to ``[B]``: the first critic only, the one the actor maximises."""
+        last = len(self.weights) - 1
+        with matmul_precision(self.bf16):
+            for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+                x = torch.addmm(b[0], x, w[0])
+                if i < last:
+                    x = torch.relu(x)
+        return x.squeeze(-1).float()
 
 
 class Actor(nn.Module):
@@ -20,9 +110,7 @@ class Actor(nn.Module):
 
     def pre_activation(self, x: torch.Tensor) -> torch.Tensor:
         """Output before tanh; the paper's L2 penalty acts on it."""
-        for layer in self.layers[:-1]:
-            x = torch.relu(layer(x))
-        return self.layers[-1](x)
+        return ActorWeights(list(self.parameters())).pre_activation(x)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.tanh(self.pre_activation(x))
@@ -60,29 +148,17 @@ class TwinCritic(nn.Module):
             self.weights.append(nn.Parameter(weight))
             self.biases.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
 
+    def view(self) -> CriticWeights:
+        """The critics' maths on this module's parameters."""
+        return CriticWeights(tuple(self.weights), tuple(self.biases))
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``x [B, in]`` to ``[n, B]``: every critic's Q-value."""
-        h = x.unsqueeze(0).expand(self.n, -1, -1)
-        last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            h = torch.baddbmm(b, h, w)
-            if i < last:
-                h = torch.relu(h)
-        return h.squeeze(-1)
+        return self.view()(x)
 
-    def q1(self, x: torch.Tensor, *, detach_weights: bool = False) -> torch.Tensor:
-        """``x [B, in]`` to ``[B]``: the first critic only, the one the actor maximises.
-
-        ``detach_weights`` lets gradients reach ``x`` (the actor's action) without
-        computing gradients for the critic's own weights.
-        """
-        last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            w0, b0 = (w[0].detach(), b[0].detach()) if detach_weights else (w[0], b[0])
-            x = torch.addmm(b0, x, w0)
-            if i < last:
-                x = torch.relu(x)
-        return x.squeeze(-1)
+    def q1(self, x: torch.Tensor) -> torch.Tensor:
+        """``x [B, in]`` to ``[B]``: the first critic only, the one the actor maximises."""
+        return self.view().q1(x)
 
     @torch.no_grad()
     def q1_inference(self, x: torch.Tensor) -> torch.Tensor:

@@ -1,27 +1,32 @@
-"""TD3 (Fujimoto et al. 2018) and the paper's BC term: the formulas as pure functions, and
-the update that applies them.
+"""TD3 (Fujimoto et al. 2018) with the paper's BC term, written once: the targets, the
+losses, Adam, the polyak step and the whole gradient step as pure functions of tensors.
 
-Each target, loss and update takes networks and tensors; a unit test can feed it
-hand-built numbers. ``TD3Learner.update`` is the whole update in one place: critic
-step, then every ``policy_delay`` steps the actor step and the polyak update. The
-filter that decides where the actor imitates the guide comes from ``agent.guidance``.
+Both ways of running the update call these functions. The eager update
+(``td3_update: eager``, ``agent.td3_learner.TD3Learner``) runs ``unit_step`` as it is;
+the compiled one (``agent.compiled_update``) hands the same ``unit_step`` to
+``torch.compile``, as Acme jits the ``update_step`` it would otherwise run eagerly. What
+differs between the two is how a gradient is taken (``value_and_grad``: autograd eagerly,
+``torch.func`` in the graph) and the rounding inductor's fused kernels give; the maths is
+this module's.
+
+A step reads and writes a ``StepState``: the learner's parameters, targets and Adam
+moments as plain tensors, updated in place. ``unit_step`` runs a unit of steps in order:
+the critics' TD step each time, and where the unit says so (every ``policy_delay``
+steps, ``actor_steps``) the actor's step with its BC term and the polyak step.
 """
 
 from __future__ import annotations
 
-import copy
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
+from typing import Any, Protocol
 
+import numpy as np
 import torch
+from torch.optim.adam import adam as torch_adam
 
-from agent.config import TD3Config
 from agent.guidance import BCFilter
-from agent.networks import Actor, TwinCritic
-
-if TYPE_CHECKING:
-    from agent.compiled_update import CompiledUpdate
+from agent.networks import ActorWeights, CriticWeights, Tensors
 
 
 @dataclass(frozen=True)
@@ -41,6 +46,24 @@ class TensorBatch:
     """``[B]``: ``Q^G(s, a_G)``, for the qfilter."""
 
 
+def map_batch(batch: TensorBatch, fn: Callable[[torch.Tensor], torch.Tensor]) -> TensorBatch:
+    """``fn`` applied to each of a batch's tensors."""
+    return TensorBatch(
+        x=fn(batch.x),
+        action=fn(batch.action),
+        reward=fn(batch.reward),
+        next_x=fn(batch.next_x),
+        terminated=fn(batch.terminated),
+        guide_action=None if batch.guide_action is None else fn(batch.guide_action),
+        q_guide=None if batch.q_guide is None else fn(batch.q_guide),
+    )
+
+
+def batch_at(stacked: TensorBatch, k: int) -> TensorBatch:
+    """The ``k``-th of a stacked batch's minibatches."""
+    return map_batch(stacked, lambda t: t[k])
+
+
 def return_bounds(
     reward_range: tuple[float, float] | None, gamma: float
 ) -> tuple[float, float] | None:
@@ -50,28 +73,49 @@ def return_bounds(
     return reward_range[0] / (1.0 - gamma), reward_range[1] / (1.0 - gamma)
 
 
+# --- the schedule: which steps move the actor, and the noise each step draws ---------------
+
+
+def actor_steps(updates: int, n: int, policy_delay: int) -> np.ndarray:
+    """``[n]`` bools: which of the next ``n`` updates also step the actor (and the targets),
+    for a learner that has made ``updates`` so far. TD3's delayed policy update: every
+    ``policy_delay``-th update."""
+    return (updates + np.arange(1, n + 1)) % policy_delay == 0
+
+
+def smoothing_noise(n: int, shape: torch.Size, target_noise: float) -> torch.Tensor:
+    """``[n, *shape]``: the target policy smoothing noise of ``n`` steps, before its clip.
+
+    The update's only random draw, from torch's global generator, one step after another
+    (one draw of ``n`` times the size would fill the tail of each step otherwise), so a
+    run repeats whichever way its update runs and however its steps are grouped."""
+    return torch.stack([torch.randn(shape) * target_noise for _ in range(n)])
+
+
+# --- the formulas -------------------------------------------------------------------------
+
+
 def td3_target(
-    actor_target: Actor,
-    critic_target: TwinCritic,
+    actor_target: Callable[[torch.Tensor], torch.Tensor],
+    critic_target: Callable[[torch.Tensor], torch.Tensor],
     batch: TensorBatch,
+    noise: torch.Tensor,
     *,
     gamma: float,
-    target_noise: float,
     target_noise_clip: float,
     bounds: tuple[float, float] | None,
-    noise: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Clipped double-Q target with target policy smoothing.
 
     ``y = r + gamma * (1 - terminated) * min_j Q'_j(s', clip(pi'(s') + eps, -1, 1))``
-    with ``eps = clip(N(0, target_noise), -c, c)``; then ``y`` is clipped to ``bounds``
-    (the paper clips to ``[-1/(1-gamma), 0]`` on the Fetch tasks). Time-limit ends are
-    not terminal, so they bootstrap. ``noise`` may be given for tests.
+    with ``eps = clip(noise, -c, c)`` (``noise`` is ``N(0, target_noise)``,
+    ``smoothing_noise``); then ``y`` is clipped to ``bounds`` (the paper clips to
+    ``[-1/(1-gamma), 0]`` on the Fetch tasks). Time-limit ends are not terminal, so they
+    bootstrap. ``actor_target`` maps inputs to actions and ``critic_target`` inputs with
+    actions to ``[n, B]`` values (an ``ActorWeights`` and a ``CriticWeights``, or modules).
     """
     with torch.no_grad():
         next_action = actor_target(batch.next_x)
-        if noise is None:
-            noise = torch.randn_like(next_action) * target_noise
         noise = noise.clamp(-target_noise_clip, target_noise_clip)
         next_action = (next_action + noise).clamp(-1.0, 1.0)
         next_q = critic_target(torch.cat([batch.next_x, next_action], dim=-1)).min(dim=0).values
@@ -82,7 +126,7 @@ def td3_target(
 
 
 def guide_q_target(
-    critic_target: TwinCritic,
+    critic_target: Callable[[torch.Tensor], torch.Tensor],
     next_input: torch.Tensor,
     reward: torch.Tensor,
     terminated: torch.Tensor,
@@ -103,58 +147,8 @@ def guide_q_target(
     return y
 
 
-def polyak_update(targets: list[torch.Tensor], online: list[torch.Tensor], tau: float) -> None:
-    """``target <- target + tau * (online - target)`` for every pair, in place."""
-    with torch.no_grad():
-        torch._foreach_lerp_(targets, online, tau)
-
-
-def adam_step(opt: torch.optim.Adam) -> None:
-    """``opt.step()`` for a fused Adam with one parameter group, without the per-call
-    bookkeeping of ``torch.optim`` (hooks, profiler ranges, state checks), which costs
-    about as much as the kernel at these sizes: the same two kernels with the same
-    arguments, so bit for bit the same step. Falls back to ``opt.step()`` until every
-    parameter has its state (the first step creates it) and for settings it does not
-    cover."""
-    group = opt.param_groups[0]
-    params = group["params"]
-    plain = group["fused"] and not (group["amsgrad"] or group["maximize"] or group["capturable"])
-    if len(opt.param_groups) != 1 or not plain or len(opt.state) != len(params):
-        opt.step()
-        return
-    states = [opt.state[p] for p in params]
-    steps = [st["step"] for st in states]
-    beta1, beta2 = group["betas"]
-    with torch.no_grad():
-        torch._foreach_add_(steps, 1)
-        torch._fused_adam_(
-            params,
-            [p.grad for p in params],
-            [st["exp_avg"] for st in states],
-            [st["exp_avg_sq"] for st in states],
-            [],
-            steps,
-            amsgrad=False,
-            lr=group["lr"],
-            beta1=beta1,
-            beta2=beta2,
-            weight_decay=group["weight_decay"],
-            eps=group["eps"],
-            maximize=False,
-            grad_scale=None,
-            found_inf=None,
-        )
-
-
-def clear_grads(opt: torch.optim.Optimizer) -> None:
-    """``opt.zero_grad(set_to_none=True)`` without its profiler range and hooks."""
-    for group in opt.param_groups:
-        for p in group["params"]:
-            p.grad = None
-
-
 def critic_loss(
-    critic: TwinCritic, batch: TensorBatch, target: torch.Tensor
+    critic: Callable[[torch.Tensor], torch.Tensor], batch: TensorBatch, target: torch.Tensor
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Sum over the critics of the mean squared TD error against the shared target."""
     q = critic(torch.cat([batch.x, batch.action], dim=-1))
@@ -163,10 +157,16 @@ def critic_loss(
 
 
 class FirstCritic(Protocol):
-    """What a reference may ask of the learner's critics: ``TwinCritic``, or the compiled
-    update's view of the same weights (``agent.compiled_update.StackedCritic``)."""
+    """What a reference may ask of the learner's critics (a ``CriticWeights``, or a
+    ``TwinCritic`` in tests)."""
 
     def q1(self, x: torch.Tensor) -> torch.Tensor: ...
+
+
+class ActorNetwork(Protocol):
+    """What the actor's loss asks of the actor (an ``ActorWeights``, or an ``Actor``)."""
+
+    def pre_activation(self, x: torch.Tensor) -> torch.Tensor: ...
 
 
 @dataclass(frozen=True)
@@ -201,33 +201,50 @@ def bc_loss(
     return (torch.linalg.vector_norm(guide_action - pi_action, dim=-1) * mask).sum()
 
 
+def bc_term(
+    with_actor: tuple[bool, ...],
+    guide_action: torch.Tensor | None,
+    bc_weight: float,
+    bc_filter: BCFilter | None,
+) -> BCFilter | None:
+    """The filter of the BC term that a unit of steps adds to its actor's loss, or None
+    for none: a unit with an actor step, the guide's actions and a positive weight. So a
+    zero weight (``linear`` past its end, or no guide) is exactly TD3's actor loss."""
+    if not any(with_actor) or guide_action is None or bc_weight <= 0.0:
+        return None
+    if bc_filter is None:
+        raise ValueError("a BC weight needs a BC filter")
+    return bc_filter
+
+
 def actor_loss(
-    actor: Actor,
-    critic: TwinCritic,
+    actor: ActorNetwork,
+    critic: FirstCritic,
     x: torch.Tensor,
     action_l2: float,
     *,
     guide_action: torch.Tensor | None = None,
-    bc_weight: float = 0.0,
+    bc_weight: float | torch.Tensor = 0.0,
     bc_filter: BCFilter | None = None,
     q_guide: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``-mean Q1(s, pi(s)) + action_l2 * mean(pre_activation^2) + bc_weight * L_BC``.
 
-    Only the first critic is maximised (TD3). Gradients flow into the actor through
-    the critic's input; the critic's weights get none. With ``bc_weight == 0`` (or no
-    guide action) the loss is exactly TD3's. ``bc_filter`` gives the reference the
-    indicator compares ``Q1(s, pi(s))`` against; ``q_guide`` is ``Q^G(s, a_G)`` for a
+    Only the first critic is maximised (TD3), and only the actor learns from this loss:
+    ``critic`` holds fixed weights (``CriticWeights.detached``), so gradients reach the
+    actor through the critic's input alone. ``bc_filter`` None leaves the BC term out:
+    the loss is then exactly TD3's. Otherwise ``bc_filter`` gives the reference the
+    indicator compares ``Q1(s, pi(s))`` against, and ``q_guide`` is ``Q^G(s, a_G)`` for a
     filter that needs it.
     """
     pre = actor.pre_activation(x)
     pi = torch.tanh(pre)
-    q1 = critic.q1(torch.cat([x, pi], dim=-1), detach_weights=True)
+    q1 = critic.q1(torch.cat([x, pi], dim=-1))
     loss = -q1.mean() + action_l2 * pre.pow(2).mean()
     metrics = {"q_pi_mean": q1.detach().mean()}
-    if guide_action is not None and bc_weight > 0.0:
-        if bc_filter is None:
-            raise ValueError("a BC weight needs a BC filter")
+    if bc_filter is not None:
+        if guide_action is None:
+            raise ValueError("the BC term needs the guide's actions")
         with torch.no_grad():
             reference = bc_filter.reference(BCInputs(critic, x, guide_action, q_guide))
             mask = bc_indicator(reference, q1.detach())
@@ -240,171 +257,250 @@ def actor_loss(
     return loss, metrics
 
 
-class TD3Learner:
-    """Networks, targets and optimisers of TD3, and the update that trains them."""
+# --- gradients, Adam and the polyak step ----------------------------------------------------
 
-    def __init__(
-        self,
-        cfg: TD3Config,
-        in_dim: int,
-        act_dim: int,
-        target_bounds: tuple[float, float] | None,
-        update: str = "eager",
-        precision: str = "fp32",
-    ) -> None:
-        """``update`` is ``TrainConfig.td3_update``: 'eager', or 'compiled' for
-        ``agent.compiled_update``; both train the same tensors the same way.
-        ``precision`` is ``TrainConfig.td3_precision``: 'bf16' (the compiled update's
-        matrix products in bfloat16) or 'fp32'."""
-        if update not in ("eager", "compiled"):
-            raise ValueError(f"td3_update must be 'eager' or 'compiled', not '{update}'")
-        if precision not in ("fp32", "bf16"):
-            raise ValueError(f"td3_precision must be 'fp32' or 'bf16', not '{precision}'")
-        if precision == "bf16" and update != "compiled":
-            raise ValueError("td3_precision 'bf16' needs td3_update 'compiled'")
-        self.cfg = cfg
-        self.target_bounds = target_bounds
-        self.actor = Actor(in_dim, act_dim, cfg.hidden)
-        self.critic = TwinCritic(in_dim + act_dim, cfg.hidden)
-        self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
-        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        # Fused Adam: one kernel for all tensors; on this CPU it nearly doubles the
-        # update rate over the foreach version. Gradients here come from autograd and are
-        # contiguous (fused CPU Adam mis-updates non-contiguous ones).
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, fused=True)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, fused=True)
-        self.updates = 0
-        self._online: list[torch.Tensor] = [*self.actor.parameters(), *self.critic.parameters()]
-        self._targets: list[torch.Tensor] = [
-            *self.actor_target.parameters(),
-            *self.critic_target.parameters(),
-        ]
-        self.compiled: CompiledUpdate | None = None
-        if update == "compiled":
-            from agent.compiled_update import CompiledUpdate
 
-            self.compiled = CompiledUpdate(self, bf16=precision == "bf16")
+def value_and_grad(
+    loss_of: Callable[[Tensors], tuple[torch.Tensor, Any]], params: Tensors
+) -> tuple[Tensors, tuple[torch.Tensor, Any]]:
+    """The gradient of ``loss_of(params)[0]`` with respect to ``params``, and what it
+    returned: ``(grads, (loss, aux))``, the loss detached.
 
-    def update(
-        self, batch: TensorBatch, bc_weight: float = 0.0, bc_filter: BCFilter | None = None
-    ) -> dict[str, torch.Tensor]:
-        """One gradient step of the critics; every ``policy_delay`` steps, one of the actor
-        (with the BC term when ``bc_weight > 0``) and a polyak step of both targets.
-        Returns detached metric tensors."""
-        if self.compiled is not None:
-            # The eager update's one random draw, in its order: the smoothing noise.
-            noise = torch.randn(batch.action.shape) * self.cfg.target_noise
-            self.updates += 1
-            with_actor = self.updates % self.cfg.policy_delay == 0
-            return self.compiled(batch, noise, with_actor, bc_weight, bc_filter)
-        cfg = self.cfg
-        y = td3_target(
-            self.actor_target,
-            self.critic_target,
-            batch,
-            gamma=cfg.gamma,
-            target_noise=cfg.target_noise,
-            target_noise_clip=cfg.target_noise_clip,
-            bounds=self.target_bounds if cfg.clip_target else None,
+    The same backward formulas either way: inside ``torch.compile`` through
+    ``torch.func``, which the graph traces; eagerly through autograd on leaves that share
+    the parameters' storage, which costs no function transform per call."""
+    if torch.compiler.is_compiling():
+        grads, (loss, aux) = torch.func.grad_and_value(loss_of, has_aux=True)(params)
+        return list(grads), (loss.detach(), aux)
+    leaves = [p.detach().requires_grad_() for p in params]
+    with torch.enable_grad():
+        loss, aux = loss_of(leaves)
+    return list(torch.autograd.grad(loss, leaves)), (loss.detach(), aux)
+
+
+@dataclass(frozen=True)
+class AdamSettings:
+    """Plain Adam's constants (no weight decay, amsgrad or maximize)."""
+
+    lr: float
+    beta1: float
+    beta2: float
+    eps: float
+
+    @classmethod
+    def of(cls, opt: torch.optim.Adam) -> AdamSettings:
+        """An optimiser's settings; refuses the variants ``adam_`` does not implement."""
+        group = opt.param_groups[0]
+        if len(opt.param_groups) != 1:
+            raise ValueError("the TD3 update steps one parameter group per optimiser")
+        if group["weight_decay"] or group["amsgrad"] or group["maximize"]:
+            raise ValueError("the TD3 update implements plain Adam only")
+        beta1, beta2 = group["betas"]
+        return cls(float(group["lr"]), float(beta1), float(beta2), float(group["eps"]))
+
+
+@dataclass(frozen=True)
+class AdamMoments:
+    """Adam's per-parameter state: ``exp_avg``, ``exp_avg_sq`` and ``step`` tensors."""
+
+    exp_avg: Tensors
+    exp_avg_sq: Tensors
+    step: Tensors
+
+    @classmethod
+    def of(cls, opt: torch.optim.Adam) -> AdamMoments:
+        """A ``torch.optim.Adam``'s own state tensors (so checkpoints stay the optimiser's),
+        created as its fused version creates them where it has not stepped yet."""
+        params = [p for group in opt.param_groups for p in group["params"]]
+        for p in params:
+            state = opt.state[p]
+            if not state:
+                state["step"] = torch.zeros((), dtype=torch.float32, device=p.device)
+                state["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+                state["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+        states = [opt.state[p] for p in params]
+        return cls(
+            [st["exp_avg"] for st in states],
+            [st["exp_avg_sq"] for st in states],
+            [st["step"] for st in states],
         )
-        loss, metrics = critic_loss(self.critic, batch, y)
-        clear_grads(self.critic_opt)
-        loss.backward()
-        adam_step(self.critic_opt)
-        self.updates += 1
-        if self.updates % cfg.policy_delay == 0:
-            a_loss, a_metrics = actor_loss(
-                self.actor,
-                self.critic,
-                batch.x,
-                cfg.action_l2,
-                guide_action=batch.guide_action,
-                bc_weight=bc_weight,
-                bc_filter=bc_filter,
-                q_guide=batch.q_guide,
-            )
-            clear_grads(self.actor_opt)
-            a_loss.backward()
-            adam_step(self.actor_opt)
-            metrics.update(a_metrics)
-            polyak_update(self._targets, self._online, cfg.tau)
-        return metrics
-
-    def update_stacked(
-        self, stacked: TensorBatch, bc_weight: float = 0.0, bc_filter: BCFilter | None = None
-    ) -> dict[str, list[torch.Tensor]]:
-        """``update`` on each of a stacked batch's minibatches (``[n, B, ...]``) in order;
-        each metric's values, one tensor per step that has it, or per unit of steps that
-        the compiled update runs as one graph."""
-        if self.compiled is not None:
-            return self._compiled_units(stacked, bc_weight, bc_filter)
-        values: dict[str, list[torch.Tensor]] = {}
-        for k in range(stacked.x.shape[0]):
-            for name, value in self.update(batch_at(stacked, k), bc_weight, bc_filter).items():
-                values.setdefault(name, []).append(value)
-        return values
-
-    def _compiled_units(
-        self, stacked: TensorBatch, bc_weight: float, bc_filter: BCFilter | None
-    ) -> dict[str, list[torch.Tensor]]:
-        """Units of ``policy_delay`` steps in one graph each, where the counter is at a
-        unit's start; single steps elsewhere."""
-        from agent.compiled_update import MAX_UNIT
-
-        assert self.compiled is not None
-        delay, n, k = self.cfg.policy_delay, stacked.x.shape[0], 0
-        values: dict[str, list[torch.Tensor]] = {}
-        while k < n:
-            size = delay if delay <= MAX_UNIT and self.updates % delay == 0 else 1
-            size = size if k + size <= n else 1
-            # The eager update's one random draw, step by step in its order.
-            noise = torch.stack(
-                [torch.randn(stacked.action.shape[1:]) * self.cfg.target_noise
-                 for _ in range(size)]
-            )  # fmt: skip
-            with_actor = tuple((self.updates + i + 1) % delay == 0 for i in range(size))
-            part = map_batch(stacked, lambda t: t[k : k + size])  # noqa: B023
-            metrics = self.compiled.unit(part, noise, with_actor, bc_weight, bc_filter)
-            for name, value in metrics.items():
-                values.setdefault(name, []).append(value)
-            self.updates += size
-            k += size
-        return values
-
-    def state_dict(self) -> dict:
-        return {
-            "actor": self.actor.state_dict(),
-            "critic": self.critic.state_dict(),
-            "actor_target": self.actor_target.state_dict(),
-            "critic_target": self.critic_target.state_dict(),
-            "actor_opt": self.actor_opt.state_dict(),
-            "critic_opt": self.critic_opt.state_dict(),
-            "updates": self.updates,
-        }
-
-    def load_state_dict(self, state: dict) -> None:
-        self.actor.load_state_dict(state["actor"])
-        self.critic.load_state_dict(state["critic"])
-        self.actor_target.load_state_dict(state["actor_target"])
-        self.critic_target.load_state_dict(state["critic_target"])
-        self.actor_opt.load_state_dict(state["actor_opt"])
-        self.critic_opt.load_state_dict(state["critic_opt"])
-        self.updates = int(state["updates"])
 
 
-def map_batch(batch: TensorBatch, fn: Callable[[torch.Tensor], torch.Tensor]) -> TensorBatch:
-    """``fn`` applied to each of a batch's tensors."""
-    return TensorBatch(
-        x=fn(batch.x),
-        action=fn(batch.action),
-        reward=fn(batch.reward),
-        next_x=fn(batch.next_x),
-        terminated=fn(batch.terminated),
-        guide_action=None if batch.guide_action is None else fn(batch.guide_action),
-        q_guide=None if batch.q_guide is None else fn(batch.q_guide),
+@torch.library.custom_op(
+    "shepherd::adam_", mutates_args=("params", "exp_avgs", "exp_avg_sqs", "steps")
+)
+def _fused_adam(
+    params: list[torch.Tensor],
+    grads: list[torch.Tensor],
+    exp_avgs: list[torch.Tensor],
+    exp_avg_sqs: list[torch.Tensor],
+    steps: list[torch.Tensor],
+    lr: float,
+    beta1: float,
+    beta2: float,
+    eps: float,
+) -> None:
+    # torch's own Adam, fused (one kernel over every tensor): through its public
+    # functional form, as ``torch.optim.Adam(fused=True).step()`` calls it.
+    torch_adam(
+        params,
+        grads,
+        exp_avgs,
+        exp_avg_sqs,
+        [],
+        steps,
+        fused=True,
+        amsgrad=False,
+        beta1=beta1,
+        beta2=beta2,
+        lr=lr,
+        weight_decay=0.0,
+        eps=eps,
+        maximize=False,
     )
 
 
-def batch_at(stacked: TensorBatch, k: int) -> TensorBatch:
-    """The ``k``-th of a stacked batch's minibatches."""
-    return map_batch(stacked, lambda t: t[k])
+@_fused_adam.register_fake
+def _(*args: Any) -> None:
+    """What the graph's tracer needs: the operator returns nothing (it works in place)."""
+    return None
+
+
+def adam_(params: Tensors, grads: Tensors, moments: AdamMoments, s: AdamSettings) -> None:
+    """One step of torch's fused Adam on ``params`` in place, moments and step counts too.
+
+    The one Adam of every update: ``torch.optim.Adam(fused=True).step()`` to the bit,
+    eagerly and inside the compiled graph alike. ``torch.compile`` cannot trace the fused
+    kernel (it is ``torch.compiler.disable``d), so it is wrapped as a custom operator that
+    the graph calls as it is. Gradients must be contiguous (fused CPU Adam mis-updates
+    others); autograd's and ``torch.func``'s are."""
+    _fused_adam(
+        params,
+        grads,
+        moments.exp_avg,
+        moments.exp_avg_sq,
+        moments.step,
+        s.lr,
+        s.beta1,
+        s.beta2,
+        s.eps,
+    )
+
+
+def polyak_update(
+    targets: Sequence[torch.Tensor], online: Sequence[torch.Tensor], tau: float
+) -> None:
+    """``target <- target + tau * (online - target)`` for every pair, in place."""
+    with torch.no_grad():
+        for target, param in zip(targets, online, strict=True):
+            target.lerp_(param, tau)
+
+
+# --- the gradient step ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StepConstants:
+    """The constants a step runs with (the compiled graph is specialised to them)."""
+
+    gamma: float
+    tau: float
+    target_noise_clip: float
+    action_l2: float
+    bounds: tuple[float, float] | None
+    """The targets' clip (``return_bounds``), or None."""
+    critic_adam: AdamSettings
+    actor_adam: AdamSettings
+    bf16: bool = False
+    """The networks' matrix products in bfloat16 (``td3_precision: bf16``): weights,
+    gradients, Adam and the targets stay float32, and every loss is taken in float32."""
+
+
+@dataclass(frozen=True)
+class StepState:
+    """Every tensor a step reads and writes, aliasing the learner's own."""
+
+    actor: Tensors
+    """``Actor.parameters()`` order: ``W0, b0, W1, b1, ...``."""
+    critic: Tensors
+    """``TwinCritic.parameters()`` order: the weights, then the biases."""
+    actor_target: Tensors
+    critic_target: Tensors
+    actor_moments: AdamMoments
+    critic_moments: AdamMoments
+
+
+def critic_step(
+    s: StepState, batch: TensorBatch, noise: torch.Tensor, c: StepConstants
+) -> dict[str, torch.Tensor]:
+    """The TD3 target, the critics' loss, its gradient and the critics' Adam step."""
+    y = td3_target(
+        ActorWeights(s.actor_target, c.bf16),
+        CriticWeights.of(s.critic_target, c.bf16),
+        batch,
+        noise,
+        gamma=c.gamma,
+        target_noise_clip=c.target_noise_clip,
+        bounds=c.bounds,
+    )
+
+    def loss_of(params: Tensors) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        return critic_loss(CriticWeights.of(params, c.bf16), batch, y)
+
+    grads, (_, metrics) = value_and_grad(loss_of, s.critic)
+    adam_(s.critic, grads, s.critic_moments, c.critic_adam)
+    return metrics
+
+
+def actor_step(
+    s: StepState,
+    batch: TensorBatch,
+    c: StepConstants,
+    bc_filter: BCFilter | None,
+    bc_weight: float | torch.Tensor,
+) -> dict[str, torch.Tensor]:
+    """``actor_loss``, its gradient, the actor's Adam step, and the polyak step of every
+    target. ``bc_filter`` None leaves the BC term out."""
+    critic = CriticWeights.of(s.critic, c.bf16).detached()
+
+    def loss_of(params: Tensors) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        return actor_loss(
+            ActorWeights(params, c.bf16),
+            critic,
+            batch.x,
+            c.action_l2,
+            guide_action=batch.guide_action,
+            bc_weight=bc_weight,
+            bc_filter=bc_filter,
+            q_guide=batch.q_guide,
+        )
+
+    grads, (_, metrics) = value_and_grad(loss_of, s.actor)
+    adam_(s.actor, grads, s.actor_moments, c.actor_adam)
+    polyak_update([*s.actor_target, *s.critic_target], [*s.actor, *s.critic], c.tau)
+    return metrics
+
+
+def unit_step(
+    s: StepState,
+    batch: TensorBatch,
+    noise: torch.Tensor,
+    bc_weight: float | torch.Tensor,
+    c: StepConstants,
+    with_actor: tuple[bool, ...],
+    bc_filter: BCFilter | None,
+) -> dict[str, torch.Tensor]:
+    """``len(with_actor)`` TD3 updates in order, on a stacked batch (``[K, B, ...]``) and
+    its smoothing noise (``[K, B, act]``): the critics' step each time, and where
+    ``with_actor[k]`` the actor's and the polyak step. Returns each metric's values over
+    the steps that have it, ``[steps]``."""
+    steps: dict[str, list[torch.Tensor]] = {}
+    with torch.no_grad():
+        for k, actor_too in enumerate(with_actor):
+            one = batch_at(batch, k)
+            metrics = critic_step(s, one, noise[k], c)
+            if actor_too:
+                metrics.update(actor_step(s, one, c, bc_filter, bc_weight))
+            for name, value in metrics.items():
+                steps.setdefault(name, []).append(value)
+    return {name: torch.stack(values) for name, values in steps.items()}

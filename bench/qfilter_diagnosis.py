@@ -168,7 +168,7 @@ def main() -> None:
         xs, ag = x[k * b : (k + 1) * b], a_g[k * b : (k + 1) * b]
         mask = (qg_ag[k * b : (k + 1) * b] > q1_pi[k * b : (k + 1) * b]).float()
         act = learner.td3.actor(xs)
-        q = learner.td3.critic.q1(torch.cat([xs, act], dim=-1), detach_weights=True)
+        q = learner.td3.critic.view().detached().q1(torch.cat([xs, act], dim=-1))
         q_norms.append(grad_norm(-q.mean(), params))
         bc = (torch.linalg.vector_norm(ag - act, dim=-1) * mask).sum()
         bc_norms.append(grad_norm(w * bc, params))

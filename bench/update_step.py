@@ -4,7 +4,7 @@ The paper's networks on FetchPush-v4's shapes (observation 25 + goal 3 in, 4 act
 400-300 hidden, batch 100, the config's TD3 defaults), fed seeded random batches. Four
 sides, all from the same weights:
 
-- ``eager``: ``TD3Learner.update`` step by step (the default update);
+- ``eager``: the default update as a training round runs it (``update_stacked``);
 - ``compiled``: the compiled update step by step (one graph call per step);
 - ``units``: the compiled update as a training round runs it (``update_stacked``: the
   policy delay's two steps in one graph call);
@@ -38,7 +38,8 @@ from throughput import peak_gflops, td3_step_flops
 
 from agent.config import TD3Config
 from agent.guidance import BCFilter, filter_of, method_names
-from agent.td3 import TD3Learner, TensorBatch
+from agent.td3 import TensorBatch
+from agent.td3_learner import TD3Learner
 
 OBS, GOAL, ACT = 25, 3, 4
 """FetchPush-v4's sizes."""
@@ -63,6 +64,15 @@ def batches(n: int, batch: int, bc_filter: BCFilter) -> list[TensorBatch]:
         )
         for _ in range(n)
     ]
+
+
+def stack(data: list[TensorBatch]) -> TensorBatch:
+    """The minibatches as one ``[n, B, ...]`` batch, as a round samples them."""
+    columns: dict[str, torch.Tensor | None] = {}
+    for field in dataclasses.fields(TensorBatch):
+        values = [getattr(b, field.name) for b in data]
+        columns[field.name] = None if values[0] is None else torch.stack(values)
+    return TensorBatch(**columns)  # type: ignore[arg-type]
 
 
 def run(
@@ -107,11 +117,17 @@ def learners(cfg: TD3Config, sides: list[str]) -> dict[str, TD3Learner]:
     return out
 
 
-def timed(side: str, learner: TD3Learner, data: list[TensorBatch], stacked: TensorBatch,
-          steps: int, bc_filter: BCFilter) -> tuple[float, float]:  # fmt: skip
-    """``run`` for the step-by-step sides; ``update_stacked`` in rounds of ``len(data)``
-    for the others."""
-    if side in ("eager", "compiled"):
+def timed(
+    side: str,
+    learner: TD3Learner,
+    data: list[TensorBatch],
+    stacked: TensorBatch,
+    steps: int,
+    bc_filter: BCFilter,
+) -> tuple[float, float]:
+    """``run`` for the compiled update step by step; ``update_stacked`` in rounds of
+    ``len(data)`` for the others, as training runs them."""
+    if side == "compiled":
         return run(learner, data, steps, bc_filter)
     weight = 2.0 if bc_filter.needs_guide else 0.0
     wall, cpu = time.perf_counter(), time.process_time()
@@ -139,17 +155,16 @@ def main() -> None:
     for side, learner in sided.items():
         if learner.compiled is not None:
             started = time.perf_counter()
-            learner.compiled.warm_up(cfg.batch_size, guide, bc_filter.needs_guide_q,
-                                     units=side != "compiled")  # fmt: skip
+            learner.warm_up(
+                cfg.batch_size, guide, bc_filter.needs_guide_q, units=side != "compiled"
+            )
             print(f"compile {side}: {time.perf_counter() - started:.1f} s", flush=True)
     data = batches(200, cfg.batch_size, bc_filter)
-    stacked = TensorBatch(*(None if getattr(data[0], f.name) is None else
-                            torch.stack([getattr(b, f.name) for b in data])
-                            for f in dataclasses.fields(TensorBatch)))  # fmt: skip
-    first20 = TensorBatch(*(None if t is None else t[:20] for t in dataclasses.astuple(stacked)))
+    stacked = stack(data)
+    first20 = stack(data[:20])
     for side, learner in sided.items():
         torch.manual_seed(1)
-        if side in ("eager", "compiled"):
+        if side == "compiled":
             run(learner, data, 20, bc_filter)
         else:
             learner.update_stacked(first20, 2.0 if bc_filter.needs_guide else 0.0, bc_filter)
@@ -167,16 +182,20 @@ def main() -> None:
             rates[side].append(steps / wall)
             cpu_rates[side].append(steps / cpu)
     median = {side: statistics.median(r) for side, r in rates.items()}
-    print(f"method {args.method}, 400-300, batch {cfg.batch_size}, 1 thread; {steps} steps "
-          f"x {args.repeats} interleaved repeats; one step = {flops / 1e9:.3f} GFLOP; fp32 peak "
-          f"at 1 thread {peak:.1f} GFLOP/s")  # fmt: skip
+    print(
+        f"method {args.method}, 400-300, batch {cfg.batch_size}, 1 thread; {steps} steps "
+        f"x {args.repeats} interleaved repeats; one step = {flops / 1e9:.3f} GFLOP; fp32 peak "
+        f"at 1 thread {peak:.1f} GFLOP/s"
+    )
     for side in sides:
         runs = ", ".join(f"{r:.1f}" for r in rates[side])
         ratios = sorted(a / b for a, b in zip(rates[side], rates["eager"], strict=True))
         cpu = statistics.median(cpu_rates[side])
-        print(f"{side:9s} steps/s={median[side]:7.1f} ({median[side] * flops / 1e9:5.1f} GFLOP/s)"
-              f"  vs eager {statistics.median(ratios):.2f} ({ratios[0]:.2f}-{ratios[-1]:.2f})"
-              f"  per CPU s {cpu:.1f}  runs: {runs}")  # fmt: skip
+        print(
+            f"{side:9s} steps/s={median[side]:7.1f} ({median[side] * flops / 1e9:5.1f} GFLOP/s)"
+            f"  vs eager {statistics.median(ratios):.2f} ({ratios[0]:.2f}-{ratios[-1]:.2f})"
+            f"  per CPU s {cpu:.1f}  runs: {runs}"
+        )
     # On a shared machine the wall clock also counts time spent waiting for a core.
     best = "units" if "units" in median else sides[-1]
     print(f"compiled_vs_eager={median[best] / median['eager']:.2f}")

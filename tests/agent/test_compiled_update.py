@@ -17,7 +17,8 @@ from agent.config import ConfigError, TrainConfig
 from agent.episode import Episode
 from agent.guidance import BCFilter, filter_of, method_names
 from agent.learner import Learner
-from agent.td3 import TD3Learner, TensorBatch
+from agent.td3 import TensorBatch
+from agent.td3_learner import TD3Learner
 from controllers.guides import resolve_guide
 from controllers.tasks import GymTask
 from service.jobs.compose import start_run
@@ -162,10 +163,10 @@ def test_the_eager_update_stacked_is_update_step_by_step_bit_for_bit():
     data = batches(6, bc_filter)
     steps = train(eager, data, bc_filter, seed=2)
     torch.manual_seed(2)
-    values = other.update_stacked(stacked(data), 2.0, bc_filter)
+    values = flat(other.update_stacked(stacked(data), 2.0, bc_filter))
     assert values.keys() == steps[1].keys()
     for name, vs in values.items():
-        assert torch.equal(torch.stack(vs), torch.stack([m[name] for m in steps if name in m]))
+        assert torch.equal(vs, torch.stack([m[name] for m in steps if name in m]))
     assert max(max_difference(eager, other).values()) == 0.0
 
 
@@ -250,7 +251,7 @@ def test_warm_up_compiles_without_touching_weights_optimiser_or_rng():
     assert compiled.compiled is not None
     weights = copy.deepcopy(compiled.state_dict())
     rng = torch.get_rng_state()
-    compiled.compiled.warm_up(BATCH, bc_filter, guide_q=True)
+    compiled.warm_up(BATCH, bc_filter, guide_q=True)
     assert torch.equal(torch.get_rng_state(), rng)
     for name in ("actor", "critic", "actor_target", "critic_target"):
         for key, value in getattr(compiled, name).state_dict().items():
@@ -260,7 +261,7 @@ def test_warm_up_compiles_without_touching_weights_optimiser_or_rng():
     graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
     compiled.update_stacked(stacked(batches(4, bc_filter)), 2.0, bc_filter)  # a round's units
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs  # no recompile
-    compiled.compiled.warm_up(BATCH, bc_filter, guide_q=True, units=False)
+    compiled.warm_up(BATCH, bc_filter, guide_q=True, units=False)
     graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
     train(compiled, batches(4, bc_filter), bc_filter, seed=0)  # update's single steps
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs

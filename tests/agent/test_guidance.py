@@ -7,7 +7,7 @@ import torch
 from agent.guidance import filter_of, linear_bc_weight
 from agent.learner import Learner
 from agent.networks import Actor, TwinCritic
-from agent.td3 import BCInputs, actor_loss, bc_indicator, bc_loss
+from agent.td3 import BCInputs, actor_loss, bc_indicator, bc_loss, bc_term
 from controllers.guides import resolve_guide
 from controllers.tasks import GymTask
 from tests.agent.test_replay import make_episode
@@ -71,12 +71,20 @@ def nets():
 
 def test_bc_weight_zero_is_exactly_the_td3_actor_loss():
     actor, critic, x, guide_action = nets()
-    plain, _ = actor_loss(actor, critic, x, 0.01)
+    plain, plain_metrics = actor_loss(actor, critic, x, 0.01)
+    # A zero weight, or no actor step in the unit, leaves the term out altogether.
+    assert bc_term((True,), guide_action, 0.0, NAIVE) is None
+    assert bc_term((False, False), guide_action, 2.0, NAIVE) is None
+    assert bc_term((False, True), None, 2.0, NAIVE) is None
+    assert bc_term((False, True), guide_action, 2.0, NAIVE) is NAIVE
+    with pytest.raises(ValueError, match="a BC weight needs a BC filter"):
+        bc_term((True,), guide_action, 2.0, None)
+    term = bc_term((True,), guide_action, 0.0, NAIVE)
     zero, metrics = actor_loss(
-        actor, critic, x, 0.01, guide_action=guide_action, bc_weight=0.0, bc_filter=NAIVE
+        actor, critic, x, 0.01, guide_action=guide_action, bc_weight=0.0, bc_filter=term
     )
     assert torch.equal(plain, zero)
-    assert "bc_loss" not in metrics
+    assert "bc_loss" not in metrics and metrics.keys() == plain_metrics.keys()
 
 
 def test_actor_loss_adds_weighted_bc_where_the_filter_holds():
@@ -100,12 +108,22 @@ def test_actor_loss_adds_weighted_bc_where_the_filter_holds():
 def test_qfilter_compares_against_the_given_guide_q_values():
     actor, critic, x, guide_action = nets()
     high = torch.full((6,), 100.0)
-    _, metrics = actor_loss(actor, critic, x, 0.0, guide_action=guide_action, bc_weight=2.0,
-                            bc_filter=filter_of("qfilter"), q_guide=high)  # fmt: skip
+    qfilter = filter_of("qfilter")
+    _, metrics = actor_loss(
+        actor,
+        critic,
+        x,
+        0.0,
+        guide_action=guide_action,
+        bc_weight=2.0,
+        bc_filter=qfilter,
+        q_guide=high,
+    )
     assert metrics["qfilter_fraction"].item() == 1.0
     with pytest.raises(ValueError, match="needs the guide's Q-values"):
-        actor_loss(actor, critic, x, 0.0, guide_action=guide_action, bc_weight=2.0,
-                   bc_filter=filter_of("qfilter"))  # fmt: skip
+        actor_loss(
+            actor, critic, x, 0.0, guide_action=guide_action, bc_weight=2.0, bc_filter=qfilter
+        )
 
 
 def test_guide_action_is_recomputed_under_the_relabelled_goal():

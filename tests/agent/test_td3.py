@@ -9,15 +9,19 @@ from torch import nn
 from agent.config import TD3Config
 from agent.networks import Actor, TwinCritic
 from agent.td3 import (
-    TD3Learner,
+    AdamMoments,
+    AdamSettings,
     TensorBatch,
     actor_loss,
-    adam_step,
+    actor_steps,
+    adam_,
     critic_loss,
     guide_q_target,
     polyak_update,
+    smoothing_noise,
     td3_target,
 )
+from agent.td3_learner import TD3Learner
 
 
 class ConstantActor(Actor):
@@ -59,7 +63,6 @@ def test_target_uses_the_smaller_critic_smoothed_action_and_termination():
         ActionCritic(),
         batch([-1.0, 0.0], [0.0, 1.0]),
         gamma=0.5,
-        target_noise=0.2,
         target_noise_clip=0.5,
         bounds=None,
         noise=torch.tensor([[0.3], [0.3]]),
@@ -74,7 +77,6 @@ def test_target_noise_is_clipped_and_action_stays_in_range():
         ActionCritic(),
         batch([0.0, 0.0], [0.0, 0.0]),
         gamma=1.0,
-        target_noise=0.2,
         target_noise_clip=0.5,
         bounds=None,
         noise=torch.tensor([[-2.0], [2.0]]),
@@ -89,7 +91,6 @@ def test_target_is_clipped_to_the_return_range():
         ActionCritic(),
         batch([-1.0, -1.0], [0.0, 0.0]),
         gamma=0.98,
-        target_noise=0.0,
         target_noise_clip=0.5,
         bounds=(-50.0, 0.0),
         noise=torch.tensor([[1.0], [-1.0]]),
@@ -101,7 +102,6 @@ def test_target_is_clipped_to_the_return_range():
         ActionCritic(),
         batch([-1.0, -1.0], [0.0, 0.0]),
         gamma=0.98,
-        target_noise=0.0,
         target_noise_clip=0.5,
         bounds=(-5.0, 0.0),
         noise=torch.zeros(2, 1),
@@ -129,7 +129,7 @@ def test_actor_loss_is_minus_q1_plus_l2_on_pre_activations():
     actor = Actor(3, 2, (8,))
     critic = TwinCritic(5, (8,))
     x = torch.randn(4, 3)
-    loss, _ = actor_loss(actor, critic, x, action_l2=0.01)
+    loss, _ = actor_loss(actor, critic.view().detached(), x, action_l2=0.01)
     pre = actor.pre_activation(x)
     q1 = critic(torch.cat([x, torch.tanh(pre)], dim=-1))[0]
     expected = -q1.mean() + 0.01 * pre.pow(2).mean()
@@ -198,8 +198,8 @@ def test_one_update_moves_critics_by_adam_first_step_and_delays_the_actor():
         learner.actor_target,
         learner.critic_target,
         b,
+        smoothing_noise(1, b.action.shape, cfg.target_noise)[0],
         gamma=cfg.gamma,
-        target_noise=cfg.target_noise,
         target_noise_clip=cfg.target_noise_clip,
         bounds=(-50.0, 0.0),
     )
@@ -276,9 +276,15 @@ def test_an_unknown_update_kind_is_refused_by_name():
         TD3Learner(TD3Config(hidden=(4,)), in_dim=3, act_dim=2, target_bounds=None, update="fast")
 
 
-def test_adam_step_is_torchs_fused_adam_bit_for_bit():
-    """Three steps each, the same gradients: the first creates the state through
-    ``opt.step()``, the later ones take the direct path."""
+def one_adam_step(opt: torch.optim.Adam) -> None:
+    """``adam_`` on an optimiser's parameters, gradients and state."""
+    params = [p for group in opt.param_groups for p in group["params"]]
+    with torch.no_grad():
+        adam_(params, [p.grad for p in params], AdamMoments.of(opt), AdamSettings.of(opt))
+
+
+def test_adam_is_torchs_fused_adam_bit_for_bit():
+    """Three steps each, the same gradients; the first creates the optimiser's state."""
     torch.manual_seed(4)
     nets = [TwinCritic(5, (7,)), None]
     nets[1] = copy.deepcopy(nets[0])
@@ -286,7 +292,7 @@ def test_adam_step_is_torchs_fused_adam_bit_for_bit():
     x = torch.randn(9, 5)
     initial = nets[0].weights[0].detach().clone()
     for _ in range(3):
-        for net, opt, step in zip(nets, opts, (lambda o: o.step(), adam_step), strict=True):
+        for net, opt, step in zip(nets, opts, (lambda o: o.step(), one_adam_step), strict=True):
             opt.zero_grad(set_to_none=True)
             net(x).pow(2).sum().backward()
             step(opt)
@@ -297,4 +303,25 @@ def test_adam_step_is_torchs_fused_adam_bit_for_bit():
         assert torch.equal(a["exp_avg"], b["exp_avg"]) and torch.equal(
             a["exp_avg_sq"], b["exp_avg_sq"]
         )
-    assert not torch.equal(nets[1].weights[0], initial)  # the direct path did step
+    assert not torch.equal(nets[1].weights[0], initial)  # adam_ did step
+
+
+def test_adam_refuses_the_variants_it_does_not_implement():
+    net = TwinCritic(3, (4,))
+    with pytest.raises(ValueError, match="plain Adam only"):
+        AdamSettings.of(torch.optim.Adam(net.parameters(), weight_decay=0.1))
+
+
+def test_the_policy_delay_steps_the_actor_every_delay_th_update():
+    assert actor_steps(0, 6, 2).tolist() == [False, True, False, True, False, True]
+    assert actor_steps(1, 3, 2).tolist() == [True, False, True]
+    assert actor_steps(4, 4, 3).tolist() == [False, True, False, False]
+
+
+def test_smoothing_noise_is_drawn_step_by_step_as_one_step_at_a_time_would_be():
+    torch.manual_seed(9)
+    together = smoothing_noise(3, torch.Size([5, 3]), 0.2)
+    torch.manual_seed(9)
+    apart = [smoothing_noise(1, torch.Size([5, 3]), 0.2)[0] for _ in range(3)]
+    assert torch.equal(together, torch.stack(apart))
+    assert float(together.std()) == pytest.approx(0.2, rel=0.5)
