@@ -10,12 +10,15 @@ token (``service.rest.session``): it reads, and it writes from the service's own
 The token checks return nothing and go in a route's ``dependencies`` (``WRITE``, ``READ``)
 rather than its parameters: FastAPI solves those first, in order, so an unknown query
 parameter is refused, then a caller without the token, before the body is looked at.
+
+Who may read is decided in one place, ``authorize_read``: the routes' ``READ`` asks it, and
+so does the fast path of ``GET /jobs/{id}`` (``service.rest.fastpath``, through
+``may_read``), so that the two cannot come to disagree.
 """
 
 from __future__ import annotations
 
 import json
-import secrets
 from typing import Annotated, Any
 
 from fastapi import Depends, Path, Request
@@ -25,7 +28,7 @@ from pydantic import ValidationError
 
 from service.rest.errors import Problem, field_errors
 from service.rest.models import JobCreate
-from service.rest.session import check_same_origin, has_session
+from service.rest.session import check_same_origin, has_session, token_is_right
 from service.runner import JobRunner
 from service.settings import ServiceSettings
 from service.store import JobStore
@@ -69,8 +72,7 @@ def _authorize(
             "Authorization: a bearer token is required ('Authorization: Bearer TOKEN')",
             {"WWW-Authenticate": "Bearer"},
         )
-    token = settings.token.get_secret_value().encode()
-    if not secrets.compare_digest(credentials.credentials.encode(), token):
+    if not token_is_right(settings, credentials.credentials):
         raise Problem(403, "Authorization: the bearer token is wrong")
 
 
@@ -78,9 +80,34 @@ async def require_write(settings: SettingsDep, request: Request, credentials: Cr
     _authorize(settings, request, credentials, write=True)
 
 
-async def require_read(settings: SettingsDep, request: Request, credentials: Credentials) -> None:
+def authorize_read(
+    settings: ServiceSettings,
+    request: Request,
+    credentials: HTTPAuthorizationCredentials | None,
+) -> None:
+    """The rule of who may read (GET) the service's data: anyone while reads are open
+    (``--open-reads``, which then looks at no header); else the right bearer token, or no
+    bearer token and the dashboard's session. A wrong bearer token is refused (403) even
+    beside the session; nothing at all is a 401. ``credentials`` are as ``HTTPBearer``
+    reads them: an ``Authorization`` of another scheme (a proxy's ``Basic``) is none."""
     if not settings.open_reads:
         _authorize(settings, request, credentials, write=False)
+
+
+async def require_read(settings: SettingsDep, request: Request, credentials: Credentials) -> None:
+    authorize_read(settings, request, credentials)
+
+
+async def may_read(request: Request, settings: ServiceSettings) -> bool:
+    """Whether ``authorize_read`` lets this request read, its header read by the routes'
+    own ``HTTPBearer``: for the fast path, which answers only a caller the route would let
+    read. False is not a refusal: the fast path hands the request on, and the route refuses
+    it with its reason."""
+    try:
+        authorize_read(settings, request, await _bearer(request))
+    except Problem:
+        return False
+    return True
 
 
 WRITE: list[DependsParam] = [Depends(require_write)]

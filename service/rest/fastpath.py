@@ -5,7 +5,9 @@ let read, a job that exists. Its answer is the route's, from the same cache
 
 Anything else (another path or method, a query, a caller without the token, an unknown
 job) goes on to the app, which answers as it always does: the fast path only serves what
-the route would serve, so it takes nothing from the checks (``deps.require_read``).
+the route would serve, so it takes nothing from the checks. Whom it serves is decided by
+the routes' own rule (``deps.may_read`` asks ``deps.authorize_read``, as ``deps.READ``
+does), not by a copy of it.
 Routing and solving the route's dependencies cost more than the cached answer itself.
 """
 
@@ -16,26 +18,12 @@ import re
 from starlette.requests import Request
 from starlette.types import ASGIApp, Receive, Scope, Send
 
+from service.rest.deps import may_read
 from service.rest.public import views_of
-from service.rest.session import has_session, token_is_right
-from service.settings import ServiceSettings
 from service.store import JobStore
 
 _JOB = re.compile(r"/jobs/(j[0-9a-f]{12})")
 """The path of ``GET /jobs/{id}`` with an id that ``deps.JobId`` takes."""
-
-
-def may_read(request: Request, settings: ServiceSettings) -> bool:
-    """Whether ``deps.require_read`` lets this request read: reads are open, or it has the
-    right bearer token, or no bearer token and the dashboard's session. False is not a
-    refusal: the app then decides, and says why."""
-    if settings.open_reads:
-        return True
-    # As HTTPBearer reads the header: a scheme, a space, the credentials.
-    scheme, _, given = request.headers.get("authorization", "").partition(" ")
-    if scheme and given:
-        return scheme.lower() == "bearer" and token_is_right(settings, given)
-    return has_session(request, settings)
 
 
 class CachedJobReads:
@@ -54,7 +42,7 @@ class CachedJobReads:
     async def _answer(self, scope: Scope, send: Send, job_id: str) -> bool:
         request = Request(scope)
         state = request.app.state
-        if not hasattr(state, "views") or not may_read(request, state.settings):
+        if not hasattr(state, "views") or not await may_read(request, state.settings):
             return False
         store: JobStore = state.store
         job = store.get(job_id)
