@@ -20,7 +20,7 @@ from pydantic import (
 )
 
 from agent import guidance
-from agent.supervisor_config import SUPERVISOR_SETTINGS, ModelSupervisorConfig
+from agent.supervisor_config import SUPERVISOR_SETTINGS, default_supervisor
 from agent.supervisor_section import SupervisorSection, switched_supervisor
 from controllers.registry import default_estimator
 
@@ -275,7 +275,7 @@ class TrainConfig(_Frozen):
     exploration: ExplorationConfig = Field(default_factory=ExplorationConfig)
     schedule: ScheduleConfig = Field(default_factory=ScheduleConfig)
     guidance: GuidanceConfig = Field(default_factory=GuidanceConfig)
-    supervisor: SupervisorSection = Field(default_factory=ModelSupervisorConfig)
+    supervisor: SupervisorSection = Field(default_factory=default_supervisor)
 
     @model_validator(mode="after")
     def _guided_default_method(self) -> TrainConfig:

@@ -20,7 +20,12 @@ from pydantic import (
 from pydantic.json_schema import JsonSchemaValue
 from pydantic_core import CoreSchema, PydanticCustomError
 
-from agent.supervisor_config import SUPERVISOR_SETTINGS, SupervisorConfig
+from agent.supervisor_config import (
+    DEFAULT_ESTIMATOR,
+    SUPERVISOR_SETTINGS,
+    SupervisorConfig,
+    unknown_estimator,
+)
 
 
 def _is_default(value: Any, default: Any) -> bool:
@@ -61,11 +66,10 @@ def supervisor_section(value: Any, info: ValidationInfo) -> Any:
         value = value.model_dump()
     if not isinstance(value, dict):
         return value  # refused, with its type, as a SupervisorConfig
-    name = value.get("estimator", SupervisorConfig.model_fields["estimator"].default)
+    name = value.get("estimator", DEFAULT_ESTIMATOR)
     settings = SUPERVISOR_SETTINGS.get(name) if isinstance(name, str) else None
     if settings is None:
-        known = ", ".join(sorted(SUPERVISOR_SETTINGS))
-        raise _section_error("estimator", f"{name!r} is not one of {known}", name)
+        raise _section_error("estimator", unknown_estimator(name), name)
     kept = {}
     for key, setting in value.items():
         other = _other_estimators_setting(key, settings)

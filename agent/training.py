@@ -74,9 +74,9 @@ class Collector(Protocol):
         episode ids count up from ``first_episode_id``. May return before they are."""
         ...
 
-    def evaluate(self, policy: PolicySnapshot, bare: bool = False) -> list[Episode]:
+    def evaluate(self, policy: PolicySnapshot, unsupervised: bool = False) -> list[Episode]:
         """Run the task's fixed test set with the noiseless policy: under the run's
-        supervisor where the collector supervises evaluations, or, ``bare``, without it
+        supervisor where the collector supervises evaluations, or, ``unsupervised``, without it
         (the policy alone)."""
         ...
 
@@ -154,10 +154,10 @@ def evaluation_row(episodes: list[Episode], env_steps: int, wall_time: float) ->
 
 
 UNSUPERVISED_VIOLATIONS = "safety_violations_unsupervised/"
-"""The prefix of one predicate's count in the bare evaluation."""
+"""The prefix of one predicate's count in the unsupervised evaluation."""
 
 
-def bare_evaluation_fields(episodes: list[Episode]) -> dict[str, Any]:
+def unsupervised_evaluation_fields(episodes: list[Episode]) -> dict[str, Any]:
     """The policy alone on the test set, beside a supervised evaluation: its success,
     return and unsafe episodes (in total and per predicate), under ``_unsupervised`` keys
     (``safety_violations_unsupervised/<name>`` per predicate)."""
@@ -184,7 +184,7 @@ def takeover_states(episodes: list[Episode]) -> list[list[float]]:
     ]
 
 
-def evaluates_bare(cfg: TrainConfig) -> bool:
+def evaluates_unsupervised(cfg: TrainConfig) -> bool:
     """Whether each evaluation runs the policy alone too: the supervisor is on and judges
     the evaluations (else they already are the policy alone), and the setting asks for it."""
     sc = cfg.supervisor
@@ -378,9 +378,13 @@ class Trainer:
         }
 
     def close(self) -> None:
-        """Release the collector (a child process, for example), then the run."""
-        self.collector.close()
-        self.run.release()
+        """Release the collector (a child process, for example), then the run. The run is
+        released even when the collector's close raises: a run left held refuses every
+        later trainer of it, a resume included, for as long as this process lives."""
+        try:
+            self.collector.close()
+        finally:
+            self.run.release()
 
     def evaluate(self) -> dict[str, Any]:
         """The test set as the run's evaluations have it (supervised where the supervisor
@@ -390,13 +394,13 @@ class Trainer:
         episodes = self.collector.evaluate(policy)
         self.counters.wall_time += time.perf_counter() - started
         row = evaluation_row(episodes, self.counters.env_steps, self.counters.wall_time)
-        if evaluates_bare(self.cfg):
+        if evaluates_unsupervised(self.cfg):
             # After the supervised pass, which it cannot change: every test episode starts
             # from its own reset seed and draws no noise, and the supervisor is not run.
             started = time.perf_counter()
-            bare = self.collector.evaluate(policy, bare=True)
+            alone = self.collector.evaluate(policy, unsupervised=True)
             self.counters.wall_time += time.perf_counter() - started
-            row.update(bare_evaluation_fields(bare))
+            row.update(unsupervised_evaluation_fields(alone))
         self.last_success = row["success_rate"]
         self.run.append_metrics(row)
         return row

@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -49,7 +50,10 @@ def stock_task(env_id: str) -> GymTask:
 def collect(task: GymTask, actor: PolicySnapshot, episodes: range) -> tuple[int, list]:
     """Training's collection (``LocalCollector``, exploration noise on) of ``episodes``:
     env steps, and each episode's observations."""
-    steps = len(episodes) * task.info().max_episode_steps
+    limit = task.info().max_episode_steps
+    if limit is None:  # every Fetch task has one; the step budget below counts episodes by it
+        raise SystemExit(f"{task.env_id} has no time limit: its episodes cannot be counted")
+    steps = len(episodes) * limit
     done = LocalCollector(task, 0, ExplorationConfig()).collect(actor, episodes.start, steps)
     return sum(len(e.actions) for e in done), [e.obs for e in done]
 
@@ -57,7 +61,8 @@ def collect(task: GymTask, actor: PolicySnapshot, episodes: range) -> tuple[int,
 def physics_seconds(task: GymTask, actor: PolicySnapshot, episodes: range) -> tuple[int, float]:
     """Env steps, and the seconds spent in the environment's ``_mujoco_step`` (its
     ``n_substeps`` calls of ``mj_step``), over the same episodes the sides ran."""
-    fetch = task.env.unwrapped
+    # gymnasium-robotics' MujocoRobotEnv, whose ``_mujoco_step`` ``Env`` does not declare
+    fetch: Any = task.env.unwrapped
     stock_step = fetch._mujoco_step
     spent = [0.0]
 

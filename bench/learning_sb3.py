@@ -54,8 +54,11 @@ def main() -> None:
             chunk = min(args.eval_every, args.steps - done)
             model.learn(total_timesteps=chunk, reset_num_timesteps=False)
             done += chunk
-            row = {"env_steps": done, "success_rate": evaluate(model, args.task),
-                   "wall_time": round(time.perf_counter() - started, 1)}  # fmt: skip
+            row = {
+                "env_steps": done,
+                "success_rate": evaluate(model, args.task),
+                "wall_time": round(time.perf_counter() - started, 1),
+            }
             print(json.dumps(row), flush=True)
             out.write(json.dumps(row) + "\n")
 

@@ -26,11 +26,13 @@ guide's action under the relabelled goal), and prints, on the same batches:
 from __future__ import annotations
 
 import argparse
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
 
+import supervisor.estimators  # noqa: F401  (the built-in estimators' settings: a config needs them)
 from agent.config import TrainConfig
 from agent.guide_q import GuideQ
 from agent.learner import Learner
@@ -72,9 +74,9 @@ def qmin(learner: Learner, x: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         return learner.td3.critic(torch.cat([x, a], dim=-1)).min(dim=0).values
 
 
-def grad_norm(loss: torch.Tensor, params: list[torch.Tensor]) -> float:
+def grad_norm(loss: torch.Tensor, params: Sequence[torch.Tensor]) -> float:
     grads = torch.autograd.grad(loss, params, retain_graph=True)
-    return float(torch.sqrt(sum((g**2).sum() for g in grads)))
+    return float(torch.sqrt(torch.stack([(g**2).sum() for g in grads]).sum()))
 
 
 def episode_success(learner: Learner) -> np.ndarray:

@@ -36,7 +36,7 @@ from controllers.tasks import GymTask
 from service.jobs.guide_q_store import cache_dir as guide_q_cache_dir
 from service.jobs.guide_q_store import load_or_fit
 from service.jobs.roa_store import perturbed_states
-from supervisor.classifier import (
+from supervisor.classifier_estimate import (
     ClassifierEstimate,
     ClassifierSettings,
     fit_network,
@@ -44,8 +44,8 @@ from supervisor.classifier import (
     threshold_split,
 )
 from supervisor.estimate import Measured, measure
-from supervisor.kinds.classifier import classifier_settings
-from supervisor.value import calibrate_threshold
+from supervisor.estimators.classifier import ClassifierSupervisorConfig, classifier_settings
+from supervisor.value_estimate import calibrate_threshold
 
 
 def auc(scores: np.ndarray, labels: np.ndarray) -> float:
@@ -66,17 +66,18 @@ def auc(scores: np.ndarray, labels: np.ndarray) -> float:
     return float((ranks[labels].sum() - pos * (pos + 1) / 2) / (pos * neg))
 
 
-def labelled_states(cfg: TrainConfig, task: GymTask, n: int) -> tuple[dict, float]:
+def labelled_states(
+    cfg: TrainConfig, task: GymTask, n: int, perturb_steps: int
+) -> tuple[dict, float]:
     """``n`` labelled states (cached) and the seconds they took to gather."""
-    sc = cfg.supervisor
     path = guide_q_cache_dir().parent / "roa_bench"
-    path /= f"{cfg.task}-seed{cfg.seed}-perturb{sc.perturb_steps}-{n}.npz"
+    path /= f"{cfg.task}-seed{cfg.seed}-perturb{perturb_steps}-{n}.npz"
     if path.exists():
         with np.load(path, allow_pickle=False) as data:
             return {k: data[k] for k in data.files}, float(data["seconds"])
     started = time.perf_counter()
     obs, goal, recovered = perturbed_states(
-        task, resolve_guide(cfg.task), cfg.seed, n, sc.perturb_steps
+        task, resolve_guide(cfg.task), cfg.seed, n, perturb_steps
     )
     seconds = time.perf_counter() - started
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -136,8 +137,10 @@ def classifier_rows(
             m, extra = None, ""
         print(row(name, target, m, extra))
         rows.append({"estimate": name, "target": target, "measured": m and asdict(m)})
-    print(f"  ({name}: fitted on {len(fit)}, threshold on {len(held)}, fit accuracy "
-          f"{accuracy:.3f}, {fit_seconds:.1f} s)")  # fmt: skip
+    print(
+        f"  ({name}: fitted on {len(fit)}, threshold on {len(held)}, fit accuracy "
+        f"{accuracy:.3f}, {fit_seconds:.1f} s)"
+    )
     return rows, net.probability(test[0], test[1])
 
 
@@ -156,26 +159,38 @@ def compare(
         **({} if perturb is None else {"perturb_steps": perturb}),
     }
     cfg = TrainConfig.build({"task": task_id, "seed": seed, "supervisor": settings})
+    sc = cfg.supervisor
+    # The section is the subclass its estimator names, which mypy cannot know.
+    assert isinstance(sc, ClassifierSupervisorConfig)
     task = GymTask(task_id)
     guide = resolve_guide(task_id)
-    data, seconds = labelled_states(cfg, task, n_train + n_test)
+    data, seconds = labelled_states(cfg, task, n_train + n_test, sc.perturb_steps)
     n = n_train + n_test
-    print(f"\n{task_id} (perturb_steps {cfg.supervisor.perturb_steps}): {n} labelled states in "
-          f"{seconds:.0f} s ({seconds / n:.3f} s per episode); the guide recovers "
-          f"{data['recovered'].mean():.3f} of them")  # fmt: skip
+    print(
+        f"\n{task_id} (perturb_steps {sc.perturb_steps}): {n} labelled states in "
+        f"{seconds:.0f} s ({seconds / n:.3f} s per episode); the guide recovers "
+        f"{data['recovered'].mean():.3f} of them"
+    )
     qg, qg_report = load_or_fit(cfg, task, task.info().shape, guide)
     print(f"  Q^G ({qg_report.cache}): {qg_report.cache_path}")
     obs, goal, y = data["obs"], data["goal"], data["recovered"].astype(bool)
     action = np.asarray(guide.act(obs, goal), np.float32)
     values = np.asarray(qg.q(obs.astype(np.float32), goal.astype(np.float32), action), np.float64)
     test = np.arange(n_train, n)
-    out: dict = {"task": task_id, "perturb_steps": cfg.supervisor.perturb_steps, "states": n,
-                 "gather_seconds": seconds, "recovered": float(y.mean()), "rows": [],
-                 "scores": []}  # fmt: skip
+    out: dict = {
+        "task": task_id,
+        "perturb_steps": sc.perturb_steps,
+        "states": n,
+        "gather_seconds": seconds,
+        "recovered": float(y.mean()),
+        "rows": [],
+        "scores": [],
+    }
     print(f"  held out: {len(test)} states, of which the guide recovered {y[test].mean():.3f}")
-    print(f"  {'estimate, states':<24} {'target':>6} {'precision':>9} {'coverage':>9} "
-          f"{'inside':>7}")  # fmt: skip
-    settings_c = classifier_settings(cfg.supervisor)
+    print(
+        f"  {'estimate, states':<24} {'target':>6} {'precision':>9} {'coverage':>9} {'inside':>7}"
+    )
+    settings_c = classifier_settings(sc)
     scores: dict[str, np.ndarray] = {"value": values[test]}
     budgets_used = sorted({min(b, n_train) for b in budgets})
     for budget in budgets_used:
@@ -188,15 +203,20 @@ def compare(
             except ValueError:
                 m, extra = None, ""
             print(row(f"value, {budget}", target, m, extra))
-            out["rows"].append({"estimate": f"value, {budget}", "target": target,
-                                "measured": m and asdict(m)})  # fmt: skip
+            out["rows"].append(
+                {"estimate": f"value, {budget}", "target": target, "measured": m and asdict(m)}
+            )
         fit_seeds = [seed, *(extra_seeds if budget == max(budgets_used) else [])]
         for fit_seed in fit_seeds:
             name = f"classifier, {budget}" + (f", seed {fit_seed}" if fit_seed != seed else "")
             rows, scores[name] = classifier_rows(
-                name, (obs[:budget], goal[:budget], y[:budget]), (obs[test], goal[test], y[test]),
-                targets, fit_seed, settings_c,
-            )  # fmt: skip
+                name,
+                (obs[:budget], goal[:budget], y[:budget]),
+                (obs[test], goal[test], y[test]),
+                targets,
+                fit_seed,
+                settings_c,
+            )
             out["rows"] += rows
     print(
         "  threshold-free, held out: ROC AUC, and the share recovered among the top "
@@ -217,23 +237,51 @@ def main() -> None:
     parser.add_argument("--train", type=int, default=2000)
     parser.add_argument("--test", type=int, default=1000)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--precision", type=float, nargs="+", default=[0.9, 0.6],
-                        help="precision targets (the supervisor's default is 0.9)")  # fmt: skip
-    parser.add_argument("--perturb-steps", type=int,
-                        help="random actions before the guide takes over: up to this many "
-                        "(default: supervisor.perturb_steps, 20)")  # fmt: skip
-    parser.add_argument("--budgets", type=int, nargs="+", default=[200, 1000, 2000],
-                        help="calibrate each estimate on the first N training states")  # fmt: skip
-    parser.add_argument("--fit-seeds", type=int, nargs="*", default=[],
-                        help="refit the classifier of the largest budget with these seeds too "
-                        "(its split and initialisation; the data stay)")  # fmt: skip
+    parser.add_argument(
+        "--precision",
+        type=float,
+        nargs="+",
+        default=[0.9, 0.6],
+        help="precision targets (the supervisor's default is 0.9)",
+    )
+    parser.add_argument(
+        "--perturb-steps",
+        type=int,
+        help="random actions before the guide takes over: up to this many "
+        "(default: supervisor.perturb_steps, 20)",
+    )
+    parser.add_argument(
+        "--budgets",
+        type=int,
+        nargs="+",
+        default=[200, 1000, 2000],
+        help="calibrate each estimate on the first N training states",
+    )
+    parser.add_argument(
+        "--fit-seeds",
+        type=int,
+        nargs="*",
+        default=[],
+        help="refit the classifier of the largest budget with these seeds too "
+        "(its split and initialisation; the data stay)",
+    )
     parser.add_argument("--json", help="write the results here too")
     args = parser.parse_args()
     torch.set_num_threads(1)
     results = []
     for t in args.tasks:
-        results.append(compare(t, args.seed, args.train, args.test, args.precision,
-                               args.perturb_steps, args.budgets, args.fit_seeds))  # fmt: skip
+        results.append(
+            compare(
+                t,
+                args.seed,
+                args.train,
+                args.test,
+                args.precision,
+                args.perturb_steps,
+                args.budgets,
+                args.fit_seeds,
+            )
+        )
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
+import supervisor.estimators  # noqa: F401  (the built-in estimators' settings: a config needs them)
 from agent.config import TrainConfig
 from controllers.tasks import make_env
 
@@ -12,8 +13,15 @@ from controllers.tasks import make_env
 def make_sb3_td3(task: str, seed: int, cfg: TrainConfig | None = None, *, fused_adam: bool = False):
     """SB3's TD3 with the same networks, TD3 and HER settings and schedule as ``cfg``;
     ``fused_adam`` gives its optimisers the fused Adam Shepherd's use (one line for a user)."""
-    from stable_baselines3 import TD3, HerReplayBuffer
-    from stable_baselines3.common.noise import NormalActionNoise
+    # Imported here, not at the top: it is the optional `bench` extra, and the scripts that
+    # use it still show their --help, and run their other configurations, without it.
+    try:
+        from stable_baselines3 import TD3, HerReplayBuffer
+        from stable_baselines3.common.noise import NormalActionNoise
+    except ImportError as exc:
+        raise SystemExit(
+            f"stable-baselines3 is not installed ({exc}): pip install -e '.[bench]'"
+        ) from None
 
     cfg = cfg or TrainConfig.build({"task": task, "seed": seed})
     env = make_env(task)

@@ -142,12 +142,22 @@ def main() -> None:
         s.close()
         url = f"http://127.0.0.1:{port}"
         server = subprocess.Popen(
-            [sys.executable, "-m", "clients.cli", "serve", "--port", str(port),
-             "--data-dir", f"{tmp}/data", "--max-jobs", "1"],
+            [
+                sys.executable,
+                "-m",
+                "clients.cli",
+                "serve",
+                "--port",
+                str(port),
+                "--data-dir",
+                f"{tmp}/data",
+                "--max-jobs",
+                "1",
+            ],
             env={**env, "SHEPHERD_TOKEN": token},
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
-        )  # fmt: skip
+        )
         try:
             http = httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"})
 
@@ -190,25 +200,43 @@ def main() -> None:
 
         ms = sorted(1000 * x for x in latencies)
         p99 = ms[min(len(ms) - 1, int(0.99 * len(ms)))]
-        print(f"GET /jobs/{{id}}: {len(ms)} requests from {args.clients} concurrent {args.client} "
-              f"clients in "
-              f"{elapsed:.1f} s ({len(ms) / elapsed:.0f}/s) while a job trained"
-              f"{'' if still_training else ' (it ended during the load)'}")  # fmt: skip
+        print(
+            f"GET /jobs/{{id}}: {len(ms)} requests from {args.clients} concurrent {args.client} "
+            f"clients in "
+            f"{elapsed:.1f} s ({len(ms) / elapsed:.0f}/s) while a job trained"
+            f"{'' if still_training else ' (it ended during the load)'}"
+        )
         print(f"latency p50 {statistics.median(ms):.1f} ms, p99 {p99:.1f} ms, max {ms[-1]:.1f} ms")
         print(f"p99_ms={p99:.1f}", flush=True)
 
         # 3. The same spec as job 1, by plain shepherd train.
-        cmd = [sys.executable, "-m", "clients.cli", "train", "--no-progress", "--config", "-",
-               "--run-dir", f"{tmp}/plain"]  # fmt: skip
-        subprocess.run(cmd, input=json.dumps(spec(args.steps, 0)).encode(), env=env,
-                       check=True, stdout=subprocess.DEVNULL)  # fmt: skip
+        cmd = [
+            sys.executable,
+            "-m",
+            "clients.cli",
+            "train",
+            "--no-progress",
+            "--config",
+            "-",
+            "--run-dir",
+            f"{tmp}/plain",
+        ]
+        subprocess.run(
+            cmd,
+            input=json.dumps(spec(args.steps, 0)).encode(),
+            env=env,
+            check=True,
+            stdout=subprocess.DEVNULL,
+        )
         plain_rows = [
             json.loads(x) for x in Path(f"{tmp}/plain/metrics.jsonl").read_text().splitlines()
         ]
         plain_rate = rate(plain_rows)
 
-    print(f"training rate: under the service {service_rate:.1f} env steps/s, plain shepherd "
-          f"train {plain_rate:.1f} env steps/s")  # fmt: skip
+    print(
+        f"training rate: under the service {service_rate:.1f} env steps/s, plain shepherd "
+        f"train {plain_rate:.1f} env steps/s"
+    )
     print(f"rate_ratio={service_rate / plain_rate:.3f}")
 
 

@@ -45,15 +45,14 @@ from agent.config import TrainConfig
 from agent.learner import Learner
 from agent.policy import PolicySnapshot
 from agent.rollout import episode_seeds, run_episode
-from agent.supervisor_config import RiskSupervisorConfig
 from agent.training import use_threads
 from controllers.guides import Guide, resolve_guide
 from controllers.protocols import Supervisor
 from controllers.tasks import GymTask
 from service.jobs.collection import LocalCollector
 from service.jobs.roa_store import JobFitContext
-from supervisor.kinds.risk import load_or_fit_risk
-from supervisor.risk import RiskEstimate, RiskNet, held_out_pairs, measure_threshold
+from supervisor.estimators.risk import RiskSupervisorConfig, load_or_fit_risk
+from supervisor.risk_critic import RiskEstimate, RiskNet, held_out_pairs, measure_threshold
 from supervisor.risk_rollouts import (
     HELD_OUT_FIRST,
     RISK_SEED_OFFSET,
@@ -110,20 +109,27 @@ def precision_recall(
     held, guide_from = held_out_rollouts(task, guide, cfg.seed, sc.risk_eval_episodes, plan)
     pairs, violation = held_out_pairs(held, guide_from)
     unsafe = sum(e.violated for e in held)
-    print(f"{cfg.task}: {len(held)} held-out rollouts ({unsafe} unsafe), {len(violation)} "
-          f"pairs, {int(violation.sum())} of them violations")  # fmt: skip
-    rows = {"risk": measure_threshold(net.risk(pairs.obs, pairs.goal, pairs.action),
-                                      violation, eps)}  # fmt: skip
+    print(
+        f"{cfg.task}: {len(held)} held-out rollouts ({unsafe} unsafe), {len(violation)} "
+        f"pairs, {int(violation.sum())} of them violations"
+    )
+    rows = {
+        "risk": measure_threshold(net.risk(pairs.obs, pairs.goal, pairs.action), violation, eps)
+    }
     started = time.perf_counter()
     first, steps = lookahead_verdicts(task, guide, cfg.seed, held, guide_from, max(horizons))
-    print(f"{cfg.task}: lookahead at horizon {max(horizons)} on every pair: {steps} env steps "
-          f"in {time.perf_counter() - started:.0f} s; replay exact")  # fmt: skip
+    print(
+        f"{cfg.task}: lookahead at horizon {max(horizons)} on every pair: {steps} env steps "
+        f"in {time.perf_counter() - started:.0f} s; replay exact"
+    )
     for h in horizons:
         flagged = (first > 0) & (first <= h + 1)
         rows[f"simulator_H{h}"] = measure_threshold(flagged.astype(float), violation, 0.5)
     for name, t in rows.items():
-        print(f"  {name:>16}: precision {t.precision:.3f}, recall {t.recall:.3f}, flags "
-              f"{t.flagged:.3f} of the pairs")  # fmt: skip
+        print(
+            f"  {name:>16}: precision {t.precision:.3f}, recall {t.recall:.3f}, flags "
+            f"{t.flagged:.3f} of the pairs"
+        )
     return {name: f"{t.precision:.2f}/{t.recall:.2f}" for name, t in rows.items()}
 
 
@@ -134,9 +140,14 @@ def rate(collector: LocalCollector, policy: PolicySnapshot, steps: int) -> float
 
 
 def rate_ratios(
-    task: GymTask, cfg: TrainConfig, net: RiskNet, eps: float, horizons: list[int],
-    steps: int, repeats: int,
-) -> dict[str, str]:  # fmt: skip
+    task: GymTask,
+    cfg: TrainConfig,
+    net: RiskNet,
+    eps: float,
+    horizons: list[int],
+    steps: int,
+    repeats: int,
+) -> dict[str, str]:
     guide = resolve_guide(cfg.task)
     policy = Learner(cfg, task.info().shape).snapshot()
     rule = TakeoverRule(0.0, 0.8, judge_action=True)
@@ -154,8 +165,10 @@ def rate_ratios(
             without = rate(bare, policy, steps)
             with_it = rate(supervised, policy, steps)
             ratios.append(with_it / without)
-            print(f"  {name:>16}: {with_it:7.1f} env steps/s supervised, {without:7.1f} "
-                  f"without: ratio {with_it / without:.3f}")  # fmt: skip
+            print(
+                f"  {name:>16}: {with_it:7.1f} env steps/s supervised, {without:7.1f} "
+                f"without: ratio {with_it / without:.3f}"
+            )
         out[name] = f"{statistics.median(ratios):.3f}"
     return out
 
@@ -177,15 +190,23 @@ def pusher_unsafe(task: GymTask, horizons: list[int], episodes: int) -> dict[str
     pusher = Pusher(guide)
     out = {}
     for name, h in [("unsupervised", None), *((f"simulator_H{h}", h) for h in horizons)]:
-        sup = None if h is None else GuideSupervisor(
-            SimulatorEstimate(guide, h), guide, TakeoverRule(0.0, 0.8, judge_action=True)
-        )  # fmt: skip
-        runs = [run_episode(task, pusher, episode_id=i, reset_seed=i, supervisor=sup)
-                for i in range(episodes)]  # fmt: skip
+        sup = (
+            None
+            if h is None
+            else GuideSupervisor(
+                SimulatorEstimate(guide, h), guide, TakeoverRule(0.0, 0.8, judge_action=True)
+            )
+        )
+        runs = [
+            run_episode(task, pusher, episode_id=i, reset_seed=i, supervisor=sup)
+            for i in range(episodes)
+        ]
         unsafe = sum(bool(e.unsafe.any()) for e in runs)
         acted = float(np.mean([e.guide_acted.mean() for e in runs])) if sup else 0.0
-        print(f"  {name:>16}: {unsafe} unsafe of {episodes} pusher episodes, the guide acted "
-              f"on {acted:.2f} of the steps")  # fmt: skip
+        print(
+            f"  {name:>16}: {unsafe} unsafe of {episodes} pusher episodes, the guide acted "
+            f"on {acted:.2f} of the steps"
+        )
         out[name] = str(unsafe)
     return out
 
@@ -196,17 +217,24 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--horizons", nargs="+", type=int, default=[0, 5, 10, 20, 49])
     parser.add_argument("--cost-horizons", nargs="+", type=int, default=[10, 20])
-    parser.add_argument("--cost-steps", type=int, default=1000,
-                        help="env steps of each timed collection")  # fmt: skip
+    parser.add_argument(
+        "--cost-steps", type=int, default=1000, help="env steps of each timed collection"
+    )
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--pusher-episodes", type=int, default=20)
-    parser.add_argument("--sections", nargs="+", default=["pr", "cost", "pusher"],
-                        choices=["pr", "cost", "pusher"])  # fmt: skip
+    parser.add_argument(
+        "--sections", nargs="+", default=["pr", "cost", "pusher"], choices=["pr", "cost", "pusher"]
+    )
     args = parser.parse_args()
     results: list[tuple[str, str, dict[str, str]]] = []
     for env_id in args.tasks:
-        cfg = TrainConfig.build({"task": env_id, "seed": args.seed,
-                                 "supervisor": {"enabled": True, "estimator": "risk"}})  # fmt: skip
+        cfg = TrainConfig.build(
+            {
+                "task": env_id,
+                "seed": args.seed,
+                "supervisor": {"enabled": True, "estimator": "risk"},
+            }
+        )
         use_threads(cfg.torch_threads)
         task = GymTask(env_id)
         if {"pr", "cost"} & set(args.sections):
@@ -215,15 +243,19 @@ def main() -> None:
             pr = precision_recall(task, cfg, net, eps, args.horizons)
             results.append((env_id, "precision_recall", pr))
         if "cost" in args.sections:
-            print(f"{env_id}: collection rate, supervised against not ({args.cost_steps} env "
-                  f"steps each, {args.repeats} alternations)")  # fmt: skip
-            ratios = rate_ratios(task, cfg, net, eps, args.cost_horizons, args.cost_steps,
-                                 args.repeats)  # fmt: skip
+            print(
+                f"{env_id}: collection rate, supervised against not ({args.cost_steps} env "
+                f"steps each, {args.repeats} alternations)"
+            )
+            ratios = rate_ratios(
+                task, cfg, net, eps, args.cost_horizons, args.cost_steps, args.repeats
+            )
             results.append((env_id, "rate_ratio", ratios))
         if "pusher" in args.sections and env_id == "FetchPush-v4":
             print(f"{env_id}: the pusher, unsupervised and supervised")
-            results.append((env_id, "pusher_unsafe",
-                            pusher_unsafe(task, args.horizons, args.pusher_episodes)))  # fmt: skip
+            results.append(
+                (env_id, "pusher_unsafe", pusher_unsafe(task, args.horizons, args.pusher_episodes))
+            )
     for env_id, what, row in results:
         print(env_id, what, " ".join(f"{k}={v}" for k, v in row.items()))
 

@@ -144,12 +144,23 @@ def run_shepherd(
     from agent.config import TrainConfig
     from service.jobs.compose import start_run
 
-    cfg = TrainConfig.build({
-        "task": TASK, "method": method, "seed": seed, "steps": steps, "torch_threads": 1,
-        "td3_update": update, "td3_precision": precision,
-        "schedule": {"overlap": overlap, "test_set_size": 1, "eval_every": 10**9,
-                     "checkpoint_every": 10**9},
-    })  # fmt: skip
+    cfg = TrainConfig.build(
+        {
+            "task": TASK,
+            "method": method,
+            "seed": seed,
+            "steps": steps,
+            "torch_threads": 1,
+            "td3_update": update,
+            "td3_precision": precision,
+            "schedule": {
+                "overlap": overlap,
+                "test_set_size": 1,
+                "eval_every": 10**9,
+                "checkpoint_every": 10**9,
+            },
+        }
+    )
     with tempfile.TemporaryDirectory() as tmp:
         trainer, _ = start_run(Path(tmp) / "run", cfg)
         try:
@@ -157,8 +168,11 @@ def run_shepherd(
             trainer.train()
             seconds = time.perf_counter() - started
             grad = gradient_step_rate(trainer.learner)
-            rounds = [r["train_seconds"] for r in trainer.run.read_metrics()
-                      if r["kind"] == "train" and r["gradient_steps"] > 0]  # fmt: skip
+            rounds = [
+                r["train_seconds"]
+                for r in trainer.run.read_metrics()
+                if r["kind"] == "train" and r["gradient_steps"] > 0
+            ]
             guidance = guidance_seconds(trainer.learner)
             in_process = guided_round_ratio(trainer.learner, trainer.counters.env_steps)
         finally:
@@ -311,8 +325,10 @@ def report(rates: dict[str, dict], peak: float, flops: float, physics_ms: float)
 
     grad = field("shepherd", "grad_steps_per_s")
     per_round = {w: field(w, "train_round_s") for w in ("shepherd", "shepherd_qfilter")}
-    print(f"training round (median, learner's clock): none {per_round['shepherd']:.2f} s, "
-          f"qfilter {per_round['shepherd_qfilter']:.2f} s")  # fmt: skip
+    print(
+        f"training round (median, learner's clock): none {per_round['shepherd']:.2f} s, "
+        f"qfilter {per_round['shepherd_qfilter']:.2f} s"
+    )
     print(f"guidance_overhead={per_round['shepherd_qfilter'] / per_round['shepherd'] - 1.0:.3f}")
     work = field("shepherd_qfilter", "guidance_round_s")
     print(
@@ -320,8 +336,10 @@ def report(rates: dict[str, dict], peak: float, flops: float, physics_ms: float)
         f"({work:.3f} s of qfilter's round: the guide's actions and Q^G, in one process)"
     )
     in_process = field("shepherd_qfilter", "guided_round_ratio") - 1.0
-    print(f"guidance_overhead_in_process={in_process:.3f}  (qfilter's round over the same "
-          "learner's round without guidance, alternated in one process)")  # fmt: skip
+    print(
+        f"guidance_overhead_in_process={in_process:.3f}  (qfilter's round over the same "
+        "learner's round without guidance, alternated in one process)"
+    )
     print(f"compiled_vs_sync={rate('shepherd_compiled') / rate('shepherd'):.2f}")
     compiled_grad = field("shepherd_compiled", "grad_steps_per_s")
     print(f"peak_fraction_compiled={compiled_grad * flops / 1e9 / peak:.2f}")
@@ -335,9 +353,11 @@ def report(rates: dict[str, dict], peak: float, flops: float, physics_ms: float)
     # the measured peak and collection costs only the physics.
     step_ms = flops / 1e9 / peak * 1000
     ceiling = 1000 / (step_ms + physics_ms)
-    print(f"ceiling: a gradient step at the peak {step_ms:.2f} ms + MuJoCo's physics "
-          f"{physics_ms:.2f} ms per env step = {ceiling:.1f} env steps/s, the most a "
-          "synchronous fp32 learner on one core reaches here")  # fmt: skip
+    print(
+        f"ceiling: a gradient step at the peak {step_ms:.2f} ms + MuJoCo's physics "
+        f"{physics_ms:.2f} ms per env step = {ceiling:.1f} env steps/s, the most a "
+        "synchronous fp32 learner on one core reaches here"
+    )
     print(f"ceiling_vs_sb3={ceiling / rate('sb3'):.2f}")
     print(f"ceiling_vs_sb3_tuned={ceiling / rate('sb3_tuned'):.2f}")
     print(f"sync_vs_sb3={rate('shepherd') / rate('sb3'):.2f}")
@@ -368,10 +388,13 @@ def main() -> None:
     flops = td3_step_flops(25, 3, 4)
     peak = peak_gflops()
     physics_ms = physics_ms_per_step()
-    print(f"{TASK}, paper schedule (1000 x batch 100 per 1000 env steps), 400-300, 1 thread; "
-          f"span {args.short} -> {args.long} env steps, {args.repeats} repeat(s); one TD3 "
-          f"step = {flops / 1e9:.3f} GFLOP; this CPU's fp32 peak at 1 thread "
-          f"{peak:.1f} GFLOP/s (2048^2 matmul)", flush=True)  # fmt: skip
+    print(
+        f"{TASK}, paper schedule (1000 x batch 100 per 1000 env steps), 400-300, 1 thread; "
+        f"span {args.short} -> {args.long} env steps, {args.repeats} repeat(s); one TD3 "
+        f"step = {flops / 1e9:.3f} GFLOP; this CPU's fp32 peak at 1 thread "
+        f"{peak:.1f} GFLOP/s (2048^2 matmul)",
+        flush=True,
+    )
     runs: dict[str, list[dict]] = {c: [] for c in configs}
     # On stderr, so the printed figures stay as they are.
     with tqdm(total=2 * args.repeats * len(configs), desc="training runs", unit="run") as bar:

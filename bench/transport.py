@@ -49,8 +49,10 @@ def random_policy(obs_dim: int, goal_dim: int, act_dim: int, hidden=(400, 300)) 
     sizes = (obs_dim + goal_dim, *hidden, act_dim)
     weights: list[np.ndarray] = []
     for a, b in itertools.pairwise(sizes):
-        weights += [(rng.standard_normal((a, b)) / np.sqrt(a)).astype(np.float32),
-                    np.zeros(b, np.float32)]  # fmt: skip
+        weights += [
+            (rng.standard_normal((a, b)) / np.sqrt(a)).astype(np.float32),
+            np.zeros(b, np.float32),
+        ]
     return PolicySnapshot(
         version=0,
         weights=tuple(weights),
@@ -82,11 +84,19 @@ def training_rate(task: str, steps: int, workers: WorkerOptions | None, overlap:
     from agent.config import TrainConfig
     from service.jobs.compose import start_run
 
-    cfg = TrainConfig.build({
-        "task": task, "steps": steps, "torch_threads": 1,
-        "schedule": {"overlap": overlap, "test_set_size": 1, "eval_every": 10**9,
-                     "checkpoint_every": 10**9},
-    })  # fmt: skip
+    cfg = TrainConfig.build(
+        {
+            "task": task,
+            "steps": steps,
+            "torch_threads": 1,
+            "schedule": {
+                "overlap": overlap,
+                "test_set_size": 1,
+                "eval_every": 10**9,
+                "checkpoint_every": 10**9,
+            },
+        }
+    )
     with tempfile.TemporaryDirectory() as tmp:
         trainer, _ = start_run(Path(tmp) / "run", cfg, workers=workers)
         try:
@@ -110,8 +120,9 @@ def frame_cost(task: GymTask, policy: PolicySnapshot, repeats: int = 200) -> tup
 
     reset_seed, rng = episode_seeds(0, 0)
     started = time.perf_counter()
-    episode = run_episode(task, policy, episode_id=0, reset_seed=reset_seed,
-                          exploration=ExplorationConfig(), rng=rng)  # fmt: skip
+    episode = run_episode(
+        task, policy, episode_id=0, reset_seed=reset_seed, exploration=ExplorationConfig(), rng=rng
+    )
     loop_s = time.perf_counter() - started
     secret, key = b"k" * 32, "shepherd/bench/from/w"
     started = time.perf_counter()
@@ -146,13 +157,17 @@ def main() -> int:
         finally:
             z.close()
     cores, load = len(os.sched_getaffinity(0)), os.getloadavg()[0]
-    print(f"{args.task}, {args.rounds} rounds of {args.steps} env steps, {cores} cores, "
-          f"load average {load:.1f} (other processes share these cores)")  # fmt: skip
+    print(
+        f"{args.task}, {args.rounds} rounds of {args.steps} env steps, {cores} cores, "
+        f"load average {load:.1f} (other processes share these cores)"
+    )
     for name, value in rates.items():
         print(f"  {name:>10}: {value:7.1f} env steps/s")
     codec_s, loop_s = frame_cost(task, policy)
-    print(f"  protocol: {codec_s * 1e6:.0f} us per episode (encode + decode), against "
-          f"{loop_s * 1e3:.0f} ms for the episode loop ({codec_s / loop_s:.2%})")  # fmt: skip
+    print(
+        f"  protocol: {codec_s * 1e6:.0f} us per episode (encode + decode), against "
+        f"{loop_s * 1e3:.0f} ms for the episode loop ({codec_s / loop_s:.2%})"
+    )
     print(f"transport_ratio={rates['1 worker'] / rates['in-process']:.3f}")
     print(f"scaling_ratio={rates['2 workers'] / rates['1 worker']:.3f}")
     if args.training:

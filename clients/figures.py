@@ -20,7 +20,9 @@ from typing import Any
 import numpy as np
 
 from agent.guidance import filters
+from clients.figure_png import pyplot, save_figure
 from clients.seed_tables import Rows, read_rows, success_by_step, write_seed_tables
+from clients.sweep_figure import render_sweep
 from service.jobs.experiment import Cell, GridSpec, ablation_of, variants
 
 METRICS = {
@@ -136,23 +138,6 @@ def write_csv(series: list[Series], path: Path, figure: str) -> Path:
     return path
 
 
-def pyplot() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def save_figure(plt: Any, fig: Any, out: Path) -> Path:
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
-
-
 def _steps_axis(ax: Any) -> None:
     """Env steps in thousands, so that long runs keep readable ticks."""
     from matplotlib.ticker import FuncFormatter
@@ -257,8 +242,6 @@ def render(spec: GridSpec, cells: list[Cell], out: Path) -> list[str]:
     if (tables := write_seed_tables(cells, figures / "seeds.md", rows_of)) is not None:
         lines.append(f"per-seed tables: {tables}")
     if spec.sweep_key is not None:
-        from clients.sweep_figure import render_sweep  # imports this module's plot helpers
-
         lines += render_sweep(spec, cells, rows_of, out)
     for s in sorted(series, key=lambda s: (s.task, s.sweep, s.variant)):
         if s.metric == "success_rate" and len(s.env_steps):

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from supervisor.estimate import LevelSetEstimate
-from supervisor.kinds.model_report import LevelSetReport, LookaheadReport
+from supervisor.estimators.model_report import LevelSetReport, LookaheadReport
 from supervisor.lyapunov import ModelProblem
 from supervisor.predicted import PredictedLevelSet
 
@@ -60,19 +60,41 @@ def plot_roa_slice(
         goals = np.zeros((cu.size, estimate.goal_to_state.shape[0]))
         m = predicted.margin(coarse, goals).reshape(cu.shape)
         ax.contour(cu, cw, m, levels=[0.0], colors="tab:purple", linestyles="-")
-        ax.plot([], [], color="tab:purple",
-                label=f"looked ahead {predicted.horizon} guide steps (margin 0)")  # fmt: skip
+        ax.plot(
+            [],
+            [],
+            color="tab:purple",
+            label=f"looked ahead {predicted.horizon} guide steps (margin 0)",
+        )
     for path, ok in zip(paths, recovered, strict=True):
         color = "tab:green" if ok else "tab:red"
         ax.plot(path[:, i], path[:, j], color=color, lw=0.5, alpha=0.4, zorder=1)
-    for mask, color, name in ((recovered, "tab:green", "start: guide recovers"),
-                              (~recovered, "tab:red", "start: guide fails")):  # fmt: skip
-        ax.scatter(u.ravel()[mask], w.ravel()[mask], s=16, c=color, edgecolors="k",
-                   linewidths=0.4, label=name, zorder=3)  # fmt: skip
+    for mask, color, name in (
+        (recovered, "tab:green", "start: guide recovers"),
+        (~recovered, "tab:red", "start: guide fails"),
+    ):
+        ax.scatter(
+            u.ravel()[mask],
+            w.ravel()[mask],
+            s=16,
+            c=color,
+            edgecolors="k",
+            linewidths=0.4,
+            label=name,
+            zorder=3,
+        )
     if takeovers is not None and len(takeovers):
         label = f"takeovers in training ({len(takeovers)}, projected)"
-        ax.scatter(takeovers[:, i], takeovers[:, j], s=14, marker="x", c="tab:blue",
-                   lw=0.8, zorder=4, label=label)  # fmt: skip
+        ax.scatter(
+            takeovers[:, i],
+            takeovers[:, j],
+            s=14,
+            marker="x",
+            c="tab:blue",
+            lw=0.8,
+            zorder=4,
+            label=label,
+        )
     for name, style in zip(names, styles, strict=True):
         ax.plot([], [], "k" + style, label=name)
     ax.set_xlim(-half[0], half[0])

@@ -174,11 +174,11 @@ def plot_safety_by_task(curves: list[SafetyCurve], out: Path) -> list[Path]:
                 continue  # in the CSV and the summary
             panel = "success_rate" if c.metric == "success_rate_unsupervised" else c.metric
             ax = axes[PANELS.index(panel)]
-            bare = c.metric == "success_rate_unsupervised"
+            alone = c.metric == "success_rate_unsupervised"
             label = f"{c.group} ({len(c.seeds)} seed{'s' if len(c.seeds) > 1 else ''})"
-            (line,) = ax.plot(c.env_steps, c.mean, ls="--" if bare else "-", marker="o",
+            (line,) = ax.plot(c.env_steps, c.mean, ls="--" if alone else "-", marker="o",
                               ms=3, color=colours[c.group],
-                              label=f"{c.group}: policy alone" if bare else label)  # fmt: skip
+                              label=f"{c.group}: policy alone" if alone else label)  # fmt: skip
             ax.fill_between(c.env_steps, c.mean - c.std, c.mean + c.std,
                             color=line.get_color(), alpha=0.15)  # fmt: skip
         for ax, metric in zip(axes, PANELS, strict=True):

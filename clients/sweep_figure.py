@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from clients.figures import pyplot, save_figure
+from clients.figure_png import pyplot, save_figure
 from clients.seed_tables import Rows, read_rows, success_by_step
 from service.jobs.experiment import Cell, GridSpec, guide_success_by_point, variants
 

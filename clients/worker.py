@@ -110,8 +110,11 @@ class Worker:
                 self.policies.popitem(last=False)
         policy = self.policies.get(assign.policy_digest)
         if policy is None:
-            log.error("assignment %d names policy %s, which this worker does not hold",
-                      assign.request_id, assign.policy_digest)  # fmt: skip
+            log.error(
+                "assignment %d names policy %s, which this worker does not hold",
+                assign.request_id,
+                assign.policy_digest,
+            )
             return
         self.policies.move_to_end(assign.policy_digest)
         supervisor = None
@@ -120,8 +123,11 @@ class Worker:
             if supervisor is None:
                 # Never unsupervised instead: the learner's stall clock gives the work to
                 # another worker.
-                log.error("assignment %d names supervisor %s, which this worker does not hold",
-                          assign.request_id, assign.supervisor_digest)  # fmt: skip
+                log.error(
+                    "assignment %d names supervisor %s, which this worker does not hold",
+                    assign.request_id,
+                    assign.supervisor_digest,
+                )
                 return
         task = self.tasks.get(assign.task)
         if task is None:
@@ -167,7 +173,7 @@ class Worker:
         if assign.supervisor is not None:
             # Imported here, like the task: the guides pull in the simulators.
             from service.transport.supervisor_spec import build_supervisor
-            from supervisor.kinds import estimator_kind
+            from supervisor.estimators import estimator_kind
 
             self.supervisors[digest] = build_supervisor(assign.supervisor, assign.task)
             estimator_kind(assign.supervisor.estimator).prepare_worker()
@@ -199,8 +205,10 @@ class LearnerWatch:
                     log.info("the learner is back")
                 self.seen, self._gone_since = True, None
             elif self._gone_since is None:
-                log.info("the learner's token went away; ending in %.0f s unless it returns",
-                         self.grace_s)  # fmt: skip
+                log.info(
+                    "the learner's token went away; ending in %.0f s unless it returns",
+                    self.grace_s,
+                )
                 self._gone_since = time.monotonic()
 
     def heard(self) -> None:
@@ -341,9 +349,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--worker-id", help="a unique name (default: HOSTNAME-PID)")
     parser.add_argument(
-        "--lease", type=float, default=5.0, help="heartbeat every quarter of this many "
+        "--lease",
+        type=float,
+        default=5.0,
+        help="heartbeat every quarter of this many "
         "seconds (default 5; a learner with a shorter --worker-lease shortens it)",
-    )  # fmt: skip
+    )
     parser.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
 
 
@@ -359,9 +370,14 @@ def main_from_args(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     started = time.monotonic()
     stats = serve(endpoints, token, worker_id, stop, lease_s=args.lease, parent_pid=args.parent_pid)
-    log.info("worker %s done: %d episodes in %d assignments over %.0f s; rejected %s",
-             worker_id, stats.episodes, stats.assignments, time.monotonic() - started,
-             stats.rejected or "none")  # fmt: skip
+    log.info(
+        "worker %s done: %d episodes in %d assignments over %.0f s; rejected %s",
+        worker_id,
+        stats.episodes,
+        stats.assignments,
+        time.monotonic() - started,
+        stats.rejected or "none",
+    )
     return 0
 
 

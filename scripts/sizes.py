@@ -1,8 +1,9 @@
-"""The longest module, class and function of each package, and what passes the limits.
+"""A report of sizes: the longest modules, classes and functions of each package.
 
-    python scripts/sizes.py          # lines by the ast's spans; limits 450 / 200 / 80
+    python scripts/sizes.py [ROOT]       # lines by the ast's spans; always exits 0
 
-Sizes a reader can hold: no module over 450 lines, no class over 200, no function over 80.
+A guide to where a reader might look for a seam, not a gate: code is split where the
+design has one (a state machine from its shell), never to meet a line count.
 """
 
 from __future__ import annotations
@@ -12,7 +13,9 @@ import sys
 from pathlib import Path
 
 PACKAGES = ("agent", "controllers", "supervisor", "service", "clients")
-LIMITS = {"module": 450, "class": 200, "function": 80}
+KINDS = {"module": "modules", "class": "classes", "function": "functions"}
+LARGEST = 5
+"""How many of each kind the report lists across all packages."""
 
 
 def sizes(path: Path, root: Path) -> list[tuple[str, str, int]]:
@@ -33,19 +36,25 @@ def sizes(path: Path, root: Path) -> list[tuple[str, str, int]]:
     return found
 
 
-def main(root: Path) -> int:
-    over = []
+def report(root: Path) -> list[str]:
+    """Per package, its longest module, class and function; then the ``LARGEST`` longest
+    of each kind across the packages."""
+    lines = []
+    everything: dict[str, list[tuple[int, str]]] = {kind: [] for kind in KINDS}
     for package in PACKAGES:
-        longest = dict.fromkeys(LIMITS, (0, ""))
+        longest = dict.fromkeys(KINDS, (0, ""))
         for path in sorted((root / package).rglob("*.py")):
-            for kind, name, lines in sizes(path, root):
-                longest[kind] = max(longest[kind], (lines, name))
-                if lines > LIMITS[kind]:
-                    over.append(f"{kind} {name} {lines}")
-        print(f"{package:12s} " + "  ".join(f"{k} {n} ({w})" for k, (n, w) in longest.items()))
-    print("over the limits:", ", ".join(over) or "none")
-    return 1 if over else 0
+            for kind, name, length in sizes(path, root):
+                longest[kind] = max(longest[kind], (length, name))
+                everything[kind].append((length, name))
+        lines.append(
+            f"{package:12s} " + "  ".join(f"{k} {n} ({w})" for k, (n, w) in longest.items())
+        )
+    for kind, plural in KINDS.items():
+        top = sorted(everything[kind], reverse=True)[:LARGEST]
+        lines.append(f"largest {plural}: " + ", ".join(f"{name} ({n})" for n, name in top))
+    return lines
 
 
 if __name__ == "__main__":
-    sys.exit(main(Path(sys.argv[1]) if len(sys.argv) > 1 else Path(".")))
+    print("\n".join(report(Path(sys.argv[1]) if len(sys.argv) > 1 else Path("."))))

@@ -114,7 +114,7 @@ class Progress:
     """``phase_done`` per second since the phase began."""
     phase_eta_seconds: float | None = None
     success_rate_unsupervised: float | None = None
-    """The bare policy's success in the same evaluation as ``success_rate``, where that one
+    """The unsupervised policy's success in the same evaluation as ``success_rate``, where that one
     was supervised (the deployed system); None otherwise."""
 
     def to_json(self) -> dict[str, Any]:

@@ -1,8 +1,8 @@
-"""Fitting the risk critic (``supervisor.risk``) with torch: policy evaluation of the guide
+"""Fitting the risk critic (``supervisor.risk_critic``) with torch: policy evaluation of the guide
 with the cost in place of the reward, first on perturbed guide rollouts, then online
 from every training transition of a run (``OnlineRisk``).
 
-Imported by the learner's process only: a simulator worker runs ``supervisor.risk``'s
+Imported by the learner's process only: a simulator worker runs ``supervisor.risk_critic``'s
 numpy forward pass and never needs torch.
 """
 
@@ -21,7 +21,7 @@ from agent.episode import Episode
 from agent.networks import TwinCritic
 from agent.td3 import polyak_update
 from controllers.protocols import Actor
-from supervisor.risk import STD_FLOOR, RiskEstimate, RiskNet, Transitions, risk_target
+from supervisor.risk_critic import STD_FLOOR, RiskEstimate, RiskNet, Transitions, risk_target
 
 ONLINE_SEED = 0x715C
 """Online minibatches are drawn from ``(seed, ONLINE_SEED, env_steps)``: reproducible on
@@ -108,10 +108,16 @@ class RiskLearner:
         """A learner that continues from ``net`` (its target a copy of it), of its sizes."""
         hidden = tuple(int(w.shape[2]) for w in net.weights[:-1])
         made = cls(net.mean, net.std, replace(settings, hidden=hidden))
-        state = {f"weights.{i}": torch.from_numpy(w.astype(np.float32))
-                 for i, w in enumerate(net.weights)}  # fmt: skip
-        state.update({f"biases.{i}": torch.from_numpy(b.astype(np.float32))
-                      for i, b in enumerate(net.biases)})  # fmt: skip
+        state = {
+            f"weights.{i}": torch.from_numpy(w.astype(np.float32))
+            for i, w in enumerate(net.weights)
+        }
+        state.update(
+            {
+                f"biases.{i}": torch.from_numpy(b.astype(np.float32))
+                for i, b in enumerate(net.biases)
+            }
+        )
         made.critic.load_state_dict(state)
         made.target.load_state_dict(state)
         return made
@@ -172,8 +178,9 @@ class RiskLearner:
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
-        polyak_update(list(self.target.parameters()), list(self.critic.parameters()),
-                      self.settings.tau)  # fmt: skip
+        polyak_update(
+            list(self.target.parameters()), list(self.critic.parameters()), self.settings.tau
+        )
         return float(loss.detach())
 
     def state_dict(self) -> dict[str, Any]:

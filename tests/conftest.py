@@ -7,6 +7,7 @@ from typing import Any
 import pytest
 import torch
 
+import supervisor.estimators  # noqa: F401  (the built-in estimators' settings: a config needs them)
 from agent.config import TrainConfig
 
 torch.set_num_threads(1)

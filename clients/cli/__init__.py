@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+import supervisor.estimators  # noqa: F401  (the built-in estimators' settings: a config needs them)
 from agent.training import TrainingDiverged
 from clients.cli import eval as policy_eval
 from clients.cli import experiment, export, guide, jobs, plot, remote, roa, serve, train

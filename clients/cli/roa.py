@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any
 from agent.config import ConfigError
 
 if TYPE_CHECKING:
-    from agent.supervisor_config import ModelSupervisorConfig
+    from supervisor.estimators.model import ModelSupervisorConfig
 
 
 def _takeover_errors(run_dir: Path, task: str, estimate: Any) -> Any:
@@ -33,7 +33,7 @@ def _takeover_errors(run_dir: Path, task: str, estimate: Any) -> Any:
 
 def estimate_settings(args: argparse.Namespace) -> ModelSupervisorConfig:
     """The model-based estimate's settings that the flags give (its cache key)."""
-    from agent.supervisor_config import ModelSupervisorConfig
+    from supervisor.estimators.model import ModelSupervisorConfig
 
     settings: dict[str, int] = {}
     for flag, value, fields in (
@@ -73,9 +73,14 @@ def cmd_roa_estimate(args: argparse.Namespace) -> int:
         takeovers = _takeover_errors(Path(args.run), args.task, estimate)
         print(f"{len(takeovers)} takeovers in {args.run}")
     out = plot_roa_slice(
-        problem, estimate, report, Path(args.output),
-        takeovers=takeovers, predicted=predicted, predicted_report=lookahead,
-    )  # fmt: skip
+        problem,
+        estimate,
+        report,
+        Path(args.output),
+        takeovers=takeovers,
+        predicted=predicted,
+        predicted_report=lookahead,
+    )
     print(f"wrote {out}")
     return 0
 

@@ -65,8 +65,9 @@ class PhaseBars:
             self.close()
             self._phase = phase
             unit = UNITS.get(phase, "it")
-            self._bar = tqdm(total=total, desc=phase, unit=unit, dynamic_ncols=True,
-                             disable=self.disable)  # fmt: skip
+            self._bar = tqdm(
+                total=total, desc=phase, unit=unit, dynamic_ncols=True, disable=self.disable
+            )
         if done != self._bar.n:
             self._bar.update(done - self._bar.n)
         if total is not None and done >= total:
@@ -127,9 +128,13 @@ def _train(args: argparse.Namespace, failure: _FailureReport) -> int:
     on_phase = _phase_sink(args, bars)
     try:
         trainer, resumed = start_run(
-            run_dir, cfg, resume=args.resume is not None, overrides=overrides,
-            workers=workers, on_phase=on_phase,
-        )  # fmt: skip
+            run_dir,
+            cfg,
+            resume=args.resume is not None,
+            overrides=overrides,
+            workers=workers,
+            on_phase=on_phase,
+        )
     finally:
         bars.close()
     failure.run_started(trainer.run.failure_path)
@@ -186,7 +191,7 @@ def _print_fit_reports(cfg: TrainConfig, run_dir: Path) -> None:
         print(GuideQReport.read(report_path).describe())
     roa_path = run_dir / "roa.json"
     if cfg.supervisor.enabled and roa_path.exists():
-        from supervisor.kinds import roa_report
+        from supervisor.estimators import roa_report
 
         print(roa_report(json.loads(roa_path.read_text())).describe())
 

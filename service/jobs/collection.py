@@ -75,8 +75,8 @@ class LocalCollector:
             steps += len(episode)
         return episodes
 
-    def evaluate(self, policy: PolicySnapshot, bare: bool = False) -> list[Episode]:
-        supervisor = None if bare else self.eval_supervisor
+    def evaluate(self, policy: PolicySnapshot, unsupervised: bool = False) -> list[Episode]:
+        supervisor = None if unsupervised else self.eval_supervisor
         return [
             run_episode(
                 self.task,
@@ -216,8 +216,8 @@ class ProcessCollector:
     ) -> list[Episode]:
         return self.submit(policy, first_episode_id, min_steps).result()
 
-    def evaluate(self, policy: PolicySnapshot, bare: bool = False) -> list[Episode]:
-        return self.wait(self._send("evaluate", policy, bare), self.timeout_s)
+    def evaluate(self, policy: PolicySnapshot, unsupervised: bool = False) -> list[Episode]:
+        return self.wait(self._send("evaluate", policy, unsupervised), self.timeout_s)
 
     def close(self) -> None:
         if self._process.is_alive():

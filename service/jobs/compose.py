@@ -32,7 +32,7 @@ from service.jobs.roa_store import JobFitContext
 from service.transport.checks import EpisodeDims
 from service.transport.collector import WorkerOptions, ZenohCollector
 from service.transport.supervisor_spec import spec_of
-from supervisor.kinds import Fitted, estimator_kind, precheck
+from supervisor.estimators import Fitted, estimator_kind, precheck
 from supervisor.takeover import GuideSupervisor, TakeoverRule
 
 DEFAULT_JOB: dict[str, Any] = {

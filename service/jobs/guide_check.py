@@ -28,7 +28,7 @@ from controllers.registry import task_family, unsafe_predicates
 from controllers.tasks import GymTask
 from service.jobs.guide_eval import GuideReport, evaluate_guide
 from service.jobs.guide_q_store import cache_dir as guide_q_cache_dir
-from supervisor.kinds.store import Folder
+from supervisor.estimators.store import Folder
 
 ALLOW_UNSAFE_SETTING = "guidance.allow_unsafe_guide"
 """The setting that lets a supervised run use a guide that is unsafe on its own."""

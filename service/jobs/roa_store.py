@@ -1,6 +1,6 @@
 """RoA estimates for a job: what fitting them needs of the job, and where they are cached.
 
-Each estimator fits, caches and keeps its own estimate (``supervisor.kinds``); this module
+Each estimator fits, caches and keeps its own estimate (``supervisor.estimators``); this module
 gives it the job's side of that, as a ``FitContext``: the cache folder
 ``$SHEPHERD_CACHE/roa`` (beside Q^G's), the guide's perturbed rollouts that the
 data-driven estimates are labelled by, and Q^G with its own cache. Each supervised run
@@ -19,7 +19,6 @@ from agent.config import TrainConfig
 from agent.guide_q import GuideQ
 from agent.progress import ROA_CALIBRATION, ProgressFn, no_progress
 from agent.rollout import episode_seeds, run_episode
-from agent.supervisor_config import ModelSupervisorConfig
 from controllers.guides import Guide
 from controllers.protocols import Actor, TaskShape
 from controllers.tasks import GymTask
@@ -27,10 +26,11 @@ from service.jobs.guide_q_store import cache_dir as guide_q_cache_dir
 from service.jobs.guide_q_store import cache_key as guide_q_cache_key
 from service.jobs.guide_q_store import load_or_fit
 from supervisor.estimate import LevelSetEstimate
-from supervisor.kinds import model
-from supervisor.kinds.model_report import LevelSetReport, LookaheadReport
-from supervisor.kinds.registry import CALIBRATION_SEED_OFFSET
-from supervisor.kinds.store import Folder
+from supervisor.estimators import model
+from supervisor.estimators.model import ModelSupervisorConfig
+from supervisor.estimators.model_report import LevelSetReport, LookaheadReport
+from supervisor.estimators.registry import CALIBRATION_SEED_OFFSET
+from supervisor.estimators.store import Folder
 from supervisor.predicted import PredictedLevelSet
 
 
@@ -121,9 +121,13 @@ class JobFitContext:
         self, episodes: int, perturb_steps: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return perturbed_states(
-            self.task, self.guide, self.cfg.seed, episodes, perturb_steps,
+            self.task,
+            self.guide,
+            self.cfg.seed,
+            episodes,
+            perturb_steps,
             on_progress=self.progress,
-        )  # fmt: skip
+        )
 
     def guide_value(self, run_copy: Path | None) -> GuideQ:
         if run_copy is not None and run_copy.exists():

@@ -8,6 +8,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
+# The estimators register their settings, which a job spec's supervisor section names.
+import supervisor.estimators  # noqa: F401
 from agent.config import TrainConfig
 from service.progress import Progress
 from service.settings import MAX_LOCAL_WORKERS

@@ -29,21 +29,18 @@ from agent.policy import PolicySnapshot
 from agent.training import CollectorError
 from controllers.tasks import fixed_test_seeds
 from service.transport.checks import EpisodeDims
-from service.transport.dispatch import (
+from service.transport.decisions import (
     Assignment,
     Decision,
-    Dispatcher,
-    DispatchRules,
     Rejected,
-    Round,
     RoundFinished,
     WorkerLost,
     WorkerReturned,
-    evaluation_round,
-    training_round,
 )
+from service.transport.dispatch import Dispatcher, DispatchRules
 from service.transport.keys import JobToken
 from service.transport.link import JobTerms, ZenohLink
+from service.transport.rounds import Round, evaluation_round, training_round
 from service.transport.supervisor_spec import SupervisorSpec
 from service.transport.worker_pool import WorkerPool
 from service.transport.worker_status import WorkerSummary
@@ -106,8 +103,12 @@ def free_port() -> int:
 
 def _log_worker(d: WorkerLost | WorkerReturned) -> None:
     if isinstance(d, WorkerLost):
-        log.warning("worker %s lost (%s); %d unfinished episodes go to the others",
-                    d.worker_id, d.why, d.unfinished)  # fmt: skip
+        log.warning(
+            "worker %s lost (%s); %d unfinished episodes go to the others",
+            d.worker_id,
+            d.why,
+            d.unfinished,
+        )
     elif d.trusted:
         log.info("worker %s is back after losing its token", d.worker_id)
     else:
@@ -203,9 +204,11 @@ class ZenohCollector:
     ) -> list[Episode]:
         return self.submit(policy, first_episode_id, min_steps).result()
 
-    def evaluate(self, policy: PolicySnapshot, bare: bool = False) -> list[Episode]:
-        """The test set on the workers; ``bare``: without the job's supervisor."""
-        round_ = evaluation_round(self._new_request_id(), policy, self.test_seeds, bare=bare)
+    def evaluate(self, policy: PolicySnapshot, unsupervised: bool = False) -> list[Episode]:
+        """The test set on the workers; ``unsupervised``: without the job's supervisor."""
+        round_ = evaluation_round(
+            self._new_request_id(), policy, self.test_seeds, unsupervised=unsupervised
+        )
         return self.wait(self._post(round_))
 
     def wait(self, ticket: _Ticket) -> list[Episode]:

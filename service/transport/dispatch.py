@@ -6,7 +6,9 @@ thread, socket, process or clock. Its caller (``ZenohCollector``) feeds it what 
 asked for, time passed) with the time ``now`` from its own clock, and carries out the
 decisions it returns: the assignments to send, the workers lost (and whether to kill
 them), the frames to refuse, the rounds finished. So the same events give the same
-decisions, and the rules below can be tested with hand-built events and times.
+decisions, and the rules below can be tested with hand-built events and times. What it
+tracks of each request is a ``Round`` (``rounds.py``); what it returns are the records
+of ``decisions.py``.
 
 The rules: each live worker holds at most ``window`` ids at once, and ids go one at a time
 to the least-loaded worker (so a fast worker takes more, and a small round is spread over
@@ -24,11 +26,16 @@ import bisect
 from collections import Counter, deque
 from collections.abc import Iterable
 from dataclasses import dataclass, field
-from functools import cached_property
 
-from agent.episode import Episode
-from agent.policy import PolicySnapshot
-from service.transport.checks import EpisodeDims, check_episode
+from service.transport.checks import EpisodeDims
+from service.transport.decisions import (
+    Assignment,
+    Decision,
+    Rejected,
+    RoundFinished,
+    WorkerLost,
+    WorkerReturned,
+)
 from service.transport.messages import (
     POLICY_CACHE_SIZE,
     SUPERVISOR_CACHE_SIZE,
@@ -36,91 +43,10 @@ from service.transport.messages import (
     Failure,
     Heartbeat,
     Message,
-    policy_digest,
 )
-from service.transport.supervisor_spec import SupervisorSpec
+from service.transport.rounds import Round
 from service.transport.wire import ProtocolError
 from service.transport.worker_status import WorkerSummary
-
-
-@dataclass
-class Round:
-    """One request of the learner: a training round or an evaluation, and its progress."""
-
-    request_id: int
-    kind: str
-    policy: PolicySnapshot
-    digest: str
-    first_id: int = 0
-    min_steps: int = 0
-    reset_seeds: dict[int, int] = field(default_factory=dict)
-    todo: list[int] = field(default_factory=list)
-    next_id: int = 0
-    in_flight: dict[int, str] = field(default_factory=dict)
-    received: dict[int, Episode] = field(default_factory=dict)
-    steps_received: int = 0
-    supervisor: SupervisorSpec | None = None
-    """Its episodes' supervisor where it is not the job's (an estimate learning online)."""
-    bare: bool = False  # an evaluation of the policy alone, whatever the job's supervisor
-
-    @cached_property
-    def supervisor_digest(self) -> str | None:
-        return None if self.supervisor is None else self.supervisor.digest()
-
-    def issue(self, mean_len: float) -> None:
-        """New training ids, as many as the round still needs by the mean episode length."""
-        length = max(1.0, mean_len)
-        while (
-            self.steps_received + length * (len(self.todo) + len(self.in_flight)) < self.min_steps
-        ):
-            self.todo.append(self.next_id)
-            self.next_id += 1
-
-    def refusal(self, key: str, episode: Episode, dims: EpisodeDims) -> Rejected | None:
-        """Why a new episode is not one of this round's to store, or None if it is."""
-        eid = episode.episode_id
-        if eid not in self.in_flight and eid not in self.todo:
-            return Rejected("unassigned", key, f"episode {eid} was not asked of anyone")
-        try:
-            if episode.policy_version != self.policy.version:
-                raise ProtocolError("invalid", f"policy version {episode.policy_version}")
-            check_episode(episode, dims)
-        except ProtocolError as exc:
-            return Rejected(exc.reason, key, exc.detail)
-        return None
-
-    def episodes(self) -> list[Episode] | None:
-        """The round's result once every episode it needs is here, else None."""
-        if self.kind == "eval":
-            if len(self.received) < len(self.reset_seeds):
-                return None
-            return [self.received[-1 - i] for i in range(len(self.reset_seeds))]
-        # The shortest run of ids from the first that reaches min_steps: exactly the
-        # episodes LocalCollector would return; any later ones are not needed.
-        episodes, steps, eid = [], 0, self.first_id
-        while steps < self.min_steps and eid in self.received:
-            episodes.append(self.received[eid])
-            steps += len(self.received[eid])
-            eid += 1
-        return episodes if steps >= self.min_steps else None
-
-
-def training_round(request_id: int, policy: PolicySnapshot, first_id: int, min_steps: int) -> Round:
-    """Episodes from ``first_id`` on until they hold ``min_steps`` steps."""
-    return Round(
-        request_id, "train", policy, policy_digest(policy),
-        first_id=first_id, min_steps=min_steps, next_id=first_id,
-    )  # fmt: skip
-
-
-def evaluation_round(
-    request_id: int, policy: PolicySnapshot, test_seeds: list[int], *, bare: bool = False
-) -> Round:
-    """One episode per test seed, with ids -1, -2, ... so they never meet training ids;
-    ``bare``: unsupervised, whatever the job's supervisor."""
-    seeds = {-1 - i: seed for i, seed in enumerate(test_seeds)}
-    return Round(request_id, "eval", policy, policy_digest(policy), reset_seeds=seeds,
-                 todo=sorted(seeds), bare=bare)  # fmt: skip
 
 
 @dataclass
@@ -144,63 +70,6 @@ class WorkerState:
     @property
     def load(self) -> int:
         return len(self.outstanding)
-
-
-# -- decisions --------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Assignment:
-    """Send ``episode_ids`` of a round to a worker, with the weights and the supervisor
-    only where the worker does not hold them yet."""
-
-    worker_id: str
-    request_id: int
-    episode_ids: tuple[int, ...]
-    with_policy: bool
-    supervisor_digest: str | None
-    with_supervisor: bool
-    round: Round = field(compare=False, repr=False)
-
-
-@dataclass(frozen=True)
-class WorkerLost:
-    """A worker is lost; its ``unfinished`` episodes went to the others. A ``banned`` one
-    is never trusted again, and its local process, if any, is to be killed."""
-
-    worker_id: str
-    why: str
-    banned: bool
-    unfinished: int
-
-
-@dataclass(frozen=True)
-class WorkerReturned:
-    """A lost worker's token is back: it gets new work if ``trusted``, else none."""
-
-    worker_id: str
-    trusted: bool
-
-
-@dataclass(frozen=True)
-class Rejected:
-    """A frame refused, to be counted and logged."""
-
-    reason: str
-    key: str
-    detail: str
-
-
-@dataclass(frozen=True)
-class RoundFinished:
-    """A round ended: with its ``episodes``, or with an ``error`` a worker reported."""
-
-    request_id: int
-    episodes: list[Episode] | None = None
-    error: str | None = None
-
-
-Decision = Assignment | WorkerLost | WorkerReturned | Rejected | RoundFinished
 
 
 def overdue(
@@ -367,9 +236,10 @@ class Dispatcher:
         if eid in round_.received:
             self.discarded["duplicate"] += 1
             return []
-        refused = round_.refusal(key, episode, self.dims)
-        if refused is not None:
-            return [refused]
+        try:
+            round_.check(episode, self.dims)
+        except ProtocolError as exc:
+            return [Rejected(exc.reason, key, exc.detail)]
         holder = round_.in_flight.pop(eid, None)
         if holder is None:
             round_.todo.remove(eid)
@@ -428,7 +298,9 @@ class Dispatcher:
         if not worker.outstanding:
             worker.last_progress = now  # its stall clock starts with its work
         with_policy = round_.digest not in worker.digests
-        supervised = round_.kind == "train" or (self.supervise_evaluation and not round_.bare)
+        supervised = round_.kind == "train" or (
+            self.supervise_evaluation and not round_.unsupervised
+        )
         own = round_.supervisor_digest or self.supervisor_digest
         supervisor_digest = own if supervised else None
         with_supervisor = (
@@ -444,6 +316,11 @@ class Dispatcher:
             worker.outstanding.add((round_.request_id, eid))
             stale.discard((round_.request_id, eid))  # given back to it: no longer stale
         return Assignment(
-            worker.worker_id, round_.request_id, tuple(ids),
-            with_policy, supervisor_digest, with_supervisor, round_,
-        )  # fmt: skip
+            worker.worker_id,
+            round_.request_id,
+            tuple(ids),
+            with_policy,
+            supervisor_digest,
+            with_supervisor,
+            round_,
+        )

@@ -25,7 +25,7 @@ from service.transport.supervisor_spec import SupervisorSpec
 from service.transport.wire import ProtocolError, decode, encode
 
 if TYPE_CHECKING:
-    from service.transport.dispatch import Assignment
+    from service.transport.decisions import Assignment
 
 log = logging.getLogger("shepherd.collector")
 LEARNER = "learner"

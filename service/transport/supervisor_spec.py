@@ -4,7 +4,7 @@ The supervisor runs on the worker, next to the plant: a takeover must not wait o
 network (DESIGN.md). A worker may be on another machine and must not unpickle anything
 it receives, so the learner sends a description instead: which estimate, the takeover
 rule's margins, and the estimate's own fields and raw arrays, as its estimator describes
-it (``supervisor.kinds``: a level set's numbers, Q^G's arrays, the classifier network's).
+it (``supervisor.estimators``: a level set's numbers, Q^G's arrays, the classifier network's).
 The worker rebuilds the same ``GuideSupervisor`` from it, around the task's built-in
 guide, undegraded: the guide the estimate is of, as ``service.jobs.compose`` builds it for local
 collection.
@@ -23,9 +23,9 @@ from typing import Any
 
 import numpy as np
 
-from supervisor.kinds import ESTIMATORS, estimator_kind
-from supervisor.kinds.registry import SHARED_WIRE_FIELDS
-from supervisor.kinds.wire import number
+from supervisor.estimators import ESTIMATORS, estimator_kind
+from supervisor.estimators.registry import SHARED_WIRE_FIELDS
+from supervisor.estimators.wire import number
 from supervisor.takeover import GuideSupervisor, TakeoverRule
 
 
@@ -34,7 +34,7 @@ class SupervisorSpec:
     """What a worker needs to rebuild the learner's supervisor."""
 
     estimator: str
-    """A registered estimator's name (``supervisor.kinds``)."""
+    """A registered estimator's name (``supervisor.estimators``)."""
     takeover_margin: float
     release_margin: float
     judge_action: bool = False
@@ -100,8 +100,14 @@ def spec_of(supervisor: GuideSupervisor, env_id: str) -> SupervisorSpec:
         described = kind.describe(estimate, env_id, guide)
         if described is not None:
             fields, arrays = described
-            return SupervisorSpec(kind.name, rule.takeover_margin, rule.release_margin,
-                                  rule.judge_action, fields, arrays)  # fmt: skip
+            return SupervisorSpec(
+                kind.name,
+                rule.takeover_margin,
+                rule.release_margin,
+                rule.judge_action,
+                fields,
+                arrays,
+            )
     raise TypeError(f"an estimate of type {type(estimate).__name__} cannot be sent to workers")
 
 

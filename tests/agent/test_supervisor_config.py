@@ -10,12 +10,10 @@ import pytest
 
 from agent.config import ConfigError, TrainConfig
 from agent.run_dir import RunDirectory
-from agent.supervisor_config import (
-    ClassifierSupervisorConfig,
-    ModelSupervisorConfig,
-    ValueSupervisorConfig,
-)
 from service.jobs.compose import ResumeMismatchError, resolve_resume
+from supervisor.estimators.classifier import ClassifierSupervisorConfig
+from supervisor.estimators.model import ModelSupervisorConfig
+from supervisor.estimators.value import ValueSupervisorConfig
 
 FLAT = {
     "enabled": True,

@@ -71,9 +71,9 @@ def test_a_supervised_run_also_evaluates_the_policy_alone_and_changes_nothing_el
             for k in s
             if k.startswith("safety_violations/")
         }
-        # The supervisor acted in the supervised pass, and not in the bare one.
+        # The supervisor acted in the supervised pass, and not in the unsupervised one.
         assert r["takeover_fraction"] > 0.5 and r["mean_return_unsupervised"] != r["mean_return"]
-    # The bare figures are the policy alone on the test set: what `shepherd eval --supervisor
+    # The unsupervised figures are the policy alone on the test set: what `shepherd eval --supervisor
     # off` gives for the run's final policy.
     alone = evaluate(load_source(str(tmp_path / "both")), False, None)
     last = evals[-1]
@@ -86,7 +86,7 @@ def test_a_supervised_run_also_evaluates_the_policy_alone_and_changes_nothing_el
         for k, v in last.items()
         if k.startswith(UNSUPERVISED_VIOLATIONS)
     } == {name.replace(" ", "_"): n for name, n in alone.unsafe_by.items()}
-    # A child-process collector runs the bare pass as this process's does.
+    # A child-process collector runs the unsupervised pass as this process's does.
     loaded = load_source(str(tmp_path / "both"))
     task = GymTask(TASK)
     cfg = loaded.config
@@ -96,10 +96,10 @@ def test_a_supervised_run_also_evaluates_the_policy_alone_and_changes_nothing_el
     local = LocalCollector(task, 0, ExplorationConfig(), 4, guard.supervisor)
     child = ProcessCollector(TASK, 0, ExplorationConfig(), 4, supervisor=guard.supervisor)
     try:
-        bare_child = child.evaluate(policy, bare=True)
+        bare_child = child.evaluate(policy, unsupervised=True)
     finally:
         child.close()
-    bare_local = local.evaluate(policy, bare=True)
+    bare_local = local.evaluate(policy, unsupervised=True)
     assert [e.actions.tolist() for e in bare_child] == [e.actions.tolist() for e in bare_local]
     assert not any(e.guide_acted.any() for e in bare_local)
     supervised_local = local.evaluate(policy)
@@ -118,7 +118,9 @@ def test_unsupervised_runs_and_runs_that_do_not_supervise_evaluations_evaluate_o
         assert all(r["takeover_fraction"] == 0.0 for r in evals)
 
 
-def test_on_a_simulator_worker_the_bare_evaluation_equals_the_local_one(tmp_path: Path) -> None:
+def test_on_a_simulator_worker_the_unsupervised_evaluation_equals_the_local_one(
+    tmp_path: Path,
+) -> None:
     argv = ["train", "--task", TASK, "--supervisor", "on", "--steps", "200",
             "--eval-every", "100", "--no-progress", "--set", "schedule.test_set_size=4",
             "--set", "schedule.train_every=100", "--set", "schedule.learning_starts=100",
@@ -131,5 +133,5 @@ def test_on_a_simulator_worker_the_bare_evaluation_equals_the_local_one(tmp_path
     local, remote = rows(tmp_path / "local", "eval"), rows(tmp_path / "remote", "eval")
     assert remote == local
     assert len(local) == 2 and all(set(r) >= BARE for r in local)
-    # The worker ran the bare pass without the supervisor, and the other with it.
+    # The worker ran the unsupervised pass without the supervisor, and the other with it.
     assert all(r["mean_return_unsupervised"] != r["mean_return"] for r in remote)

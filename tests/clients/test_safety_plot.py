@@ -105,7 +105,7 @@ def test_the_safety_figure_draws_each_task_supervisor_on_against_off_over_seeds(
         assert list(drawn_success) == [100, 200, 300]
         assert [p[0] for p in drawn_success.values()] == pytest.approx(success.mean(axis=0))
         assert [p[1] for p in drawn_success.values()] == pytest.approx(success.std(axis=0))
-    # The policy alone is drawn for the supervised runs only, from their bare evaluations.
+    # The policy alone is drawn for the supervised runs only, from their unsupervised evaluations.
     bare = np.array(
         [[r["success_rate_unsupervised"] for r in metrics["on", s] if r["kind"] == "eval"]
          for s in (0, 1)]

@@ -61,7 +61,7 @@ def test_a_process_without_a_failure_record_is_described_by_how_it_ended(tmp_pat
     assert exit_reason(-9, tmp_path / "none.log") == "job process killed by SIGKILL"
 
 
-def test_the_bare_policys_success_is_reported_beside_the_supervised_one():
+def test_the_unsupervised_policys_success_is_reported_beside_the_supervised_one():
     from service.progress import progress_of
 
     rows = [

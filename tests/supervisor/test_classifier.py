@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from supervisor.classifier import (
+from supervisor.classifier_estimate import (
     ClassifierEstimate,
     ClassifierSettings,
     LogisticMLP,

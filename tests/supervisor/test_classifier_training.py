@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from service.jobs.compose import start_run
-from supervisor.classifier import ClassifierEstimate
-from supervisor.kinds.classifier import CLASSIFIER_FILE, load_classifier
+from supervisor.classifier_estimate import ClassifierEstimate
+from supervisor.estimators.classifier import CLASSIFIER_FILE, load_classifier
 from tests.conftest import tiny_config
 
 SETTINGS = {

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from agent.supervisor_config import SupervisorConfig
-from supervisor.kinds import ESTIMATORS, register_estimator, roa_report
-from supervisor.kinds.classifier import ClassifierReport
-from supervisor.kinds.model_report import ModelReport
-from supervisor.kinds.value import ValueReport
+from supervisor.estimators import ESTIMATORS, register_estimator, roa_report
+from supervisor.estimators.classifier import ClassifierReport
+from supervisor.estimators.model_report import ModelReport
+from supervisor.estimators.value import ValueReport
 
 CALIBRATION = {"threshold": -7.5, "precision": 0.92, "inside": 0.3, "recovered": 0.5,
                "missed": 0.41}  # fmt: skip
@@ -97,16 +97,16 @@ def test_cache_keys_are_those_the_estimates_were_cached_under_before(monkeypatch
     """Computed by the code before the registry: estimates cached then are found now, for
     a task whose unsafe predicates are as they were (none named); naming predicates changes
     the labels of the calibration rollouts, and so the value and classifier keys."""
-    from supervisor.kinds import registry
+    from supervisor.estimators import registry
 
     named = registry.unsafe_predicates("FetchReach-v4")
     assert named  # FetchReach's gripper predicates: its labels are not those of before
     monkeypatch.setattr(registry, "unsafe_predicates", lambda env_id: {})
     from controllers.guides import resolve_guide
     from service.jobs.roa_store import JobFitContext
-    from supervisor.kinds.classifier import classifier_key
-    from supervisor.kinds.model import cache_key, lyapunov_settings
-    from supervisor.kinds.value import calibration_key
+    from supervisor.estimators.classifier import classifier_key
+    from supervisor.estimators.model import cache_key, lyapunov_settings
+    from supervisor.estimators.value import calibration_key
     from supervisor.models import model_problem
     from tests.conftest import tiny_config
 

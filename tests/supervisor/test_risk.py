@@ -9,8 +9,8 @@ import torch
 
 from agent.config import ConfigError, TrainConfig
 from agent.episode import Episode
-from supervisor.kinds.risk import check_risk_arrays
-from supervisor.risk import (
+from supervisor.estimators.risk import check_risk_arrays
+from supervisor.risk_critic import (
     RiskEstimate,
     RiskNet,
     Transitions,

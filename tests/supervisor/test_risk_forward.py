@@ -10,7 +10,7 @@ from itertools import pairwise
 import numpy as np
 import pytest
 
-from supervisor.risk import INPUT_CLIP, RiskNet
+from supervisor.risk_critic import INPUT_CLIP, RiskNet
 
 OBS, GOAL, ACT = 25, 3, 4
 

@@ -12,9 +12,9 @@ import torch
 
 from clients.cli import main
 from service.jobs.compose import start_run
-from supervisor.kinds import roa_report
-from supervisor.kinds.risk import RISK_DATA_FILE, RISK_FILE, RiskReport
-from supervisor.risk import RiskEstimate
+from supervisor.estimators import roa_report
+from supervisor.estimators.risk import RISK_DATA_FILE, RISK_FILE, RiskReport
+from supervisor.risk_critic import RiskEstimate
 from tests.conftest import SMALL_RISK_FIT, tiny_config
 
 TASK = "FetchPush-v4"

@@ -17,7 +17,7 @@ from service.transport.checks import EpisodeDims
 from service.transport.collector import WorkerOptions, ZenohCollector
 from service.transport.supervisor_spec import build_supervisor, spec_of
 from service.transport.wire import ProtocolError, decode, encode
-from supervisor.risk import RiskEstimate, RiskNet
+from supervisor.risk_critic import RiskEstimate, RiskNet
 from supervisor.takeover import GuideSupervisor, TakeoverRule
 from tests.service.transport.test_protocol import JOB, SECRET, resign
 from tests.service.transport.test_zenoh_supervisor import (

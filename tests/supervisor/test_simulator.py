@@ -12,12 +12,11 @@ import pytest
 from agent.config import ExplorationConfig
 from agent.episode import Episode
 from agent.rollout import episode_seeds, run_episode
-from agent.supervisor_config import SimulatorSupervisorConfig
 from controllers.guides import resolve_guide
 from controllers.tasks import GymTask
 from service.jobs.compose import start_run
-from supervisor.kinds import precheck, roa_report
-from supervisor.kinds.simulator import SimulatorReport
+from supervisor.estimators import precheck, roa_report
+from supervisor.estimators.simulator import SimulatorReport, SimulatorSupervisorConfig
 from supervisor.lyapunov import EstimateError
 from supervisor.simulator_lookahead import SimulatorEstimate, margin_of
 from supervisor.takeover import GuideSupervisor, TakeoverRule

@@ -2,8 +2,9 @@
 
 The toy says every state has the same margin, chosen by its one setting, and is fitted
 with no data: at -1 every state is at the edge and the guide acts on every step; at 1 no
-state is, and the guide never takes over. Local collection only: worker processes
-cannot import a test file."""
+state is, and the guide never takes over. Its settings come with it: registering the
+estimator makes them a ``supervisor`` section that configs accept, dump and describe.
+Local collection only: worker processes cannot import a test file."""
 
 from __future__ import annotations
 
@@ -18,16 +19,24 @@ import pytest
 from pydantic import Field
 
 from agent.config import TrainConfig
-from agent.supervisor_config import SUPERVISOR_SETTINGS, SupervisorConfig
+from agent.supervisor_config import SupervisorConfig
 from controllers.guides import Guide
 from service.jobs.compose import start_run
 from supervisor.estimate import RoAEstimate
-from supervisor.kinds import ESTIMATORS, FitContext, Fitted, register_estimator, roa_report
-from supervisor.kinds.registry import stored_record
+from supervisor.estimators import (
+    FitContext,
+    Fitted,
+    register_estimator,
+    roa_report,
+    unregister_estimator,
+)
+from supervisor.estimators.registry import stored_record
 from tests.conftest import tiny_config
 
 
 class ToySettings(SupervisorConfig):
+    """A margin the same everywhere."""
+
     estimator: Literal["toy"] = "toy"
     toy_margin: float = Field(0.5, description="The margin of every state.")
 
@@ -56,8 +65,7 @@ class ToyKind:
     settings = ToySettings
     wire_fields = frozenset({"margin"})
 
-    def load_or_fit(self, ctx: FitContext, settings: SupervisorConfig, run_dir: Path | None):
-        assert isinstance(settings, ToySettings)
+    def load_or_fit(self, ctx: FitContext, settings: ToySettings, run_dir: Path | None):
         record = stored_record(run_dir)
         report = ToyReport(settings.toy_margin) if record is None else self.read_report(record)
         return Fitted(ToyEstimate(report.margin), report, default_takeover_margin=0.2)
@@ -83,7 +91,7 @@ def toy_registered(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[
     monkeypatch.setenv("SHEPHERD_CACHE", str(tmp_path / "cache"))
     register_estimator(ToyKind())
     yield
-    del ESTIMATORS["toy"], SUPERVISOR_SETTINGS["toy"]
+    unregister_estimator("toy")
 
 
 def rows(run: Path, kind: str) -> list[dict]:
@@ -94,8 +102,9 @@ def rows(run: Path, kind: str) -> list[dict]:
 @pytest.mark.parametrize(("margin", "fraction"), [(-1.0, 1.0), (1.0, 0.0)])
 def test_a_toy_estimator_decides_the_takeovers_of_a_run(tmp_path: Path, margin, fraction) -> None:
     settings = {"supervisor.enabled": True, "supervisor.toy_margin": margin}
-    cfg = tiny_config(task="CartPoleGoal-v0", steps=300, **{"supervisor.estimator": "toy"},
-                      **settings)  # fmt: skip
+    cfg = tiny_config(
+        task="CartPoleGoal-v0", steps=300, **{"supervisor.estimator": "toy"}, **settings
+    )
     assert isinstance(cfg.supervisor, ToySettings)
     run = tmp_path / "run"
     trainer, _ = start_run(run, cfg)
@@ -116,3 +125,6 @@ def test_a_toy_estimators_settings_come_with_it_and_round_trip(tmp_path: Path) -
     )
     assert cfg.supervisor == ToySettings(toy_margin=-0.5)
     assert TrainConfig.build(cfg.model_dump(mode="json")) == cfg
+    section = TrainConfig.model_json_schema()["properties"]["supervisor"]
+    help_ = section["anyOf"][-1]["properties"]["estimator"]["description"]
+    assert "'risk': a learned critic" in help_ and "'toy': A margin the same everywhere." in help_

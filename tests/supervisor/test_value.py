@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from supervisor.value import ValueEstimate, calibrate_threshold
+from supervisor.value_estimate import ValueEstimate, calibrate_threshold
 
 
 def test_threshold_is_the_lowest_value_with_the_asked_precision_above_it() -> None:

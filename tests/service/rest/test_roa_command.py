@@ -6,10 +6,10 @@ from pathlib import Path
 
 import pytest
 
-from agent.supervisor_config import ModelSupervisorConfig
 from clients.cli import build_parser
 from clients.cli.roa import estimate_settings
 from service.rest.routes.roa import roa_command
+from supervisor.estimators.model import ModelSupervisorConfig
 from tests.service.live import tiny_spec
 
 ESTIMATE_FIELDS = ("starts", "lookahead", "check_samples", "conservatism_samples")

@@ -8,18 +8,16 @@ import pytest
 from agent.episode import Episode
 from agent.policy import PolicySnapshot
 from service.transport.checks import EpisodeDims
-from service.transport.dispatch import (
+from service.transport.decisions import (
     Assignment,
-    Dispatcher,
-    DispatchRules,
     Rejected,
     RoundFinished,
     WorkerLost,
     WorkerReturned,
-    evaluation_round,
-    training_round,
 )
+from service.transport.dispatch import Dispatcher, DispatchRules
 from service.transport.messages import EpisodeResult, Failure, Heartbeat, Stop
+from service.transport.rounds import evaluation_round, training_round
 
 DIMS = EpisodeDims(obs_dim=2, goal_dim=1, act_dim=1)
 RULES = DispatchRules(lease_s=5.0, stall_s=20.0, window=2)

@@ -1,9 +1,10 @@
 """What the link makes of the dispatcher's assignments: the ``Assign`` message a worker
 gets, with the weights and the supervisor only where the assignment says so."""
 
-from service.transport.dispatch import Assignment, evaluation_round, training_round
+from service.transport.decisions import Assignment
 from service.transport.link import LEARNER, JobTerms
 from service.transport.messages import policy_digest
+from service.transport.rounds import evaluation_round, training_round
 from tests.service.transport.test_dispatch import policy
 
 TERMS = JobTerms("FetchReach-v4", 3, {"noise_std": 0.2}, lease_s=2.0)

@@ -29,12 +29,12 @@ from service.transport.keys import JobKeys, JobToken, zenoh_config
 from service.transport.messages import Assign, EpisodeResult
 from service.transport.supervisor_spec import SupervisorSpec, build_supervisor, spec_of
 from service.transport.wire import ProtocolError, decode, encode
-from supervisor.classifier import ClassifierEstimate, ClassifierSettings, fit_classifier
+from supervisor.classifier_estimate import ClassifierEstimate, ClassifierSettings, fit_classifier
 from supervisor.estimate import LevelSetEstimate
 from supervisor.models import model_problem
 from supervisor.predicted import PredictedLevelSet
 from supervisor.takeover import GuideSupervisor, TakeoverRule
-from supervisor.value import ValueEstimate
+from supervisor.value_estimate import ValueEstimate
 from tests.conftest import tiny_config
 from tests.service.transport.test_protocol import (
     JOB,

@@ -1,5 +1,7 @@
 """The estimator 'value': the guide's value ``V^G = Q^G(s, a_G)`` above a threshold
-calibrated on perturbed guide rollouts (``supervisor.value``).
+calibrated on perturbed guide rollouts (``supervisor.value_estimate``); its settings,
+``ValueSupervisorConfig``, and what it shares with the classifier's
+(``PerturbedRolloutsConfig``).
 
 Q^G is the job's (fitted as for qfilter, with its cache); the run keeps it in
 ``supervisor_guide_q.pt``. The calibration is cached in ``$SHEPHERD_CACHE/roa/value-KEY.json``
@@ -12,14 +14,15 @@ import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+from pydantic import Field
 
-from agent.supervisor_config import SupervisorConfig, ValueSupervisorConfig
+from agent.supervisor_config import SupervisorConfig
 from controllers.guides import Guide
 from supervisor.estimate import RoAEstimate
-from supervisor.kinds.registry import (
+from supervisor.estimators.registry import (
     DEFAULT_TAKEOVER_MARGIN,
     ESTIMATE_VERSION,
     FitContext,
@@ -28,11 +31,44 @@ from supervisor.kinds.registry import (
     labels_key,
     stored_record,
 )
-from supervisor.kinds.wire import layer_count, number
+from supervisor.estimators.store import Fit
+from supervisor.estimators.wire import check_network, number
 from supervisor.lyapunov import EstimateError
-from supervisor.value import Calibration, GuideValue, ValueEstimate, calibrate_threshold
+from supervisor.value_estimate import Calibration, GuideValue, ValueEstimate, calibrate_threshold
 
 GUIDE_Q_FILE = "supervisor_guide_q.pt"
+
+
+class PerturbedRolloutsConfig(SupervisorConfig):
+    """What the data-driven estimates share: states labelled by perturbed guide rollouts."""
+
+    value_precision: float = Field(
+        0.9,
+        gt=0.0,
+        le=1.0,
+        description="'value' and 'classifier': the guide must recover at least this share of "
+        "the calibration states inside the estimate (above its threshold).",
+    )
+    perturb_steps: int = Field(
+        20,
+        ge=0,
+        description="'value' and 'classifier': each calibration episode starts with up to "
+        "this many uniformly random actions before the guide takes over.",
+    )
+
+
+class ValueSupervisorConfig(PerturbedRolloutsConfig):
+    """'value': the guide's value V^G above a calibrated threshold."""
+
+    summary = (
+        "for tasks without a model, the guide's value V^G = Q^G(s, a_G) above a threshold "
+        "calibrated on guide rollouts from perturbed states (Q^G fitted as for qfilter)."
+    )
+
+    estimator: Literal["value"] = "value"
+    calibration_episodes: int = Field(
+        200, ge=10, description="'value': guide rollouts from perturbed states to calibrate on."
+    )
 
 
 @dataclass(frozen=True)
@@ -86,21 +122,24 @@ def calibrate_value(ctx: FitContext, sc: ValueSupervisorConfig, guide_q: GuideVa
     success without entering the unsafe set. Cached by Q^G's key and the settings."""
     name = f"value-{calibration_key(ctx, sc)}.json"
     path = str(ctx.cache.file(name))
-    stored = ctx.cache.read_json(name)
-    if stored is not None:
+
+    def load(stored: dict[str, Any], _: Any) -> ValueReport:
         return ValueReport.from_report({**stored, "cache": "hit", "cache_path": path})
-    started = time.perf_counter()
-    obs, goal, labels = ctx.labelled_states(sc.calibration_episodes, sc.perturb_steps)
-    action = np.asarray(ctx.guide.act(obs, goal), np.float32)
-    values = np.asarray(guide_q.q(obs, goal, action), np.float64)
-    try:
-        calibration = calibrate_threshold(values, labels, sc.value_precision)
-    except ValueError as exc:
-        raise EstimateError(f"value estimate for {ctx.env_id}: {exc}") from None
-    seconds = round(time.perf_counter() - started, 1)
-    report = ValueReport(calibration, sc.calibration_episodes, seconds, "miss", path)
-    ctx.cache.write_json(name, report.cached())
-    return report
+
+    def fit() -> Fit[ValueReport]:
+        started = time.perf_counter()
+        obs, goal, labels = ctx.labelled_states(sc.calibration_episodes, sc.perturb_steps)
+        action = np.asarray(ctx.guide.act(obs, goal), np.float32)
+        values = np.asarray(guide_q.q(obs, goal, action), np.float64)
+        try:
+            calibration = calibrate_threshold(values, labels, sc.value_precision)
+        except ValueError as exc:
+            raise EstimateError(f"value estimate for {ctx.env_id}: {exc}") from None
+        seconds = round(time.perf_counter() - started, 1)
+        report = ValueReport(calibration, sc.calibration_episodes, seconds, "miss", path)
+        return report, report.cached(), []
+
+    return ctx.cache.cached(name, load, fit)
 
 
 class ValueKind:
@@ -109,9 +148,8 @@ class ValueKind:
     wire_fields = frozenset({"threshold", "top"})
 
     def load_or_fit(
-        self, ctx: FitContext, settings: SupervisorConfig, run_dir: Path | None
+        self, ctx: FitContext, settings: ValueSupervisorConfig, run_dir: Path | None
     ) -> Fitted:
-        assert isinstance(settings, ValueSupervisorConfig)
         guide_q = ctx.guide_value(None if run_dir is None else run_dir / GUIDE_Q_FILE)
         record = stored_record(run_dir)
         if record is None:
@@ -166,40 +204,28 @@ class ValueKind:
 VALUE = ValueKind()
 
 _NORM_KEYS = ("sum", "sumsq", "count", "eps", "clip")
+_NORMALISERS = frozenset(f"{p}_{k}" for p in ("obs", "goal") for k in _NORM_KEYS)
+_COUNTS = frozenset({"obs_count", "goal_count"})
 
 
 def _check_guide_q(arrays: dict[str, np.ndarray]) -> None:
     """Q^G's arrays form a twin critic and two normalisers (see ``GuideQ.to_arrays``)."""
-    layers = layer_count(arrays)
-    expected = {f"{k}{i}" for k in "wb" for i in range(layers)}
-    expected |= {f"{p}_{k}" for p in ("obs", "goal") for k in _NORM_KEYS}
-    if layers == 0 or set(arrays) != expected:
-        missing, extra = sorted(expected - set(arrays)), sorted(set(arrays) - expected)
-        raise ValueError(f"Q^G's arrays are not a critic: missing {missing}, extra {extra}")
-    for name, a in arrays.items():
-        kind = "integers" if name.endswith("_count") else "floats"
-        if a.dtype.kind != kind[0] or not np.isfinite(a).all():
-            raise ValueError(f"Q^G's array '{name}' is not finite {kind}")
-    inputs = _check_critic(arrays, layers)
+    # Sized by w0: its inputs are the normalised observation and goal, and the action.
+    inputs = check_network(
+        arrays,
+        "Q^G",
+        heads=True,
+        others=_NORMALISERS,
+        inputs=None,
+        integers=_COUNTS,
+        what="a critic",
+    )
     features = sum(_check_normaliser(arrays, p) for p in ("obs", "goal"))
     if inputs <= features:
-        raise ValueError(f"Q^G takes {inputs} inputs: no room for an action beside "
-                         f"{features} of observation and goal")  # fmt: skip
-
-
-def _check_critic(arrays: dict[str, np.ndarray], layers: int) -> int:
-    """The critic's input size, once its layers are seen to chain to one output."""
-    w0 = arrays["w0"]
-    if w0.ndim != 3 or min(w0.shape) < 1:
-        raise ValueError(f"Q^G's w0 has shape {w0.shape}, not [heads, in, out]")
-    heads, size = w0.shape[0], w0.shape[1]
-    for i in range(layers):
-        w, b = arrays[f"w{i}"], arrays[f"b{i}"]
-        out = 1 if i == layers - 1 else (w.shape[2] if w.ndim == 3 else -1)
-        if w.shape != (heads, size, out) or b.shape != (heads, 1, out) or out < 1:
-            raise ValueError(f"Q^G's layer {i} has shapes {w.shape} and {b.shape}: no chain")
-        size = out
-    return int(w0.shape[1])
+        raise ValueError(
+            f"Q^G takes {inputs} inputs: no room for an action beside {features} of "
+            "observation and goal"
+        )
 
 
 def _check_normaliser(arrays: dict[str, np.ndarray], prefix: str) -> int:

@@ -1,6 +1,6 @@
 """The estimator 'model': a Lyapunov level set of the task's symbolic model, certified by
 IPOPT and checked in simulation, looked ahead ``lookahead`` guide steps on the model
-(``supervisor.lyapunov``, ``supervisor.predicted``).
+(``supervisor.lyapunov``, ``supervisor.predicted``); its settings, ``ModelSupervisorConfig``.
 
 Cached in ``$SHEPHERD_CACHE/roa/KEY.json`` (the level set) and ``KEY-lookahead-H.json``
 (its lookahead's report) under a hash of the task, the model and guide constants, and the
@@ -12,34 +12,84 @@ import hashlib
 import json
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+from pydantic import Field
 
 from agent.progress import ROA_CALIBRATION, ROA_FIT, ProgressFn, no_progress
-from agent.supervisor_config import ModelSupervisorConfig, SupervisorConfig
+from agent.supervisor_config import SupervisorConfig
 from controllers.guides import Guide
 from supervisor.estimate import LevelSetEstimate, RoAEstimate
-from supervisor.kinds.model_report import LevelSetReport, LookaheadReport, ModelReport
-from supervisor.kinds.registry import (
+from supervisor.estimators.model_report import LevelSetReport, LookaheadReport, ModelReport
+from supervisor.estimators.registry import (
     DEFAULT_TAKEOVER_MARGIN,
     ESTIMATE_VERSION,
     FitContext,
     Fitted,
     stored_record,
 )
-from supervisor.kinds.store import Folder
-from supervisor.kinds.wire import finite, number
+from supervisor.estimators.store import Fit, Folder
+from supervisor.estimators.wire import finite, number
 from supervisor.lyapunov import LyapunovSettings, estimate_level_set
 from supervisor.predicted import PredictedLevelSet, measure_predicted
 
 MAX_LOOKAHEAD = 1000
-"""As ``supervisor.lookahead`` allows: the prediction is built as one casadi expression,
-which a larger number would make a worker spend long building."""
+"""The longest ``supervisor.lookahead``, and what a worker accepts: the prediction is built
+as one casadi expression, which a larger number would make a worker spend long building."""
 PREDICTED_TAKEOVER_MARGIN = 0.1
 """For the looked-ahead estimate judging actions: a margin of 0 after the action is
 exactly what the model certifies; 0.1 leaves room for the model's error."""
 _LEVEL_SET_KEYS = {"p", "level", "goal_to_state", "wrap_dims"}
+
+
+class ModelSupervisorConfig(SupervisorConfig):
+    """'model': a Lyapunov level set of the task's symbolic model, looked ahead on it."""
+
+    summary = (
+        "a Lyapunov level set from the task's symbolic model, certified by IPOPT and checked "
+        "in simulation (tasks with a model: CartPoleGoal-v0)."
+    )
+
+    estimator: Literal["model"] = "model"
+    lookahead: int = Field(
+        100,
+        ge=0,
+        le=MAX_LOOKAHEAD,
+        description="'model' only: guide steps the estimate looks ahead on the task's model. "
+        "A state is inside when the guide, from it, stays in the safe box and ends inside the "
+        "certified level set; the learner's proposed action is judged by the margin of the "
+        "state it leads to, and the guide takes over only when that one is below the takeover "
+        "margin (default then 0.1, for the model's error). 0: the level set alone, and the "
+        "state judged, with its certified one-step takeover margin.",
+    )
+    starts: int = Field(24, ge=1, description="IPOPT starts for the level set's certificate.")
+    check_samples: int = Field(
+        200, ge=1, description="States inside the level set simulated to check it."
+    )
+    conservatism_samples: int = Field(
+        600, ge=1, description="States in a box around the estimate simulated for its report."
+    )
+
+    def cannot_judge_action(self) -> str | None:
+        if self.lookahead == 0:
+            return (
+                "the level set alone (lookahead 0) cannot judge actions; give it a "
+                "lookahead, or set judge=state"
+            )
+        return None
+
+    def judges_action_by_default(self) -> bool:
+        return self.lookahead > 0
+
+    @classmethod
+    def json_schema_rules(cls, schema: dict[str, Any]) -> None:
+        super().json_schema_rules(schema)
+        # cannot_judge_action: judge 'action' with lookahead 0 is refused.
+        schema["not"] = {
+            "required": ["lookahead", "judge"],
+            "properties": {"lookahead": {"const": 0}, "judge": {"const": "action"}},
+        }
 
 
 def lyapunov_settings(cfg: ModelSupervisorConfig) -> LyapunovSettings:
@@ -70,16 +120,20 @@ def load_or_estimate(
     problem = model_problem(env_id)  # NoModelError for tasks without a model
     settings = lyapunov_settings(cfg)
     name = f"{cache_key(env_id, problem.fingerprint, settings)}.json"
-    stored = cache.read_json(name)
     path = str(cache.file(name))
-    if stored is not None:
+
+    def load(stored: dict[str, Any], _: Any) -> tuple[LevelSetEstimate, LevelSetReport]:
         report = LevelSetReport.from_json({**stored["report"], "cache": "hit", "cache_path": path})
         return LevelSetEstimate.from_json(stored["estimate"]), report
-    on_progress(ROA_CALIBRATION, 0, 1)
-    estimate, fit = estimate_level_set(problem, settings)
-    on_progress(ROA_CALIBRATION, 1, 1)
-    cache.write_json(name, {"estimate": estimate.to_json(), "report": asdict(fit)})
-    return estimate, LevelSetReport(fit, "miss", path)
+
+    def fit() -> Fit[tuple[LevelSetEstimate, LevelSetReport]]:
+        on_progress(ROA_CALIBRATION, 0, 1)
+        estimate, fitted = estimate_level_set(problem, settings)
+        on_progress(ROA_CALIBRATION, 1, 1)
+        record = {"estimate": estimate.to_json(), "report": asdict(fitted)}
+        return (estimate, LevelSetReport(fitted, "miss", path)), record, []
+
+    return cache.cached(name, load, fit)
 
 
 def load_or_measure_predicted(
@@ -97,15 +151,17 @@ def load_or_measure_predicted(
     problem = model_problem(env_id)
     predicted = PredictedLevelSet.of(problem, level_set, cfg.lookahead)
     key = cache_key(env_id, problem.fingerprint, lyapunov_settings(cfg))
-    name = f"{key}-lookahead-{cfg.lookahead}.json"
-    stored = cache.read_json(name)
-    if stored is not None:
+
+    def load(stored: dict[str, Any], _: Any) -> tuple[PredictedLevelSet, LookaheadReport]:
         return predicted, LookaheadReport.from_json({**stored, "cache": "hit"})
-    on_progress(ROA_FIT, 0, 1)
-    measured = measure_predicted(problem, predicted, samples=cfg.conservatism_samples)
-    on_progress(ROA_FIT, 1, 1)
-    cache.write_json(name, measured)
-    return predicted, LookaheadReport.from_json({**measured, "cache": "miss"})
+
+    def fit() -> Fit[tuple[PredictedLevelSet, LookaheadReport]]:
+        on_progress(ROA_FIT, 0, 1)
+        measured = measure_predicted(problem, predicted, samples=cfg.conservatism_samples)
+        on_progress(ROA_FIT, 1, 1)
+        return (predicted, LookaheadReport.from_json({**measured, "cache": "miss"})), measured, []
+
+    return cache.cached(f"{key}-lookahead-{cfg.lookahead}.json", load, fit)
 
 
 class ModelKind:
@@ -120,9 +176,8 @@ class ModelKind:
         model_problem(env_id)
 
     def load_or_fit(
-        self, ctx: FitContext, settings: SupervisorConfig, run_dir: Path | None
+        self, ctx: FitContext, settings: ModelSupervisorConfig, run_dir: Path | None
     ) -> Fitted:
-        assert isinstance(settings, ModelSupervisorConfig)
         record = stored_record(run_dir)
         if record is None:
             level_set, level_report = load_or_estimate(

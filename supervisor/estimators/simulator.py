@@ -1,7 +1,8 @@
 """The estimator 'simulator': the simulator itself as the model of the plant. Each proposed
 action is tried in a copy of the episode's MuJoCo state, followed by the guide for
 ``simulator_horizon`` steps, and the guide takes over when one of the task's unsafe
-predicates fires on the way (``supervisor.simulator_lookahead``).
+predicates fires on the way (``supervisor.simulator_lookahead``); its settings,
+``SimulatorSupervisorConfig``.
 
 Nothing is fitted or cached: a reference for what a perfect model would give, for users
 who train in simulation. Its description to a worker is its horizon alone; the worker's
@@ -11,26 +12,50 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+from pydantic import Field
 
-from agent.supervisor_config import SimulatorSupervisorConfig, SupervisorConfig
+from agent.supervisor_config import SupervisorConfig
 from controllers.guides import Guide
 from supervisor.estimate import RoAEstimate
-from supervisor.kinds.registry import FitContext, Fitted
-from supervisor.kinds.wire import integer
+from supervisor.estimators.registry import FitContext, Fitted
+from supervisor.estimators.wire import integer
 from supervisor.lyapunov import EstimateError
 from supervisor.simulator_lookahead import SimulatorEstimate, not_mujoco
 
 SIMULATOR_TAKEOVER_MARGIN = 0.0
 """The guide takes over when the lookahead goes unsafe (its margin is then below 0)."""
-MAX_HORIZON = next(
-    int(bound.le)
-    for bound in SimulatorSupervisorConfig.model_fields["simulator_horizon"].metadata
-    if getattr(bound, "le", None) is not None
-)
-"""The longest horizon a worker accepts: the settings' own bound."""
+MAX_HORIZON = 1000
+"""The longest ``supervisor.simulator_horizon``, and what a worker accepts."""
+
+
+class SimulatorSupervisorConfig(SupervisorConfig):
+    """'simulator': the simulator itself as the model. Each proposed action is tried in the
+    episode's own environment (its MuJoCo state copied, the action applied, then the guide
+    for simulator_horizon steps, the state restored exactly) and the guide takes over when
+    one of the task's unsafe predicates fires on the way: what a perfect model of the
+    plant would give, at the cost of those env steps. Nothing is fitted."""
+
+    summary = (
+        "each proposed action tried in a copy of the simulator's state, then the guide for "
+        "simulator_horizon steps; the guide takes over when an unsafe predicate fires on the way."
+    )
+
+    estimator: Literal["simulator"] = "simulator"
+    simulator_horizon: int = Field(
+        10,
+        ge=0,
+        le=MAX_HORIZON,
+        description="'simulator': guide steps looked ahead after the proposed action (the "
+        "lookahead also stops where the episode ends). Every supervised step costs up to "
+        "1 + simulator_horizon env steps of lookahead, twice on a step where the guide hands "
+        "back (bench/supervisor_lookahead.py measures the rate).",
+    )
+
+    def judges_action_by_default(self) -> bool:
+        return True
 
 
 @dataclass(frozen=True)
@@ -72,9 +97,8 @@ class SimulatorKind:
             env.close()
 
     def load_or_fit(
-        self, ctx: FitContext, settings: SupervisorConfig, run_dir: Path | None
+        self, ctx: FitContext, settings: SimulatorSupervisorConfig, run_dir: Path | None
     ) -> Fitted:
-        assert isinstance(settings, SimulatorSupervisorConfig)
         horizon = settings.simulator_horizon
         estimate = SimulatorEstimate(ctx.guide, horizon)
         return Fitted(estimate, SimulatorReport(horizon), SIMULATOR_TAKEOVER_MARGIN)

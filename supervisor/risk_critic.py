@@ -96,7 +96,7 @@ class RiskNet:
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray]) -> RiskNet:
         """The inverse of ``to_arrays``; arrays received from the network are checked field
-        by field first (``supervisor.kinds.risk``)."""
+        by field first (``supervisor.estimators.risk``)."""
         layers = sum(1 for k in arrays if re.fullmatch(r"w\d+", k))
         if layers == 0:
             raise ValueError("a risk critic needs at least one layer")
@@ -209,9 +209,11 @@ class Transitions:
             t[-1] = float(e.terminated)
             terminal.append(t)
         first = episodes[0] if episodes else None
-        dims = (None, None, None) if first is None else (
-            first.obs.shape[1], first.desired_goal.shape[1], first.actions.shape[1]
-        )  # fmt: skip
+        dims = (
+            (None, None, None)
+            if first is None
+            else (first.obs.shape[1], first.desired_goal.shape[1], first.actions.shape[1])
+        )
         return cls(
             obs=cat([e.obs[:-1] for e in episodes], dims[0]),
             goal=cat([e.desired_goal for e in episodes], dims[1]),
@@ -254,8 +256,15 @@ def measure_threshold(risk: np.ndarray, violation: np.ndarray, eps: float) -> Th
     precision = hits / max(1, int(flagged.sum()))
     recall = hits / max(1, int(positive.sum()))
     f = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
-    return Threshold(float(eps), precision, recall, f, float(flagged.mean()),
-                     float(positive.mean()), len(positive))  # fmt: skip
+    return Threshold(
+        float(eps),
+        precision,
+        recall,
+        f,
+        float(flagged.mean()),
+        float(positive.mean()),
+        len(positive),
+    )
 
 
 EPS_RANGE = (1e-3, 0.999)
@@ -283,8 +292,9 @@ def choose_eps(risk: np.ndarray, violation: np.ndarray, recall: float | None) ->
     enough = [t for t in measured if t.recall >= recall]
     if not enough:
         best = max(t.recall for t in measured)
-        raise ValueError(f"no eps flags {recall:.0%} of the held-out violations "
-                         f"(at most {best:.0%})")  # fmt: skip
+        raise ValueError(
+            f"no eps flags {recall:.0%} of the held-out violations (at most {best:.0%})"
+        )
     return max(enough, key=lambda t: t.eps)
 
 

@@ -1,5 +1,5 @@
 """The estimator 'classifier': ``P(guide recovers | s, g)`` from a small MLP above a chosen
-threshold (``supervisor.classifier``).
+threshold (``supervisor.classifier_estimate``); its settings, ``ClassifierSupervisorConfig``.
 
 Cached in ``$SHEPHERD_CACHE/roa/classifier-KEY.{json,npz}`` under the task, the guide, the
 seed and every setting; the run keeps the network in ``supervisor_classifier.npz``.
@@ -12,21 +12,21 @@ import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+from pydantic import Field, model_validator
 
 from agent.progress import ROA_FIT
-from agent.supervisor_config import ClassifierSupervisorConfig, SupervisorConfig
 from controllers.guides import Guide
-from supervisor.classifier import (
+from supervisor.classifier_estimate import (
     ClassifierEstimate,
     ClassifierSettings,
     LogisticMLP,
     fit_classifier,
 )
 from supervisor.estimate import Measured, RoAEstimate, measure
-from supervisor.kinds.registry import (
+from supervisor.estimators.registry import (
     CALIBRATION_SEED_OFFSET,
     DEFAULT_TAKEOVER_MARGIN,
     ESTIMATE_VERSION,
@@ -36,14 +36,63 @@ from supervisor.kinds.registry import (
     labels_key,
     stored_record,
 )
-from supervisor.kinds.store import read_arrays, write_arrays
-from supervisor.kinds.wire import layer_count, number
+from supervisor.estimators.store import Fit, read_arrays, write_arrays
+from supervisor.estimators.value import PerturbedRolloutsConfig
+from supervisor.estimators.wire import check_network, number
 from supervisor.lyapunov import EstimateError
-from supervisor.value import Calibration
+from supervisor.value_estimate import Calibration
 
 CLASSIFIER_FILE = "supervisor_classifier.npz"
 EVALUATION_SHARE = 0.2
 """Share of the classifier's episodes held out of its fit and its threshold, for the report."""
+
+
+class ClassifierSupervisorConfig(PerturbedRolloutsConfig):
+    """'classifier': P(guide recovers | s, g) from a small MLP, above a chosen threshold."""
+
+    summary = (
+        "for tasks without a model, P(guide recovers | s, g) from a small MLP fitted on guide "
+        "rollouts from perturbed states, above a threshold chosen as the value's."
+    )
+
+    estimator: Literal["classifier"] = "classifier"
+    classifier_episodes: int = Field(
+        2500,
+        ge=20,
+        description="'classifier': guide rollouts from perturbed states (one labelled state "
+        "each): 60% to fit the network on, 20% to choose its threshold on, 20% held out for "
+        "the report. More than 'value' needs: the network learns the boundary from them "
+        "(bench/roa_estimators.py: its 1000-state fits fell short of 0.9 precision on "
+        "FetchPickAndPlace held-out states, its 2000-state ones did not).",
+    )
+    classifier_hidden: tuple[int, ...] = Field(
+        (64, 64),
+        min_length=1,
+        description="'classifier': hidden layer widths of its MLP.",
+        # What _widths_positive checks, for the JSON schema (its message stays the same).
+        json_schema_extra={"items": {"type": "integer", "minimum": 1}},
+    )
+    classifier_epochs: int = Field(
+        100, ge=1, description="'classifier': passes over the fit states (Adam, batch 128)."
+    )
+
+    def cannot_judge_action(self) -> str | None:
+        return (
+            "the classifier estimate cannot judge actions (it predicts no step); "
+            "set judge=state, or use estimator=value or model"
+        )
+
+    @classmethod
+    def json_schema_rules(cls, schema: dict[str, Any]) -> None:
+        super().json_schema_rules(schema)
+        # cannot_judge_action: the state only.
+        schema["properties"]["judge"]["anyOf"] = [{"const": "state"}, {"type": "null"}]
+
+    @model_validator(mode="after")
+    def _widths_positive(self) -> ClassifierSupervisorConfig:
+        if any(w <= 0 for w in self.classifier_hidden):
+            raise ValueError("classifier_hidden: every layer width must be positive")
+        return self
 
 
 @dataclass(frozen=True)
@@ -125,11 +174,25 @@ def calibrate_classifier(
     key = classifier_key(ctx, sc)
     report_name, weights_name = f"classifier-{key}.json", f"classifier-{key}.npz"
     path = str(ctx.cache.file(report_name))
-    stored = ctx.cache.read_json(report_name)
-    if stored is not None and ctx.cache.file(weights_name).exists():
+
+    def load(
+        stored: dict[str, Any], arrays: list[dict[str, np.ndarray]]
+    ) -> tuple[ClassifierEstimate, ClassifierReport]:
         report = ClassifierReport.from_report({**stored, "cache": "hit", "cache_path": path})
-        net = load_classifier(ctx.cache.file(weights_name))
+        net = LogisticMLP.from_arrays(arrays[0])
         return ClassifierEstimate(net, report.calibration.threshold), report
+
+    def fit() -> Fit[tuple[ClassifierEstimate, ClassifierReport]]:
+        estimate, report = fit_and_measure(ctx, sc, path)
+        return (estimate, report), report.cached(), [estimate.net.to_arrays()]
+
+    return ctx.cache.cached(report_name, load, fit, arrays=[weights_name])
+
+
+def fit_and_measure(
+    ctx: FitContext, sc: ClassifierSupervisorConfig, cache_path: str
+) -> tuple[ClassifierEstimate, ClassifierReport]:
+    """Gather, fit, choose the threshold and measure on the held-out states; uncached."""
     started = time.perf_counter()
     obs, goal, labels = ctx.labelled_states(sc.classifier_episodes, sc.perturb_steps)
     gathered = time.perf_counter()
@@ -138,9 +201,14 @@ def calibrate_classifier(
     held, train = order[:n_eval], order[n_eval:]
     ctx.progress(ROA_FIT, 0, 1)
     try:
-        estimate, fit = fit_classifier(obs[train], goal[train], labels[train],
-                                       precision=sc.value_precision, seed=ctx.seed,
-                                       settings=classifier_settings(sc))  # fmt: skip
+        estimate, fit = fit_classifier(
+            obs[train],
+            goal[train],
+            labels[train],
+            precision=sc.value_precision,
+            seed=ctx.seed,
+            settings=classifier_settings(sc),
+        )
     except ValueError as exc:
         raise EstimateError(f"classifier estimate for {ctx.env_id}: {exc}") from None
     ctx.progress(ROA_FIT, 1, 1)
@@ -155,10 +223,8 @@ def calibrate_classifier(
         gather_seconds=round(gathered - started, 1),
         fit_seconds=round(time.perf_counter() - gathered, 1),
         cache="miss",
-        cache_path=path,
+        cache_path=cache_path,
     )
-    ctx.cache.write_arrays(weights_name, estimate.net.to_arrays())
-    ctx.cache.write_json(report_name, report.cached())
     return estimate, report
 
 
@@ -168,9 +234,8 @@ class ClassifierKind:
     wire_fields = frozenset({"threshold"})
 
     def load_or_fit(
-        self, ctx: FitContext, settings: SupervisorConfig, run_dir: Path | None
+        self, ctx: FitContext, settings: ClassifierSupervisorConfig, run_dir: Path | None
     ) -> Fitted:
-        assert isinstance(settings, ClassifierSupervisorConfig)
         record = stored_record(run_dir)
         net_path = None if run_dir is None else run_dir / CLASSIFIER_FILE
         if record is not None and net_path is not None and net_path.exists():
@@ -217,25 +282,4 @@ CLASSIFIER = ClassifierKind()
 
 def _check_classifier(arrays: dict[str, np.ndarray]) -> None:
     """The network's arrays form an MLP from ``len(mean)`` inputs to one logit."""
-    layers = layer_count(arrays)
-    expected = {f"{k}{i}" for k in "wb" for i in range(layers)} | {"mean", "std"}
-    if layers == 0 or set(arrays) != expected:
-        missing, extra = sorted(expected - set(arrays)), sorted(set(arrays) - expected)
-        raise ValueError(f"the classifier's arrays are not an MLP: missing {missing}, "
-                         f"extra {extra}")  # fmt: skip
-    for name, a in arrays.items():
-        if a.dtype.kind != "f" or not np.isfinite(a).all():
-            raise ValueError(f"the classifier's array '{name}' is not finite floats")
-    width = arrays["mean"].shape
-    if len(width) != 1 or width[0] < 1 or arrays["std"].shape != width:
-        raise ValueError("the classifier's mean and std are not two vectors of one size")
-    if not (arrays["std"] > 0).all():
-        raise ValueError("the classifier's std is not positive")
-    size = width[0]
-    for i in range(layers):
-        w, b = arrays[f"w{i}"], arrays[f"b{i}"]
-        out = 1 if i == layers - 1 else (w.shape[1] if w.ndim == 2 else -1)
-        if w.shape != (size, out) or b.shape != (out,) or out < 1:
-            raise ValueError(f"the classifier's layer {i} has shapes {w.shape} and {b.shape}: "
-                             "no chain")  # fmt: skip
-        size = out
+    check_network(arrays, "the classifier", heads=False)

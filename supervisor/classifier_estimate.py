@@ -22,7 +22,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from supervisor.value import Calibration, calibrate_threshold
+from supervisor.value_estimate import Calibration, calibrate_threshold
 
 INPUT_CLIP = 5.0
 """Standardised inputs are clipped to ``[-clip, clip]``, as the learner's normalisers do:

@@ -1,6 +1,6 @@
 """The estimator 'risk': a learned critic ``Q_risk(s, a)`` of the chance that doing the
 learner's action and then following the guide ends unsafe; the guide takes over when it
-exceeds ``eps`` (``supervisor.risk``).
+exceeds ``eps`` (``supervisor.risk_critic``); its settings, ``RiskSupervisorConfig``.
 
 Fitted on perturbed guide rollouts (``supervisor.risk_rollouts``), ``eps`` chosen on more of
 them held out, and cached in ``$SHEPHERD_CACHE/roa/risk-KEY.{json,npz}`` (report; weights
@@ -16,25 +16,118 @@ import json
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+from pydantic import Field, model_validator
 
 from agent.progress import FITTING_RISK, RISK_HELD_OUT, RISK_ROLLOUTS, ProgressFn
-from agent.supervisor_config import RiskSupervisorConfig, SupervisorConfig
+from agent.supervisor_config import SupervisorConfig
 from controllers.guides import Guide
 from supervisor.estimate import RoAEstimate
-from supervisor.kinds.registry import ESTIMATE_VERSION, FitContext, Fitted, RunFile, stored_record
-from supervisor.kinds.store import read_arrays, write_arrays
-from supervisor.kinds.wire import layer_count, number
+from supervisor.estimators.registry import (
+    ESTIMATE_VERSION,
+    FitContext,
+    Fitted,
+    RunFile,
+    stored_record,
+)
+from supervisor.estimators.store import Fit, read_arrays, write_arrays
+from supervisor.estimators.wire import check_network, number
 from supervisor.lyapunov import EstimateError
-from supervisor.risk import RiskEstimate, RiskNet, Threshold, Transitions, choose_eps
-from supervisor.risk import held_out_pairs as pairs_of
+from supervisor.risk_critic import RiskEstimate, RiskNet, Threshold, Transitions, choose_eps
+from supervisor.risk_critic import held_out_pairs as pairs_of
 
 RISK_FILE = "supervisor_risk.npz"
 RISK_DATA_FILE = "supervisor_risk_data.npz"
 RISK_TAKEOVER_MARGIN = 0.0
 """The guide takes over when ``Q_risk(s, a) > eps``: a margin ``1 - Q_risk / eps`` below 0."""
+
+
+class RiskSupervisorConfig(SupervisorConfig):
+    """'risk': Q_risk(s, a), the discounted probability that an unsafe predicate fires when
+    doing a and then following the guide, fitted by policy evaluation of the guide on
+    perturbed guide rollouts and updated online from every training transition (Recovery
+    RL, Thananjeyan et al. 2021). The guide takes over when Q_risk(s, a) > eps."""
+
+    summary = (
+        "a learned critic Q_risk(s, a) of the chance that doing the learner's action and then "
+        "following the guide ends unsafe; the guide takes over when it exceeds eps."
+    )
+
+    estimator: Literal["risk"] = "risk"
+    risk_collect_steps: int = Field(
+        10_000,
+        ge=100,
+        description="'risk': env steps of perturbed guide rollouts to fit the critic on (one "
+        "to three minutes on a Fetch task on this project's two busy cores). Each rollout is "
+        "the guide, with random, noisy or held random actions for up to risk_perturb_steps "
+        "steps from a random step up to risk_perturb_start, so that the violations bad "
+        "actions cause are in the data.",
+    )
+    risk_gradient_steps: int = Field(
+        3_000, ge=0, description="'risk': gradient steps of the critic's first fit."
+    )
+    risk_eval_episodes: int = Field(
+        100,
+        ge=10,
+        description="'risk': held-out perturbed rollouts that eps is chosen on, by the "
+        "precision and recall of Q_risk(s, a) > eps against the violations that followed.",
+    )
+    risk_perturb_steps: int = Field(
+        20, ge=1, description="'risk': the longest perturbation of a rollout (steps)."
+    )
+    risk_perturb_start: int = Field(
+        40, ge=0, description="'risk': the latest step a rollout's perturbation starts at."
+    )
+    risk_noise_std: float = Field(
+        0.5,
+        ge=0.0,
+        description="'risk': the std of the Gaussian noise on the guide's action (a third of "
+        "the perturbations) and on a held random action (another third); the last third act "
+        "uniformly at random.",
+    )
+    risk_gamma: float = Field(
+        0.9, gt=0.0, lt=1.0, description="'risk': the discount of the risk (gamma_risk)."
+    )
+    risk_hidden: tuple[int, ...] = Field(
+        (128, 128),
+        min_length=1,
+        description="'risk': hidden widths of both heads' MLPs.",
+        # What _risk_widths_positive checks, for the JSON schema (its message stays the same).
+        json_schema_extra={"items": {"type": "integer", "minimum": 1}},
+    )
+    risk_batch_size: int = Field(256, ge=1, description="'risk': minibatch size.")
+    risk_recall: float | None = Field(
+        0.9,
+        gt=0.0,
+        le=1.0,
+        description="'risk': the largest eps that flags at least this share of the held-out "
+        "rollouts' violations; None: eps with the best F-score. On FetchPush (none, seed 0, "
+        "10k, the safe guide) 0.9 left 17 unsafe training episodes of 200 and the F-score "
+        "108, against 167 unsupervised: with a safe guide the rollouts' violations are few, "
+        "and the F-score's eps lets most of the learner's through.",
+    )
+    risk_online_steps: int = Field(
+        100,
+        ge=0,
+        description="'risk': gradient steps of the critic per training round, on its buffer "
+        "of the fit rollouts and every training transition (0: no online updates). The new "
+        "weights judge the next round, in this process or on simulator workers; an "
+        "overlapped collector without workers (--overlap) keeps the first fit's.",
+    )
+    risk_buffer: int = Field(
+        200_000, ge=1000, description="'risk': transitions the online buffer keeps."
+    )
+
+    def judges_action_by_default(self) -> bool:
+        return True
+
+    @model_validator(mode="after")
+    def _risk_widths_positive(self) -> RiskSupervisorConfig:
+        if any(w <= 0 for w in self.risk_hidden):
+            raise ValueError("risk_hidden: every layer width must be positive")
+        return self
 
 
 @dataclass(frozen=True)
@@ -85,8 +178,9 @@ class RiskReport:
 
 def risk_key(ctx: FitContext, sc: RiskSupervisorConfig) -> str:
     online_only = ("risk_online_steps", "risk_buffer")
-    fit_settings = {k: v for k, v in sc.model_dump().items()
-                    if k.startswith("risk_") and k not in online_only}  # fmt: skip
+    fit_settings = {
+        k: v for k, v in sc.model_dump().items() if k.startswith("risk_") and k not in online_only
+    }
     depends_on = {
         "task": ctx.env_id,
         "guide": ctx.guide.name,
@@ -123,21 +217,22 @@ def fit_and_choose(
     plan = RolloutPlan(sc.risk_perturb_start, sc.risk_perturb_steps, sc.risk_noise_std)
     started = time.perf_counter()
     bar = _Counted(ctx.progress, RISK_ROLLOUTS, sc.risk_collect_steps)
-    episodes = rollouts_for_steps(env, ctx.guide, ctx.seed, sc.risk_collect_steps, plan,
-                                  bar.update)  # fmt: skip
+    episodes = rollouts_for_steps(env, ctx.guide, ctx.seed, sc.risk_collect_steps, plan, bar.update)
     bar = _Counted(ctx.progress, RISK_HELD_OUT, sc.risk_eval_episodes)
-    held, guide_from = held_out_rollouts(env, ctx.guide, ctx.seed, sc.risk_eval_episodes,
-                                         plan, bar.update)  # fmt: skip
+    held, guide_from = held_out_rollouts(
+        env, ctx.guide, ctx.seed, sc.risk_eval_episodes, plan, bar.update
+    )
     gathered = time.perf_counter()
     data = Transitions.of_episodes(episodes)
     bar = _Counted(ctx.progress, FITTING_RISK, sc.risk_gradient_steps)
-    learner, losses = fit_risk(data, ctx.guide, _learning(sc), sc.risk_gradient_steps,
-                               ctx.seed, bar.update)  # fmt: skip
+    learner, losses = fit_risk(
+        data, ctx.guide, _learning(sc), sc.risk_gradient_steps, ctx.seed, bar.update
+    )
     net = learner.net()
     pairs, violation = pairs_of(held, guide_from)
     try:
-        threshold = choose_eps(net.risk(pairs.obs, pairs.goal, pairs.action), violation,
-                               sc.risk_recall)  # fmt: skip
+        risk = net.risk(pairs.obs, pairs.goal, pairs.action)
+        threshold = choose_eps(risk, violation, sc.risk_recall)
     except ValueError as exc:
         raise EstimateError(f"risk critic for {ctx.env_id}: {exc}") from None
     report = RiskReport(
@@ -178,17 +273,19 @@ def load_or_fit_risk(
     key = risk_key(ctx, sc)
     names = f"risk-{key}.json", f"risk-{key}.npz", f"risk-{key}-data.npz"
     path = str(ctx.cache.file(names[0]))
-    stored = ctx.cache.read_json(names[0])
-    if stored is not None and all(ctx.cache.file(n).exists() for n in names[1:]):
+
+    def load(
+        stored: dict[str, Any], arrays: list[dict[str, np.ndarray]]
+    ) -> tuple[RiskNet, Transitions, RiskReport]:
         report = RiskReport.from_report({**stored, "cache": "hit", "cache_path": path})
-        net = RiskNet.from_arrays(read_arrays(ctx.cache.file(names[1])))
-        return net, Transitions.from_arrays(read_arrays(ctx.cache.file(names[2]))), report
-    net, data, report = fit_and_choose(ctx, sc)
-    report = replace(report, cache_path=path)
-    ctx.cache.write_arrays(names[1], net.to_arrays())
-    ctx.cache.write_arrays(names[2], data.to_arrays())
-    ctx.cache.write_json(names[0], report.cached())
-    return net, data, report
+        return RiskNet.from_arrays(arrays[0]), Transitions.from_arrays(arrays[1]), report
+
+    def fit() -> Fit[tuple[RiskNet, Transitions, RiskReport]]:
+        net, data, report = fit_and_choose(ctx, sc)
+        report = replace(report, cache_path=path)
+        return (net, data, report), report.cached(), [net.to_arrays(), data.to_arrays()]
+
+    return ctx.cache.cached(names[0], load, fit, arrays=names[1:])
 
 
 class RiskKind:
@@ -197,9 +294,8 @@ class RiskKind:
     wire_fields = frozenset({"eps"})
 
     def load_or_fit(
-        self, ctx: FitContext, settings: SupervisorConfig, run_dir: Path | None
+        self, ctx: FitContext, settings: RiskSupervisorConfig, run_dir: Path | None
     ) -> Fitted:
-        assert isinstance(settings, RiskSupervisorConfig)
         record = stored_record(run_dir)
         files = None if run_dir is None else (run_dir / RISK_FILE, run_dir / RISK_DATA_FILE)
         if record is not None and files is not None and all(f.exists() for f in files):
@@ -212,9 +308,14 @@ class RiskKind:
         if settings.risk_online_steps > 0:
             from supervisor.risk_learner import OnlineRisk
 
-            estimate.online = OnlineRisk(estimate, data, _learning(settings),
-                                         settings.risk_online_steps, settings.risk_buffer,
-                                         ctx.seed)  # fmt: skip
+            estimate.online = OnlineRisk(
+                estimate,
+                data,
+                _learning(settings),
+                settings.risk_online_steps,
+                settings.risk_buffer,
+                ctx.seed,
+            )
         keep = (
             RunFile(RISK_FILE, lambda path: write_arrays(path, net.to_arrays())),
             RunFile(RISK_DATA_FILE, lambda path: write_arrays(path, data.to_arrays())),
@@ -256,28 +357,4 @@ RISK = RiskKind()
 
 def check_risk_arrays(arrays: dict[str, np.ndarray]) -> None:
     """The arrays form two heads of an MLP from ``len(mean)`` inputs to one logit each."""
-    layers = layer_count(arrays)
-    expected = {f"{k}{i}" for k in "wb" for i in range(layers)} | {"mean", "std"}
-    if layers == 0 or set(arrays) != expected:
-        missing, extra = sorted(expected - set(arrays)), sorted(set(arrays) - expected)
-        raise ValueError(f"the risk critic's arrays are not an MLP: missing {missing}, "
-                         f"extra {extra}")  # fmt: skip
-    for name, a in arrays.items():
-        if a.dtype.kind != "f" or not np.isfinite(a).all():
-            raise ValueError(f"the risk critic's array '{name}' is not finite floats")
-    width = arrays["mean"].shape
-    if len(width) != 1 or width[0] < 1 or arrays["std"].shape != width:
-        raise ValueError("the risk critic's mean and std are not two vectors of one size")
-    if not (arrays["std"] > 0).all():
-        raise ValueError("the risk critic's std is not positive")
-    heads, size = arrays["w0"].shape[0] if arrays["w0"].ndim == 3 else -1, width[0]
-    if heads < 1:
-        raise ValueError(f"the risk critic's w0 has shape {arrays['w0'].shape}, not "
-                         "[heads, in, out]")  # fmt: skip
-    for i in range(layers):
-        w, b = arrays[f"w{i}"], arrays[f"b{i}"]
-        out = 1 if i == layers - 1 else (w.shape[2] if w.ndim == 3 else -1)
-        if w.shape != (heads, size, out) or b.shape != (heads, 1, out) or out < 1:
-            raise ValueError(f"the risk critic's layer {i} has shapes {w.shape} and "
-                             f"{b.shape}: no chain")  # fmt: skip
-        size = out
+    check_network(arrays, "the risk critic", heads=True)

@@ -1,10 +1,11 @@
 """The RoA estimators by name: each one object that the rest of the code asks about it.
 
-An ``EstimatorKind`` fits or loads its estimate for a run (with its cache key), describes
-it to a simulator worker and rebuilds it from that description, says through its
-settings class whether it can judge actions, and reads its report back from a run
-directory for people. ``register_estimator`` adds one; nothing outside the entries
-branches on an estimator's name.
+An ``EstimatorKind`` has its settings (its ``supervisor`` section, a subclass of
+``agent.supervisor_config.SupervisorConfig`` defined beside it), fits or loads its
+estimate for a run (with its cache key), describes it to a simulator worker and rebuilds
+it from that description, says through its settings whether it can judge actions, and
+reads its report back from a run directory for people. ``register_estimator`` adds one
+with its settings; nothing outside the entries branches on an estimator's name.
 
 Fitting may need what only a job has (the task's simulator, Q^G and its cache): the job
 passes it in as a ``FitContext``, so this package never imports the service.
@@ -16,17 +17,21 @@ import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
 from agent.progress import ProgressFn
-from agent.supervisor_config import SupervisorConfig, register_supervisor_settings
+from agent.supervisor_config import (
+    SupervisorConfig,
+    register_supervisor_settings,
+    unregister_supervisor_settings,
+)
 from controllers.guides import Guide
 from controllers.registry import unsafe_predicates
 from supervisor.estimate import RoAEstimate
-from supervisor.kinds.store import Folder
-from supervisor.value import GuideValue
+from supervisor.estimators.store import Folder
+from supervisor.value_estimate import GuideValue
 
 ESTIMATE_VERSION = 1
 """In every estimate's cache key: raised whenever an estimator's code changes what it
@@ -137,17 +142,20 @@ def stored_record(run_dir: Path | None) -> dict[str, Any] | None:
     return json.loads(path.read_text()) if path is not None and path.exists() else None
 
 
-class EstimatorKind(Protocol):
+S = TypeVar("S", bound=SupervisorConfig)
+"""An estimator's settings class: what its ``load_or_fit`` is handed."""
+
+
+class EstimatorKind(Protocol[S]):
     """One RoA estimator: its settings, its fit, its wire description and its report."""
 
     @property
     def name(self) -> str: ...
 
     @property
-    def settings(self) -> type[SupervisorConfig]:
-        """Its ``supervisor`` section (``agent.supervisor_config``): the settings it reads,
-        and whether and by default what it judges (``cannot_judge_action``,
-        ``judges_action``)."""
+    def settings(self) -> type[S]:
+        """Its ``supervisor`` section: the settings it reads, and whether and by default
+        what it judges (``cannot_judge_action``, ``judges_action``)."""
         ...
 
     @property
@@ -155,11 +163,10 @@ class EstimatorKind(Protocol):
         """The header fields of its description beside ``SHARED_WIRE_FIELDS``."""
         ...
 
-    def load_or_fit(
-        self, ctx: FitContext, settings: SupervisorConfig, run_dir: Path | None
-    ) -> Fitted:
+    def load_or_fit(self, ctx: FitContext, settings: S, run_dir: Path | None) -> Fitted:
         """The run's estimate: its own copy in ``run_dir`` (a resume), else the cache's,
-        else fitted and cached."""
+        else fitted and cached. ``settings`` are of its own class: a run's section is the
+        class its ``estimator`` names, registered with the estimator."""
         ...
 
     def describe(
@@ -190,11 +197,12 @@ class EstimatorKind(Protocol):
         ...
 
 
-ESTIMATORS: dict[str, EstimatorKind] = {}
+ESTIMATORS: dict[str, EstimatorKind[Any]] = {}
 
 
-def register_estimator(kind: EstimatorKind) -> EstimatorKind:
-    """Add ``kind`` (and its settings, to ``agent.supervisor_config``) under ``kind.name``."""
+def register_estimator(kind: EstimatorKind[S]) -> EstimatorKind[S]:
+    """Add ``kind`` under ``kind.name``, and its settings (``agent.supervisor_config``'s
+    registry) as the ``supervisor`` section of a config that names it."""
     if kind.settings.model_fields["estimator"].default != kind.name:
         raise ValueError(f"the settings of estimator '{kind.name}' name another estimator")
     if kind.name in ESTIMATORS and ESTIMATORS[kind.name] is not kind:
@@ -204,7 +212,14 @@ def register_estimator(kind: EstimatorKind) -> EstimatorKind:
     return kind
 
 
-def estimator_kind(name: str) -> EstimatorKind:
+def unregister_estimator(name: str) -> None:
+    """Remove an estimator and its settings (a test's toy entry); unknown names raise
+    KeyError."""
+    del ESTIMATORS[name]
+    unregister_supervisor_settings(name)
+
+
+def estimator_kind(name: str) -> EstimatorKind[Any]:
     if name not in ESTIMATORS:
         raise ValueError(f"estimator {name!r} is not one of {', '.join(ESTIMATORS)}")
     return ESTIMATORS[name]
