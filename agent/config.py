@@ -270,6 +270,15 @@ class TrainConfig(_Frozen):
         "2 seeds, test success up to 0.20 from fp32's at an evaluation; agent/README.md), so "
         "a run resumes only with its own.",
     )
+    tensorboard: bool = Field(
+        True,
+        description="Also write every metrics row as TensorBoard scalars (KIND/FIELD tags at "
+        "the row's env steps) in an event file in the run directory, rebuilt from "
+        "metrics.jsonl when a process starts training it, so that `tensorboard --logdir "
+        "runs/` shows the runs side by side. The training loop hands each row to the writer's "
+        "thread: 2.3 ms for a FetchPush round's 19 scalars, against an 11 s round "
+        "(bench/tensorboard_cost.py).",
+    )
     td3: TD3Config = Field(default_factory=TD3Config)
     replay: ReplayConfig = Field(default_factory=ReplayConfig)
     exploration: ExplorationConfig = Field(default_factory=ExplorationConfig)
@@ -321,6 +330,12 @@ class TrainConfig(_Frozen):
     def _registered_method(cls, method: str) -> str:
         guidance.filter_of(method)  # an unknown one raises, listing the registered ones
         return method
+
+    @property
+    def fallback_guide(self) -> str | None:
+        """The import path of the guide that takes over under the supervisor: its own
+        setting, else the run's guide; None means the task's built-in guide."""
+        return self.supervisor.guide or self.guidance.guide
 
     @property
     def uses_guide_q(self) -> bool:

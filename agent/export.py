@@ -27,12 +27,20 @@ which unpickles no code:
 The actor's input is ``concat(clip((obs - obs_mean) / obs_std, -clip, clip), the same
 for the goal)``; its output, in ``[-1, 1]`` per dimension, maps linearly onto the
 action box (``env_action``).
+
+``save_onnx`` writes the same policy as an ONNX model with the normalisers folded in, for
+onnxruntime (``agent.onnx_policy`` reads it); it needs the ``export`` extra (onnx and
+onnxscript, which torch's exporter translates with).
 """
 
 from __future__ import annotations
 
+import contextlib
 import itertools
+import logging
+import warnings
 import zipfile
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -196,3 +204,108 @@ def load_policy(path: str | Path) -> Policy:
         first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
         raise PolicyFileError(f"cannot read policy file '{path}': {first}") from None
     return Policy.from_document(document)
+
+
+class _FoldedActor(torch.nn.Module):
+    """The policy as one graph, the normalisers folded in: the task's raw observation and
+    goal in; ``act``'s actions and ``env_action``'s out. The same operations in the same
+    order as ``Policy.act`` (``h @ W + b`` with ``W`` as ``[in, out]``), all in float32."""
+
+    def __init__(self, policy: Policy) -> None:
+        super().__init__()
+
+        def constant(name: str, value: np.ndarray) -> None:
+            self.register_buffer(name, torch.from_numpy(np.array(value, np.float32)))
+
+        for key in _NORMALIZER_KEYS:
+            constant(key, getattr(policy, key))
+        constant("action_low", policy.action_low)
+        constant("action_high", policy.action_high)
+        for i, array in enumerate(policy.weights):
+            constant(f"w{i}", array)
+        self.layers = len(policy.weights) // 2
+        self.clip = float(policy.clip)
+        self.has_goal = policy.goal_dim > 0
+
+    def forward(
+        self, observation: torch.Tensor, goal: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        buffer = dict(self.named_buffers())
+        obs_n = torch.clamp(
+            (observation - buffer["obs_mean"]) / buffer["obs_std"], -self.clip, self.clip
+        )
+        parts = [obs_n]
+        if self.has_goal:
+            assert goal is not None
+            scaled = (goal - buffer["goal_mean"]) / buffer["goal_std"]
+            parts.append(torch.clamp(scaled, -self.clip, self.clip))
+        h = torch.cat(parts, dim=-1)
+        for i in range(self.layers):
+            h = h @ buffer[f"w{2 * i}"] + buffer[f"w{2 * i + 1}"]
+            if i < self.layers - 1:
+                h = torch.relu(h)
+        action = torch.tanh(h)
+        low, high = buffer["action_low"], buffer["action_high"]
+        env_action = low + (torch.clamp(action, -1.0, 1.0) + 1.0) * 0.5 * (high - low)
+        return action, env_action
+
+
+@contextlib.contextmanager
+def _quiet_exporter() -> Iterator[None]:
+    """Without the exporter's notes on what it skips (torchvision's operators, for one) and
+    its deprecation warnings, none of which concern an MLP: a command prints one line."""
+    logger = logging.getLogger("torch.onnx")
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        logger.setLevel(level)
+
+
+def save_onnx(policy: Policy, path: str | Path) -> Path:
+    """Write ``policy`` to ``path`` as an ONNX model (``agent.onnx_policy`` documents its
+    inputs, outputs and metadata), atomically. The batch size is free.
+
+    Torch's default exporter (``torch.export``, translated to ONNX by onnxscript) is the one
+    used: the TorchScript exporter it replaced is deprecated."""
+    from agent.onnx_policy import ACTION, ENV_ACTION, GOAL, OBSERVATION, metadata
+
+    path = Path(path)
+    actor = _FoldedActor(policy).eval()
+    # A batch of two: torch.export takes a dimension of size 1 for a constant.
+    example = [torch.zeros(2, policy.obs_dim)]
+    names = [OBSERVATION]
+    if actor.has_goal:
+        example.append(torch.zeros(2, policy.goal_dim))
+        names.append(GOAL)
+    batch = torch.export.Dim("batch")
+    with _quiet_exporter():
+        program = torch.onnx.export(
+            actor,
+            tuple(example),
+            input_names=names,
+            output_names=[ACTION, ENV_ACTION],
+            dynamic_shapes={name: {0: batch} for name in names},
+            dynamo=True,
+            verbose=False,
+            # ONNX's opset 18, which the translator writes natively: onnxruntime 1.14 on
+            # runs it, older robot images included.
+            opset_version=18,
+        )
+    assert program is not None  # the torch.export exporter returns the program
+    program.model.metadata_props.update(
+        metadata(
+            policy.task,
+            policy.observation_keys,
+            policy.action_low,
+            policy.action_high,
+            policy.trained,
+        )
+    )
+    tmp = path.with_name(path.name + ".tmp")
+    program.save(tmp, external_data=False)
+    tmp.replace(path)
+    return path

@@ -141,9 +141,13 @@ def fit_guide_q(
     qg = GuideQ.empty(cfg, task)
     steps = sum(len(e) for e in episodes)
     buffer = HerReplayBuffer(
-        max(steps, 1000), task.obs_dim, task.goal_dim, task.act_dim, task.reward_fn,
+        max(steps, 1000),
+        task.obs_dim,
+        task.goal_dim,
+        task.act_dim,
+        task.reward_fn,
         cfg.replay.her_k,
-    )  # fmt: skip
+    )
     for e in episodes:
         buffer.add(e)
         qg.obs_norm.update(e.obs)

@@ -8,8 +8,20 @@ snapshot, with a version, is what the learner publishes to simulator workers.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
+
+
+class VersionedActor(Protocol):
+    """What an evaluation runs: an actor (``controllers.protocols.Actor``'s ``act``) and the
+    learner's policy version it holds, which its episodes record. A ``PolicySnapshot``, or
+    an exported ONNX policy under onnxruntime (``agent.onnx_policy.OnnxPolicy``)."""
+
+    @property
+    def version(self) -> int: ...
+
+    def act(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)

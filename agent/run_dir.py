@@ -5,6 +5,10 @@
       metrics.jsonl    one JSON object per training round ("kind": "train") and
                        per evaluation ("kind": "eval")
       checkpoint.pt    networks, optimisers, normalisers, replay, RNG states, counters
+      events.out.tfevents.*
+                       the metrics rows as TensorBoard scalars (``tensorboard`` setting;
+                       ``agent.tensorboard_log``), rebuilt from metrics.jsonl when a
+                       process starts training the run
       failure.json     why the last ``shepherd train`` of the run ended with an error
                        (``RunFailure``); removed when the run starts again
 
@@ -20,12 +24,15 @@ import json
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import TYPE_CHECKING, Any, Literal, get_args
 
 import numpy as np
 import torch
 
 from agent.config import ConfigError, TrainConfig
+
+if TYPE_CHECKING:
+    from agent.tensorboard_log import TensorBoardLog
 
 FORMAT = "shepherd-run/1"
 FAILURE_FILE = "failure.json"
@@ -122,6 +129,7 @@ class RunDirectory:
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
         self._hold: int | None = None
+        self._scalars: TensorBoardLog | None = None
 
     def hold(self) -> None:
         """Take the run for this process's training, until ``release``. A second trainer
@@ -143,6 +151,8 @@ class RunDirectory:
         self._hold = fd
 
     def release(self) -> None:
+        """Leave the run: its event file closed (everything queued written), its lock let go."""
+        self.close_scalar_log()
         if self._hold is not None:
             os.close(self._hold)
             self._hold = None
@@ -208,8 +218,26 @@ class RunDirectory:
             raise RunDirError(f"{self.config_path} holds an invalid config: {exc}") from None
 
     def append_metrics(self, row: dict[str, Any]) -> None:
+        """Add a row to metrics.jsonl and, once ``start_scalar_log`` has been called, to
+        the TensorBoard event file: every row goes to both, through here alone."""
         with open(self.metrics_path, "a") as f:
             f.write(json.dumps(row) + "\n")
+        if self._scalars is not None:
+            self._scalars.write(row)
+
+    def start_scalar_log(self) -> None:
+        """Mirror the metrics rows as TensorBoard scalars from now on: the event files are
+        rebuilt from the rows metrics.jsonl keeps (after a resume's truncation), so each row
+        is in them once, and every later row is added as it is appended."""
+        from agent.tensorboard_log import TensorBoardLog
+
+        self.close_scalar_log()
+        self._scalars = TensorBoardLog(self.path, self.read_metrics())
+
+    def close_scalar_log(self) -> None:
+        if self._scalars is not None:
+            self._scalars.close()
+            self._scalars = None
 
     def read_metrics(self) -> list[dict[str, Any]]:
         if not self.metrics_path.exists():

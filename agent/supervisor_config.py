@@ -38,6 +38,13 @@ class SupervisorConfig(BaseModel):
     enabled: bool = Field(
         False, description="Supervise every step (collection and, see below, evaluation)."
     )
+    guide: str | None = Field(
+        None,
+        description="The guide that takes over, by import path (package.module:name), "
+        "undegraded; every estimate is fitted on it. None: the run's own guide "
+        "(guidance.guide) where it names one, else the task's built-in guide. Name one here "
+        "only to fall back to another controller than the one the run imitates.",
+    )
     estimator: str = Field(
         DEFAULT_ESTIMATOR,
         description="The RoA estimator, by its registered name: in the JSON schema, what each "

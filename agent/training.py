@@ -273,6 +273,7 @@ class Trainer:
         last_eval: dict[str, Any] | None = None
         if c.env_steps >= cfg.steps:
             return None
+        self._mirror_to_tensorboard()
         # A round's time runs from the moment its collection is asked for to the end of its
         # updates: collection and training, not evaluation or checkpointing.
         started = time.perf_counter()
@@ -334,6 +335,13 @@ class Trainer:
                 pending = self.collector.submit(
                     self.learner.snapshot(), c.episodes, min(sched.train_every, remaining)
                 )
+
+    def _mirror_to_tensorboard(self) -> None:
+        """Every metrics row from here on goes to TensorBoard too (the ``tensorboard``
+        setting). Started here, after a resume has truncated metrics.jsonl, since the event
+        file is rebuilt from the rows it keeps."""
+        if self.cfg.tensorboard:
+            self.run.start_scalar_log()
 
     def _check_finite(self, episodes: list[Episode] | None, row: dict[str, Any] | None) -> None:
         """Stop on a NaN or infinity before it is stored (it would poison the buffer and

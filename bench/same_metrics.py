@@ -18,12 +18,13 @@ import math
 import sys
 from pathlib import Path
 
-TIMING = ("wall_time", "seconds", "steps_per_second", "per_second", "_s", "eta", "compile")
-"""Substrings of the keys that hold times or rates, which differ from run to run."""
+TIMING_SUFFIXES = ("_time", "_seconds", "per_second", "_s")
+"""How the keys that hold times or rates end (``wall_time``, ``train_seconds``,
+``steps_per_second``): they differ from run to run."""
 
 
 def is_timing(key: str) -> bool:
-    return any(part in key for part in TIMING)
+    return key.endswith(TIMING_SUFFIXES) or "compile" in key
 
 
 def rows(run: Path) -> list[dict]:

@@ -110,8 +110,13 @@ def plot_safety(run_dirs: list[Path], out: Path) -> Path:
             r for r in metrics if r.get("kind") == "eval" and r.get("success_rate") is not None
         ]
         train = [r for r in metrics if r.get("kind") == "train" and "takeover_fraction" in r]
-        axes[0].plot([r["env_steps"] for r in evals], [r["success_rate"] for r in evals],
-                     marker="o", ms=3, label=label)  # fmt: skip
+        axes[0].plot(
+            [r["env_steps"] for r in evals],
+            [r["success_rate"] for r in evals],
+            marker="o",
+            ms=3,
+            label=label,
+        )
         steps = [r["env_steps"] for r in train]
         axes[1].plot(steps, [r["takeover_fraction"] for r in train], label=label)
         axes[2].plot(steps, np.cumsum([r["safety_violations"] for r in train]), label=label)

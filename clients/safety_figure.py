@@ -146,13 +146,23 @@ def figure_paths(tasks: list[str], out: Path) -> dict[str, Path]:
 def write_csv(curves: list[SafetyCurve], path: Path) -> Path:
     with path.open("w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["task", "method", "supervisor", "metric", "seeds", "env_steps",
-                         "mean", "std"])  # fmt: skip
+        writer.writerow(
+            ["task", "method", "supervisor", "metric", "seeds", "env_steps", "mean", "std"]
+        )
         for c in curves:
             for step, mean, std in zip(c.env_steps, c.mean, c.std, strict=True):
-                writer.writerow([c.task, c.method, "on" if c.supervised else "off", c.metric,
-                                 len(c.seeds), int(step), repr(float(mean)),
-                                 repr(float(std))])  # fmt: skip
+                writer.writerow(
+                    [
+                        c.task,
+                        c.method,
+                        "on" if c.supervised else "off",
+                        c.metric,
+                        len(c.seeds),
+                        int(step),
+                        repr(float(mean)),
+                        repr(float(std)),
+                    ]
+                )
     return path
 
 
@@ -176,11 +186,18 @@ def plot_safety_by_task(curves: list[SafetyCurve], out: Path) -> list[Path]:
             ax = axes[PANELS.index(panel)]
             alone = c.metric == "success_rate_unsupervised"
             label = f"{c.group} ({len(c.seeds)} seed{'s' if len(c.seeds) > 1 else ''})"
-            (line,) = ax.plot(c.env_steps, c.mean, ls="--" if alone else "-", marker="o",
-                              ms=3, color=colours[c.group],
-                              label=f"{c.group}: policy alone" if alone else label)  # fmt: skip
-            ax.fill_between(c.env_steps, c.mean - c.std, c.mean + c.std,
-                            color=line.get_color(), alpha=0.15)  # fmt: skip
+            (line,) = ax.plot(
+                c.env_steps,
+                c.mean,
+                ls="--" if alone else "-",
+                marker="o",
+                ms=3,
+                color=colours[c.group],
+                label=f"{c.group}: policy alone" if alone else label,
+            )
+            ax.fill_between(
+                c.env_steps, c.mean - c.std, c.mean + c.std, color=line.get_color(), alpha=0.15
+            )
         for ax, metric in zip(axes, PANELS, strict=True):
             ax.set_xlabel("env steps")
             ax.set_ylabel(METRICS[metric])
@@ -234,18 +251,24 @@ def summary_lines(curves: list[SafetyCurve]) -> list[str]:
         parts = []
         if "violations" in by_metric:
             v = by_metric["violations"]
-            parts.append(f"{v.mean[-1]:.1f} +- {v.std[-1]:.1f} unsafe training episodes by "
-                         f"{v.env_steps[-1]} env steps")  # fmt: skip
+            parts.append(
+                f"{v.mean[-1]:.1f} +- {v.std[-1]:.1f} unsafe training episodes by "
+                f"{v.env_steps[-1]} env steps"
+            )
             if ratios.get(key, float("inf")) != float("inf"):
                 parts.append(f"{ratios[key]:.3g} training successes per unsafe episode")
-        for metric, what in (("success_rate", "test success"),
-                             ("success_rate_unsupervised", "policy alone")):  # fmt: skip
+        for metric, what in (
+            ("success_rate", "test success"),
+            ("success_rate_unsupervised", "policy alone"),
+        ):
             if metric in by_metric:
                 s = by_metric[metric]
                 parts.append(f"{what} {s.mean[-1]:.2f} +- {s.std[-1]:.2f}")
         any_curve = next(iter(by_metric.values()))
-        lines.append(f"{any_curve.task} {any_curve.group}: {len(any_curve.seeds)} seed(s), "
-                     + ", ".join(parts))  # fmt: skip
+        lines.append(
+            f"{any_curve.task} {any_curve.group}: {len(any_curve.seeds)} seed(s), "
+            + ", ".join(parts)
+        )
     for (task, method, supervised), on in ratios.items():
         off = ratios.get((task, method, False))
         if not supervised or off is None or off == float("inf"):

@@ -15,7 +15,7 @@ import importlib
 import inspect
 import os
 import sys
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -70,6 +70,9 @@ class Guide:
     name: str
     fn: GuideFn
     proficiency: Proficiency = Proficiency()
+    path: str | None = None
+    """The import path it was loaded from (``package.module:name``); None for a task's
+    built-in guide, which its task id names, and for one built in code."""
 
     def act(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
         action = np.asarray(self.fn(obs, goal), np.float32)
@@ -128,7 +131,7 @@ def resolve_guide(
     """The guide named by ``spec`` (an import path), or the task's built-in one."""
     proficiency = proficiency or Proficiency()
     if spec:
-        return Guide(spec, load_by_path(spec), proficiency)
+        return Guide(spec, load_by_path(spec), proficiency, path=spec)
     entry = task_family(env_id)
     if entry is None or entry.guide is None:
         known = ", ".join(t.family for t in task_families() if t.guide is not None)
@@ -138,6 +141,44 @@ def resolve_guide(
         )
     name = entry.family if entry.guide_version == 1 else f"{entry.family} v{entry.guide_version}"
     return Guide(name, entry.guide, proficiency)
+
+
+def identity(guide: Guide) -> dict[str, Any]:
+    """What a fit on a guide's rollouts depends on, for cache keys: its name and
+    proficiency, and for a guide named by import path the hash of its module's source, so
+    that a mended guide is fitted anew (a built-in guide's name carries its version)."""
+    out: dict[str, Any] = {"guide": guide.name, "proficiency": asdict(guide.proficiency)}
+    if guide.path is not None:
+        out["source"] = source_fingerprint(guide)
+    return out
+
+
+def import_path(guide: Guide, env_id: str) -> str | None:
+    """How a simulator worker names ``guide`` to import it again: its import path, or None
+    for the task's built-in guide (which the worker finds from the task id). GuideError,
+    in one line, for a guide no import can find (a lambda, a closure, a function of
+    ``__main__``): a worker in another process could not rebuild it."""
+    if guide.path is not None:
+        return guide.path
+    entry = task_family(env_id)
+    if entry is not None and entry.guide is not None and guide.fn is entry.guide:
+        return None
+    fn: Any = inspect.unwrap(guide.fn)
+    module, qualname = getattr(fn, "__module__", None), getattr(fn, "__qualname__", "")
+    if module and module != "__main__" and "<" not in qualname:
+        path = f"{module}:{qualname}"
+        try:
+            if load_by_path(path) == guide.fn:
+                return path
+        except GuideError:
+            pass
+    where = f"{module}.{qualname}" if module else repr(guide.fn)
+    raise GuideError(
+        f"guide {guide.name} ({where}) cannot be sent to simulator workers: they import a "
+        "guide by its path, and a lambda, a closure or a function of a script has none; "
+        "define it at the top level of an importable module and name it as "
+        "package.module:name"
+    )
 
 
 def source_fingerprint(guide: Guide) -> str | None:

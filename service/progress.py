@@ -223,8 +223,13 @@ class PhaseFile:
         now = self._clock()
         if phase != self._phase:
             self._phase, self._started_at = phase, now
-        record = {"phase": phase, "done": done, "total": total,
-                  "started_at": self._started_at, "updated_at": now}  # fmt: skip
+        record = {
+            "phase": phase,
+            "done": done,
+            "total": total,
+            "started_at": self._started_at,
+            "updated_at": now,
+        }
         tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
         # A full disk must not end the training it reports on.
         with contextlib.suppress(OSError):

@@ -257,9 +257,13 @@ class JobRunner:
         out: list[dict[str, Any]] = []
         for c in children:
             out.append(
-                {"kind": "job-process", "job_id": c.job_id, "pid": c.proc.pid,
-                 "started_at": c.started_at}
-            )  # fmt: skip
+                {
+                    "kind": "job-process",
+                    "job_id": c.job_id,
+                    "pid": c.proc.pid,
+                    "started_at": c.started_at,
+                }
+            )
             simulators = self.processes.simulators(c)
             out += [{"kind": "simulator", "job_id": c.job_id, **w} for w in simulators]
         return out

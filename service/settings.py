@@ -156,11 +156,13 @@ class ServiceSettings(BaseModel):
         except ValidationError as exc:
             bad = "; ".join(
                 ": ".join(
-                    [*([".".join(str(p) for p in e["loc"])] if e["loc"] else []),
-                     e["msg"].removeprefix("Value error, ")]
+                    [
+                        *([".".join(str(p) for p in e["loc"])] if e["loc"] else []),
+                        e["msg"].removeprefix("Value error, "),
+                    ]
                 )
                 for e in exc.errors()
-            )  # fmt: skip
+            )
             raise ConfigError(f"service settings: {bad}") from None
 
 

@@ -210,8 +210,9 @@ def one_step_reach(
     best = 0.0
     for x0_e in sample_in_level_set(p, level, starts, rng):
         x0 = np.concatenate([x0_e, rng.uniform(-1.0, 1.0, m)])
-        sol = solver(x0=x0, lbx=[-np.inf] * n + [-1.0] * m, ubx=[np.inf] * n + [1.0] * m,
-                     lbg=0.0, ubg=1.0)  # fmt: skip
+        sol = solver(
+            x0=x0, lbx=[-np.inf] * n + [-1.0] * m, ubx=[np.inf] * n + [1.0] * m, lbg=0.0, ubg=1.0
+        )
         x = np.array(sol["x"]).ravel()
         if float(x[:n] @ p @ x[:n]) <= level * (1 + 1e-6):
             best = max(best, float(-sol["f"]) * level)

@@ -111,8 +111,7 @@ def first_unsafe_step(
                 return k, k
             if step.terminated or step.truncated or k == horizon + 1:
                 return 0, k
-            action = np.asarray(guide.act(step.obs[None], step.desired_goal[None])[0],
-                                np.float32)  # fmt: skip
+            action = np.asarray(guide.act(step.obs[None], step.desired_goal[None])[0], np.float32)
         return 0, 0  # horizon + 1 >= 1 steps always return above
     finally:
         state.restore()
@@ -160,8 +159,10 @@ class SimulatorEstimate:
         """The lookahead step on which ``action``, then the guide, first goes unsafe; 0:
         never within the horizon."""
         if self.task is None or self.state is None:
-            raise RuntimeError("the simulator estimate judges inside an episode only "
-                               "(agent.rollout.run_episode hands it the environment)")  # fmt: skip
+            raise RuntimeError(
+                "the simulator estimate judges inside an episode only "
+                "(agent.rollout.run_episode hands it the environment)"
+            )
         k, steps = first_unsafe_step(self.task, self.state, self.guide, action, self.horizon)
         self.lookahead_steps += steps
         return k
@@ -170,8 +171,9 @@ class SimulatorEstimate:
         """The margin of ``action`` from the environment's current state (``obs`` and
         ``goal`` are its observation: a batch of one)."""
         if len(action) != 1:
-            raise ValueError(f"the simulator estimate judges one action at a time, not "
-                             f"{len(action)}")  # fmt: skip
+            raise ValueError(
+                f"the simulator estimate judges one action at a time, not {len(action)}"
+            )
         k = self.first_unsafe(np.asarray(action[0], np.float32))
         return np.array([margin_of(k, self.horizon)])
 
@@ -181,8 +183,13 @@ class SimulatorEstimate:
 
     def __getstate__(self) -> dict[str, Any]:
         # A copy in another process (the overlapped collector) is handed its own env.
-        return {"guide": self.guide, "horizon": self.horizon, "task": None, "state": None,
-                "lookahead_steps": 0}  # fmt: skip
+        return {
+            "guide": self.guide,
+            "horizon": self.horizon,
+            "task": None,
+            "state": None,
+            "lookahead_steps": 0,
+        }
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)

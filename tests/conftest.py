@@ -21,6 +21,7 @@ SMALL_RISK_FIT: dict[str, Any] = {
     "supervisor.risk_hidden": [32, 32],
     "supervisor.risk_batch_size": 64,
     "supervisor.risk_online_steps": 20,
+    "supervisor.risk_min_unsafe": 1,
 }
 """A supervised run's risk critic fitted small: for tests of the loop around it, not of its
 quality (``tiny_config(**SMALL_RISK_FIT)``)."""

@@ -12,7 +12,7 @@ import sys
 import supervisor.estimators  # noqa: F401  (the built-in estimators' settings: a config needs them)
 from agent.training import TrainingDiverged
 from clients.cli import eval as policy_eval
-from clients.cli import experiment, export, guide, jobs, plot, remote, roa, serve, train
+from clients.cli import experiment, export, guide, jobs, plot, remote, report, roa, serve, train
 from clients.cli.errors import USER_ERRORS, failure_of
 from clients.client import ServiceError
 
@@ -21,7 +21,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="shepherd", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     # Each group adds its commands, in the order `shepherd --help` lists them.
-    for group in (train, remote, guide, roa, experiment, serve, jobs, plot, export, policy_eval):
+    groups = (train, remote, guide, roa, experiment, report, serve, jobs, plot, export, policy_eval)
+    for group in groups:
         group.add_commands(sub)
     return parser
 

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from agent.config import ConfigError
-from clients.cli.export import LoadedPolicy, load_source, snapshot_of
+from clients.cli.export import LoadedPolicy, actor_of, load_source
 
 if TYPE_CHECKING:
     from agent.episode import Episode
@@ -100,7 +100,7 @@ def test_set_episodes(
 
     # The run seed and exploration only shape training episodes, never the test pairs.
     collector = LocalCollector(task, 0, ExplorationConfig(), count, supervisor, True)
-    return collector.evaluate(snapshot_of(loaded.policy))
+    return collector.evaluate(actor_of(loaded))
 
 
 def evaluate(
@@ -152,7 +152,7 @@ def render(loaded: LoadedPolicy, out: Path, pair: int, supervisor: bool | None, 
         seed = fixed_test_seeds(pair + 1)[pair]
         e = run_episode(
             filmed,
-            snapshot_of(loaded.policy),
+            actor_of(loaded),
             episode_id=-1 - pair,
             reset_seed=seed,
             supervisor=guard,

@@ -194,8 +194,10 @@ def cmd_worker_token(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise ConfigError(f"cannot write -o '{args.output}': {exc.strerror}") from None
     connect = answer["connect"][0] if answer["connect"] else "tcp/SERVICE_HOST:PORT"
-    print(f"wrote {out}; on a worker machine: shepherd worker --connect {connect} "
-          f"--token-file {out.name}  (0.0.0.0: the service's host)")  # fmt: skip
+    print(
+        f"wrote {out}; on a worker machine: shepherd worker --connect {connect} "
+        f"--token-file {out.name}  (0.0.0.0: the service's host)"
+    )
     return 0
 
 

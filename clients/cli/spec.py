@@ -91,8 +91,9 @@ def add_spec_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--supervisor",
         choices=("on", "off"),
-        help="the guide takes over near the edge of its estimated region of attraction "
-        "(tasks with a model: CartPoleGoal-v0)",
+        help="the guide (--guide's, else the task's built-in; another: --set "
+        "supervisor.guide=pkg.mod:name) takes over near the edge of its estimated region of "
+        "attraction",
     )
     parser.add_argument(
         "--config",

@@ -16,7 +16,7 @@ from typing import Any
 
 from agent.config import ExplorationConfig
 from agent.episode import Episode
-from agent.policy import PolicySnapshot
+from agent.policy import PolicySnapshot, VersionedActor
 from agent.rollout import episode_seeds, run_episode
 from agent.training import CollectorError
 from controllers.protocols import Supervisor
@@ -75,7 +75,8 @@ class LocalCollector:
             steps += len(episode)
         return episodes
 
-    def evaluate(self, policy: PolicySnapshot, unsupervised: bool = False) -> list[Episode]:
+    def evaluate(self, policy: VersionedActor, unsupervised: bool = False) -> list[Episode]:
+        # Any actor with a version: ``shepherd eval`` runs an exported ONNX policy here too.
         supervisor = None if unsupervised else self.eval_supervisor
         return [
             run_episode(

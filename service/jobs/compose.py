@@ -17,18 +17,18 @@ import torch
 
 from agent.config import ConfigError, TrainConfig
 from agent.episode import Episode
-from agent.guidance import filter_of
 from agent.guide_q import GuideQ
 from agent.progress import ProgressFn, no_progress
 from agent.run_dir import RunDirectory, RunDirError
 from agent.training import LearnsOnline, Progress, Trainer, use_threads
-from controllers.guides import Guide, Proficiency, resolve_guide
+from controllers.guides import Guide, import_path
 from controllers.protocols import TaskShape
 from controllers.tasks import GymTask
 from service.jobs.collection import LocalCollector, ProcessCollector
 from service.jobs.guide_check import check_guides
 from service.jobs.guide_q_store import load_or_fit
 from service.jobs.roa_store import JobFitContext
+from service.jobs.run_guides import RunGuides, run_guides
 from service.transport.checks import EpisodeDims
 from service.transport.collector import WorkerOptions, ZenohCollector
 from service.transport.supervisor_spec import spec_of
@@ -66,8 +66,11 @@ def resolve_resume(stored: TrainConfig, requested: dict[str, Any]) -> TrainConfi
         f"{key}={after[key]!r} (the run has {before[key]!r})"
         for key in after
         # A setting only one side has is another estimator's: the estimator differs too.
-        # td3_update changes how a step is computed, not what is learned: either resumes.
-        if key not in ("steps", "td3_update") and key in before and after[key] != before[key]
+        # td3_update changes how a step is computed, not what is learned: either resumes;
+        # tensorboard only whether the rows are mirrored as event files.
+        if key not in ("steps", "td3_update", "tensorboard")
+        and key in before
+        and after[key] != before[key]
     ]
     if mismatches:
         raise ResumeMismatchError("resume disagrees with the stored run: " + ", ".join(mismatches))
@@ -103,12 +106,19 @@ class SupervisorParts:
 
 
 def supervisor_for(
-    run_path: Path | None, cfg: TrainConfig, task: GymTask, shape: TaskShape, on_phase: ProgressFn
+    run_path: Path | None,
+    cfg: TrainConfig,
+    task: GymTask,
+    shape: TaskShape,
+    on_phase: ProgressFn,
+    fallback: Guide | None = None,
 ) -> SupervisorParts:
-    """The run's supervisor: the task's built-in guide, undegraded (the one the estimate
-    is of), behind the run's own copy of the estimate or one from the cache."""
+    """The run's supervisor: its fallback guide (``RunGuides.fallback``: the run's own, or
+    the task's built-in; resolved from ``cfg`` where not given), undegraded, behind the
+    run's own copy of an estimate of that guide or one from the cache."""
     sc = cfg.supervisor
-    guide = resolve_guide(cfg.task)
+    guide = run_guides(cfg).fallback if fallback is None else fallback
+    assert guide is not None  # the supervisor is on
     kind = estimator_kind(sc.estimator)
     fitted = kind.load_or_fit(JobFitContext(cfg, task, shape, guide, on_phase), sc, run_path)
     takeover = fitted.default_takeover_margin if sc.takeover_margin is None else sc.takeover_margin
@@ -212,6 +222,7 @@ def start_run(
     on_progress: Callable[[Progress], None] | None = None,
     workers: WorkerOptions | None = None,
     on_phase: ProgressFn = no_progress,
+    guides: RunGuides | None = None,
 ) -> tuple[Trainer, bool]:
     """Build the trainer of a new or resumed run. Nothing is written before every check
     has passed, so a bad request leaves an existing run directory as it was. The fits
@@ -220,8 +231,13 @@ def start_run(
     With ``workers``, episodes are collected by simulator workers over Zenoh (local
     processes, remote machines, or both); the results are those of local collection.
 
+    ``guides`` gives the run's guides as objects, for a program that builds them in code
+    (in this process; simulator workers need a fallback they can import, and a resume
+    rebuilds the guides the config names); by default they are those the config names.
+
     The run is held (``RunDirectory.hold``) from the moment it is opened or created until
     the trainer is closed, so a second trainer on the same directory is refused."""
+    given = guides
     with contextlib.ExitStack() as on_failure:  # undone unless the trainer is built
         if resume:
             run = RunDirectory.open(run_dir)
@@ -235,21 +251,22 @@ def start_run(
         use_threads(cfg.torch_threads)  # the fits below run on the run's own thread count too
         task = GymTask(cfg.task)
         info = task.info()
-        guide = None
-        if filter_of(cfg.method).needs_guide:
-            g = cfg.guidance
-            guide = resolve_guide(
-                cfg.task, g.guide, Proficiency(g.gain_scale, g.noise_std, g.random_prob)
-            )
-        if cfg.supervisor.enabled:
-            precheck(cfg.supervisor.estimator, cfg.task)  # before anything is run or fitted
+        # The run's guides, once: everything below is handed these, never the task id.
+        guides = run_guides(cfg) if given is None else given
+        guide = guides.imitated
+        if guides.fallback is not None:
+            # Before anything is run or fitted: a task or fallback the estimator cannot serve.
+            precheck(cfg.supervisor.estimator, cfg.task, guides.fallback)
+            if workers is not None:  # workers import the fallback by its path
+                import_path(guides.fallback, cfg.task)
         if not resume:  # each guide alone on the test set, once; refuses an unsafe one
-            check_guides(cfg, task, guide, on_phase=on_phase)
+            check_guides(cfg, task, guides, on_phase=on_phase)
         parts = None
-        if cfg.supervisor.enabled:
+        if guides.fallback is not None:
             # Built before the run directory is written: margins that contradict the
             # estimate fail here.
-            parts = supervisor_for(run.path if resume else None, cfg, task, info.shape, on_phase)
+            run_path = run.path if resume else None
+            parts = supervisor_for(run_path, cfg, task, info.shape, on_phase, guides.fallback)
         if not resume:
             run = RunDirectory.create(run_dir, cfg)
             run.hold()

@@ -23,11 +23,12 @@ from typing import Literal
 
 from agent.config import TrainConfig
 from agent.progress import JUDGING_GUIDE, ProgressFn, no_progress
-from controllers.guides import Guide, GuideError, resolve_guide, source_fingerprint
-from controllers.registry import task_family, unsafe_predicates
+from controllers.guides import Guide, GuideError, source_fingerprint
+from controllers.registry import unsafe_predicates
 from controllers.tasks import GymTask
 from service.jobs.guide_eval import GuideReport, evaluate_guide
 from service.jobs.guide_q_store import cache_dir as guide_q_cache_dir
+from service.jobs.run_guides import RunGuides
 from supervisor.estimators.store import Folder
 
 ALLOW_UNSAFE_SETTING = "guidance.allow_unsafe_guide"
@@ -130,15 +131,10 @@ def load_or_measure(
     return report, "miss"
 
 
-def guides_of(cfg: TrainConfig, imitated: Guide | None) -> list[tuple[Role, Guide]]:
+def guides_of(guides: RunGuides) -> list[tuple[Role, Guide]]:
     """The guides a run uses, by role: the one its method imitates, and the one its
-    supervisor falls back to (the task's built-in guide; the run's own on a task with
-    none). One guide in both roles is measured once."""
-    fallback = None
-    if cfg.supervisor.enabled:
-        entry = task_family(cfg.task)
-        has_builtin = entry is not None and entry.guide is not None
-        fallback = resolve_guide(cfg.task) if has_builtin or imitated is None else imitated
+    supervisor falls back to. One guide in both roles is measured once."""
+    imitated, fallback = guides.imitated, guides.fallback
     if imitated is not None and fallback is not None and imitated == fallback:
         return [("imitated and fallback", imitated)]
     roles: list[tuple[Role, Guide | None]] = [("imitated", imitated), ("fallback", fallback)]
@@ -148,7 +144,7 @@ def guides_of(cfg: TrainConfig, imitated: Guide | None) -> list[tuple[Role, Guid
 def check_guides(
     cfg: TrainConfig,
     task: GymTask,
-    imitated: Guide | None,
+    guides: RunGuides,
     *,
     allow_unsafe: bool | None = None,
     say: Callable[[str], None] = print,
@@ -161,7 +157,7 @@ def check_guides(
         # Read by name: a config from before the setting existed has none (False).
         allow_unsafe = cfg.guidance.allow_unsafe_guide
     checks = []
-    for role, guide in guides_of(cfg, imitated):
+    for role, guide in guides_of(guides):
         episodes, gamma = cfg.schedule.test_set_size, cfg.td3.gamma
         report, cache = load_or_measure(task, guide, episodes, gamma, on_phase)
         check = GuideCheck(role, report, cache)

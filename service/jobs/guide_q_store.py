@@ -23,7 +23,7 @@ from agent.config import ExplorationConfig, TrainConfig
 from agent.guide_q import GuideQ, GuideQQuality, fit_guide_q, guide_q_quality, value_horizon
 from agent.progress import GUIDE_ROLLOUTS, MEASURING_QG, ProgressFn, no_progress
 from agent.rollout import episode_seeds, run_episode
-from controllers.guides import Guide, source_fingerprint
+from controllers.guides import Guide, identity
 from controllers.protocols import TaskShape
 from controllers.tasks import GymTask, fixed_test_seeds
 
@@ -57,10 +57,12 @@ class GuideQReport:
         seconds = self.gather_seconds + self.fit_seconds + (self.quality_seconds or 0.0)
         over = f" over {self.v0_horizon} steps" if self.v0_horizon else ""
         q = self.quality
-        return (f"Q^G ({self.cache}): fitted on {self.env_steps} guide env steps in "
-                f"{seconds:.0f} s (not counted in the run's env steps); V^G(s0) error "
-                f"{q.mean_error:+.2f}, correlation {q.correlation:.2f} with the "
-                f"guide's discounted returns{over}")  # fmt: skip
+        return (
+            f"Q^G ({self.cache}): fitted on {self.env_steps} guide env steps in "
+            f"{seconds:.0f} s (not counted in the run's env steps); V^G(s0) error "
+            f"{q.mean_error:+.2f}, correlation {q.correlation:.2f} with the "
+            f"guide's discounted returns{over}"
+        )
 
     def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = {
@@ -109,8 +111,7 @@ def cache_key(cfg: TrainConfig, guide: Guide) -> str:
     g = cfg.guidance
     depends_on = {
         "task": cfg.task,
-        "guide": guide.name,
-        "proficiency": asdict(guide.proficiency),
+        **identity(guide),
         "seed": cfg.seed,
         "collect_steps": g.qg_collect_steps,
         "gradient_steps": g.qg_gradient_steps,
@@ -119,10 +120,6 @@ def cache_key(cfg: TrainConfig, guide: Guide) -> str:
         "replay": cfg.replay.model_dump(mode="json"),
         "version": 1,
     }
-    if cfg.guidance.guide is not None:
-        # A user's guide is named by its import path only: a mended one is fitted anew.
-        # (A built-in guide's name carries its version.)
-        depends_on["source"] = source_fingerprint(guide)
     return hashlib.sha256(json.dumps(depends_on, sort_keys=True).encode()).hexdigest()[:20]
 
 
@@ -134,8 +131,9 @@ def _gather(task: GymTask, guide: Guide, cfg: TrainConfig, on_progress: Progress
     on_progress(GUIDE_ROLLOUTS, 0, g.qg_collect_steps)
     while steps < g.qg_collect_steps:
         reset_seed, rng = episode_seeds(cfg.seed + QG_SEED_OFFSET, len(episodes))
-        e = run_episode(task, guide, episode_id=len(episodes), reset_seed=reset_seed,
-                        exploration=noise, rng=rng)  # fmt: skip
+        e = run_episode(
+            task, guide, episode_id=len(episodes), reset_seed=reset_seed, exploration=noise, rng=rng
+        )
         episodes.append(e)
         steps += len(e)
         # The last episode may run past the target: the bar stops at its end.

@@ -63,16 +63,25 @@ def check_runnable(
         _known_task(cfg.task)
     except UnknownTaskError as exc:
         raise Problem(422, f"task: {exc}") from None
+    g = cfg.guidance
+    # The imitated guide and the fallback pass the same allow-list: both are imported here.
+    guides: list[tuple[str, str | None, Proficiency]] = []
     if filter_of(cfg.method).needs_guide:
-        g = cfg.guidance
-        if g.guide and not guide_module_allowed(g.guide, guide_modules):
+        guides.append(
+            ("guidance.guide", g.guide, Proficiency(g.gain_scale, g.noise_std, g.random_prob))
+        )
+    if cfg.supervisor.enabled:
+        setting = "supervisor.guide" if cfg.supervisor.guide else "guidance.guide"
+        guides.append((setting, cfg.fallback_guide, Proficiency()))
+    for setting, path, proficiency in guides:
+        if path and not guide_module_allowed(path, guide_modules):
             allowed = ", ".join(guide_modules) or "none"
             raise Problem(
                 422,
-                f"guidance.guide: '{g.guide}' is not in a module this service imports guides "
+                f"{setting}: '{path}' is not in a module this service imports guides "
                 f"from (allowed: {allowed}; start it with shepherd serve --guide-module PACKAGE)",
             )
         try:
-            resolve_guide(cfg.task, g.guide, Proficiency(g.gain_scale, g.noise_std, g.random_prob))
+            resolve_guide(cfg.task, path, proficiency)
         except GuideError as exc:
-            raise Problem(422, f"guidance.guide: {exc}") from None
+            raise Problem(422, f"{setting}: {exc}") from None

@@ -6,11 +6,12 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, computed_field
 
 # The estimators register their settings, which a job spec's supervisor section names.
 import supervisor.estimators  # noqa: F401
 from agent.config import TrainConfig
+from agent.guidance import filter_of
 from service.progress import Progress
 from service.settings import MAX_LOCAL_WORKERS
 
@@ -37,6 +38,28 @@ class JobCreate(TrainConfig):
         return TrainConfig.model_validate(self.model_dump(exclude={"workers"}))
 
 
+BUILT_IN = "built-in"
+"""How a job's guides name the task's built-in guide."""
+
+
+class JobGuides(BaseModel):
+    """Which controller a job imitates and which takes over, as its spec names them."""
+
+    imitated: str | None
+    """The guide its method imitates (an import path, or 'built-in'); None: it imitates none."""
+    fallback: str | None
+    """The guide its supervisor hands control to (the same, or supervisor.guide); None:
+    unsupervised."""
+
+    @classmethod
+    def of(cls, spec: TrainConfig) -> JobGuides:
+        imitated = None
+        if filter_of(spec.method).needs_guide:
+            imitated = spec.guidance.guide or BUILT_IN
+        fallback = (spec.fallback_guide or BUILT_IN) if spec.supervisor.enabled else None
+        return cls(imitated=imitated, fallback=fallback)
+
+
 class JobPublic(BaseModel):
     id: str
     status: Status
@@ -52,6 +75,12 @@ class JobPublic(BaseModel):
     progress: Progress
     has_checkpoint: bool = False
     """Whether its run has a checkpoint yet: its plot of the RoA and its video need one."""
+
+    @computed_field  # type: ignore[prop-decorator]
+    @property
+    def guides(self) -> JobGuides:
+        """The guide it imitates and the one that takes over."""
+        return JobGuides.of(self.spec)
 
 
 class JobPage(BaseModel):

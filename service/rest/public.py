@@ -61,8 +61,11 @@ class JobViews:
             run_dir = run_dir_of(self.data_dir, job_id)
             phase = progress_file_of(self.data_dir, job_id)
             files = self._paths[job_id] = (
-                run_dir / "metrics.jsonl", status_path(run_dir), phase, run_dir / "checkpoint.pt"
-            )  # fmt: skip
+                run_dir / "metrics.jsonl",
+                status_path(run_dir),
+                phase,
+                run_dir / "checkpoint.pt",
+            )
         return files
 
     def _key(self, job: Job) -> tuple[Any, ...]:
@@ -73,10 +76,18 @@ class JobViews:
             self.runner.live_workers(job.id) if job.workers == 0 else _file_key(workers_status)
         )
         return (
-            job.status, job.reason, job.pid, job.attempts, job.started_at, job.finished_at,
-            job.workers, _file_key(metrics), workers, _file_key(phase),
+            job.status,
+            job.reason,
+            job.pid,
+            job.attempts,
+            job.started_at,
+            job.finished_at,
+            job.workers,
+            _file_key(metrics),
+            workers,
+            _file_key(phase),
             checkpoint.exists(),
-        )  # fmt: skip
+        )
 
     def _spec(self, job: Job) -> TrainConfig:
         key = (job.id, job.created_at)

@@ -48,9 +48,21 @@ MAGIC = b"SHPD"
 _PREFIX = struct.Struct("<4sH32sI")
 MAX_HEADER_BYTES = 1 << 20
 ALLOWED_DTYPES = frozenset(
-    {"bool", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "uint64",
-     "float16", "float32", "float64"}
-)  # fmt: skip
+    {
+        "bool",
+        "int8",
+        "int16",
+        "int32",
+        "int64",
+        "uint8",
+        "uint16",
+        "uint32",
+        "uint64",
+        "float16",
+        "float32",
+        "float64",
+    }
+)
 """Plain numeric dtypes only: an object dtype in a frame could not be read without pickle."""
 
 

@@ -53,9 +53,19 @@ class WorkerPool:
         """Start one worker; its id is new to the job."""
         worker_id = f"local{self._spawned}-{os.getpid()}"
         self._spawned += 1
-        command = [sys.executable, "-m", "clients.worker", "--token-file", str(self.token_file),
-                   "--worker-id", worker_id, "--lease", str(self.lease_s),
-                   "--parent-pid", str(os.getpid())]  # fmt: skip
+        command = [
+            sys.executable,
+            "-m",
+            "clients.worker",
+            "--token-file",
+            str(self.token_file),
+            "--worker-id",
+            worker_id,
+            "--lease",
+            str(self.lease_s),
+            "--parent-pid",
+            str(os.getpid()),
+        ]
         for endpoint in self.endpoints:
             command += ["--connect", loopback(endpoint)]
         env = dict(os.environ)
@@ -99,8 +109,9 @@ class WorkerPool:
         if self.respawns_left <= 0:
             return
         self.respawns_left -= 1
-        log.warning("worker %s exited (code %s); starting %s in its place",
-                    worker_id, code, self.spawn())  # fmt: skip
+        log.warning(
+            "worker %s exited (code %s); starting %s in its place", worker_id, code, self.spawn()
+        )
 
     def kill(self, worker_id: str) -> None:
         """Kill a running worker (a banned one); ``reap`` then sees it end."""

@@ -18,7 +18,7 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from agent.progress import ROA_FIT
-from controllers.guides import Guide
+from controllers.guides import Guide, identity
 from supervisor.classifier_estimate import (
     ClassifierEstimate,
     ClassifierSettings,
@@ -147,8 +147,7 @@ def classifier_settings(cfg: ClassifierSupervisorConfig) -> ClassifierSettings:
 def classifier_key(ctx: FitContext, sc: ClassifierSupervisorConfig) -> str:
     depends_on = {
         "task": ctx.env_id,
-        "guide": ctx.guide.name,
-        "proficiency": asdict(ctx.guide.proficiency),
+        **identity(ctx.guide),
         "seed": ctx.seed,
         "precision": sc.value_precision,
         "episodes": sc.classifier_episodes,

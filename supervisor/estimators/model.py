@@ -31,7 +31,7 @@ from supervisor.estimators.registry import (
 )
 from supervisor.estimators.store import Fit, Folder
 from supervisor.estimators.wire import finite, number
-from supervisor.lyapunov import LyapunovSettings, estimate_level_set
+from supervisor.lyapunov import EstimateError, LyapunovSettings, estimate_level_set
 from supervisor.predicted import PredictedLevelSet, measure_predicted
 
 MAX_LOOKAHEAD = 1000
@@ -174,6 +174,19 @@ class ModelKind:
         from supervisor.models import model_problem
 
         model_problem(env_id)
+
+    def check_fallback(self, env_id: str, guide: Guide) -> None:
+        """The level set is certified for the closed loop of the task's model under its
+        built-in guide, stated symbolically: another controller has no such statement, so
+        its estimate is one of the data-driven ones."""
+        from controllers.guides import resolve_guide
+
+        if guide.fn is not resolve_guide(env_id).fn or not guide.proficiency.is_perfect:
+            raise EstimateError(
+                f"supervisor.estimator 'model' certifies {env_id}'s built-in guide, whose "
+                f"closed loop its model states, not guide {guide.name}; supervise your own "
+                "guide with supervisor.estimator=risk, value, classifier or simulator"
+            )
 
     def load_or_fit(
         self, ctx: FitContext, settings: ModelSupervisorConfig, run_dir: Path | None

@@ -52,7 +52,10 @@ def labels_key(env_id: str) -> dict[str, Any]:
     return {"unsafe_predicates": names} if names else {}
 
 
-SHARED_WIRE_FIELDS = frozenset({"estimator", "takeover_margin", "release_margin", "judge_action"})
+SHARED_WIRE_FIELDS = frozenset(
+    {"estimator", "takeover_margin", "release_margin", "judge_action", "guide", "guide_proficiency"}
+)
+"""The header fields of every supervisor spec (``service.transport.supervisor_spec``)."""
 
 
 class RoAReport(Protocol):
@@ -225,13 +228,18 @@ def estimator_kind(name: str) -> EstimatorKind[Any]:
     return ESTIMATORS[name]
 
 
-def precheck(name: str, env_id: str) -> None:
-    """An estimator's cheap checks of a task, before a run judges its guides or fits
-    anything (a kind may define ``check_task(env_id)``; most need none): a task the
-    estimator cannot serve fails in one line at once."""
-    check = getattr(estimator_kind(name), "check_task", None)
+def precheck(name: str, env_id: str, fallback: Guide | None = None) -> None:
+    """An estimator's cheap checks of a task and of the guide that falls back, before a
+    run judges its guides or fits anything (a kind may define ``check_task(env_id)`` and
+    ``check_fallback(env_id, guide)``; most need neither): a task or a guide the estimator
+    cannot serve fails in one line at once."""
+    kind = estimator_kind(name)
+    check = getattr(kind, "check_task", None)
     if check is not None:
         check(env_id)
+    check_guide = getattr(kind, "check_fallback", None)
+    if check_guide is not None and fallback is not None:
+        check_guide(env_id, fallback)
 
 
 def roa_report(record: dict[str, Any]) -> RoAReport:

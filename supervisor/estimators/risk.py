@@ -23,7 +23,7 @@ from pydantic import Field, model_validator
 
 from agent.progress import FITTING_RISK, RISK_HELD_OUT, RISK_ROLLOUTS, ProgressFn
 from agent.supervisor_config import SupervisorConfig
-from controllers.guides import Guide
+from controllers.guides import Guide, identity
 from supervisor.estimate import RoAEstimate
 from supervisor.estimators.registry import (
     ESTIMATE_VERSION,
@@ -108,6 +108,13 @@ class RiskSupervisorConfig(SupervisorConfig):
         "108, against 167 unsupervised: with a safe guide the rollouts' violations are few, "
         "and the F-score's eps lets most of the learner's through.",
     )
+    risk_min_unsafe: int = Field(
+        10,
+        ge=0,
+        description="'risk': the fewest unsafe perturbed rollouts the first fit may learn "
+        "from; with fewer the critic ranks no action above another (a task's fit that saw 6 "
+        "of 200 flagged most of what it judged), and the run is refused, naming what to raise.",
+    )
     risk_online_steps: int = Field(
         100,
         ge=0,
@@ -177,14 +184,14 @@ class RiskReport:
 
 
 def risk_key(ctx: FitContext, sc: RiskSupervisorConfig) -> str:
-    online_only = ("risk_online_steps", "risk_buffer")
+    # What does not change the first fit: the online updates, and the refusal's threshold.
+    online_only = ("risk_online_steps", "risk_buffer", "risk_min_unsafe")
     fit_settings = {
         k: v for k, v in sc.model_dump().items() if k.startswith("risk_") and k not in online_only
     }
     depends_on = {
         "task": ctx.env_id,
-        "guide": ctx.guide.name,
-        "proficiency": asdict(ctx.guide.proficiency),
+        **identity(ctx.guide),
         "seed": ctx.seed,
         "settings": fit_settings,
         "version": ESTIMATE_VERSION,
@@ -223,6 +230,15 @@ def fit_and_choose(
         env, ctx.guide, ctx.seed, sc.risk_eval_episodes, plan, bar.update
     )
     gathered = time.perf_counter()
+    unsafe = sum(e.violated for e in episodes)
+    if unsafe < sc.risk_min_unsafe:
+        raise EstimateError(
+            f"risk critic for {ctx.env_id}: the guide's perturbed rollouts found {unsafe} unsafe "
+            f"of {len(episodes)}, too few to rank actions by (supervisor.risk_min_unsafe: "
+            f"{sc.risk_min_unsafe}); "
+            f"perturb more: raise supervisor.risk_collect_steps (now {sc.risk_collect_steps}), "
+            f"risk_perturb_steps ({sc.risk_perturb_steps}) or risk_noise_std ({sc.risk_noise_std})"
+        )
     data = Transitions.of_episodes(episodes)
     bar = _Counted(ctx.progress, FITTING_RISK, sc.risk_gradient_steps)
     learner, losses = fit_risk(
@@ -239,7 +255,7 @@ def fit_and_choose(
         threshold=threshold,
         fit_episodes=len(episodes),
         fit_steps=len(data),
-        fit_unsafe_episodes=sum(e.violated for e in episodes),
+        fit_unsafe_episodes=unsafe,
         fit_cost_steps=int(data.cost.sum()),
         gradient_steps=sc.risk_gradient_steps,
         fit_loss=losses[-1] if losses else 0.0,
@@ -328,7 +344,7 @@ class RiskKind:
         if not isinstance(estimate, RiskEstimate):
             return None
         if estimate.guide != guide:
-            raise ValueError(f"workers estimate with the built-in guide of {env_id} only")
+            raise ValueError(f"the estimate is of guide {estimate.guide}, not of {guide.name}")
         return {"eps": estimate.eps}, estimate.net.to_arrays()
 
     def check_wire(

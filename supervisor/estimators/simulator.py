@@ -109,7 +109,7 @@ class SimulatorKind:
         if not isinstance(estimate, SimulatorEstimate):
             return None
         if estimate.guide != guide:
-            raise ValueError(f"workers estimate with the built-in guide of {env_id} only")
+            raise ValueError(f"the estimate is of guide {estimate.guide}, not of {guide.name}")
         return {"horizon": estimate.horizon}, {}
 
     def check_wire(

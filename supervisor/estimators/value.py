@@ -170,7 +170,7 @@ class ValueKind:
         if not isinstance(estimate.value, GuideQ):
             return None
         if estimate.guide != guide:
-            raise ValueError(f"workers estimate with the built-in guide of {env_id} only")
+            raise ValueError(f"the estimate is of guide {estimate.guide}, not of {guide.name}")
         return {"threshold": estimate.threshold, "top": estimate.top}, estimate.value.to_arrays()
 
     def check_wire(

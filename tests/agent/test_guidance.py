@@ -135,13 +135,21 @@ def test_guide_action_is_recomputed_under_the_relabelled_goal():
     for i in range(3):
         e = make_episode(i, steps=10, goal_dim=2)
         obs = np.concatenate([np.pad(e.achieved_goal, ((0, 0), (0, 1))), np.zeros((11, 7))], 1)
-        learner.add_episodes([type(e)(
-            episode_id=i, policy_version=0, obs=obs.astype(np.float32),
-            achieved_goal=np.pad(e.achieved_goal, ((0, 0), (0, 1))).astype(np.float32),
-            desired_goal=np.pad(e.desired_goal, ((0, 0), (0, 1))).astype(np.float32),
-            actions=np.zeros((10, 4), np.float32), rewards=e.rewards, terminated=False,
-            success=0.0,
-        )])  # fmt: skip
+        learner.add_episodes(
+            [
+                type(e)(
+                    episode_id=i,
+                    policy_version=0,
+                    obs=obs.astype(np.float32),
+                    achieved_goal=np.pad(e.achieved_goal, ((0, 0), (0, 1))).astype(np.float32),
+                    desired_goal=np.pad(e.desired_goal, ((0, 0), (0, 1))).astype(np.float32),
+                    actions=np.zeros((10, 4), np.float32),
+                    rewards=e.rewards,
+                    terminated=False,
+                    success=0.0,
+                )
+            ]
+        )
     batch = learner.buffer.sample(64, np.random.default_rng(0))
     tensors = learner.to_tensors(batch)
     assert tensors.guide_action is not None
@@ -157,18 +165,29 @@ def test_guide_action_is_recomputed_under_the_relabelled_goal():
 
 def reach_learner(method: str) -> Learner:
     """A learner on FetchReach's shapes with 30 steps of hand-built episodes in its buffer."""
-    learner = Learner(tiny_config(method=method), GymTask("FetchReach-v4").info().shape,
-                      resolve_guide("FetchReach-v4"))  # fmt: skip
+    learner = Learner(
+        tiny_config(method=method),
+        GymTask("FetchReach-v4").info().shape,
+        resolve_guide("FetchReach-v4"),
+    )
     rng = np.random.default_rng(1)
     for i in range(3):
         e = make_episode(i, steps=10, goal_dim=2)
-        learner.add_episodes([type(e)(
-            episode_id=i, policy_version=0, obs=rng.normal(size=(11, 10)).astype(np.float32),
-            achieved_goal=np.pad(e.achieved_goal, ((0, 0), (0, 1))).astype(np.float32),
-            desired_goal=np.pad(e.desired_goal, ((0, 0), (0, 1))).astype(np.float32),
-            actions=rng.uniform(-1, 1, (10, 4)).astype(np.float32), rewards=e.rewards,
-            terminated=False, success=0.0,
-        )])  # fmt: skip
+        learner.add_episodes(
+            [
+                type(e)(
+                    episode_id=i,
+                    policy_version=0,
+                    obs=rng.normal(size=(11, 10)).astype(np.float32),
+                    achieved_goal=np.pad(e.achieved_goal, ((0, 0), (0, 1))).astype(np.float32),
+                    desired_goal=np.pad(e.desired_goal, ((0, 0), (0, 1))).astype(np.float32),
+                    actions=rng.uniform(-1, 1, (10, 4)).astype(np.float32),
+                    rewards=e.rewards,
+                    terminated=False,
+                    success=0.0,
+                )
+            ]
+        )
     return learner
 
 

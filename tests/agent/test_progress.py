@@ -36,8 +36,9 @@ def test_tee_reports_to_every_sink() -> None:
 
 
 def test_reporting_the_fit_of_q_g_changes_none_of_its_numbers() -> None:
-    cfg = TrainConfig.build({"task": "CartPoleGoal-v0", "method": "qfilter",
-                             "td3": {"hidden": [16], "batch_size": 16}})  # fmt: skip
+    cfg = TrainConfig.build(
+        {"task": "CartPoleGoal-v0", "method": "qfilter", "td3": {"hidden": [16], "batch_size": 16}}
+    )
     task = GymTask(cfg.task)
     shape = task.info().shape
     guide = resolve_guide(cfg.task)

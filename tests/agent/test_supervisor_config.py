@@ -67,11 +67,17 @@ def test_a_stored_flat_section_loads_with_the_same_meaning(tmp_path: Path):
 
 
 def test_another_estimators_setting_off_its_default_is_refused_named():
-    with pytest.raises(ConfigError, match=r"supervisor\.calibration_episodes: a setting of "
-                       "estimator 'value', not of 'model'"):  # fmt: skip
+    with pytest.raises(
+        ConfigError,
+        match=r"supervisor\.calibration_episodes: a setting of "
+        "estimator 'value', not of 'model'",
+    ):
         TrainConfig.build({"supervisor": {**FLAT, "calibration_episodes": 20}})
-    with pytest.raises(ConfigError, match=r"supervisor\.lookahead: a setting of estimator "
-                       "'model', not of 'classifier'"):  # fmt: skip
+    with pytest.raises(
+        ConfigError,
+        match=r"supervisor\.lookahead: a setting of estimator "
+        "'model', not of 'classifier'",
+    ):
         TrainConfig.build({"supervisor": {**FLAT, "estimator": "classifier", "lookahead": 5}})
 
 

@@ -121,10 +121,28 @@ def test_unsupervised_runs_and_runs_that_do_not_supervise_evaluations_evaluate_o
 def test_on_a_simulator_worker_the_unsupervised_evaluation_equals_the_local_one(
     tmp_path: Path,
 ) -> None:
-    argv = ["train", "--task", TASK, "--supervisor", "on", "--steps", "200",
-            "--eval-every", "100", "--no-progress", "--set", "schedule.test_set_size=4",
-            "--set", "schedule.train_every=100", "--set", "schedule.learning_starts=100",
-            "--set", "schedule.gradient_steps=20", "--set", "td3.hidden=[16]"]  # fmt: skip
+    argv = [
+        "train",
+        "--task",
+        TASK,
+        "--supervisor",
+        "on",
+        "--steps",
+        "200",
+        "--eval-every",
+        "100",
+        "--no-progress",
+        "--set",
+        "schedule.test_set_size=4",
+        "--set",
+        "schedule.train_every=100",
+        "--set",
+        "schedule.learning_starts=100",
+        "--set",
+        "schedule.gradient_steps=20",
+        "--set",
+        "td3.hidden=[16]",
+    ]
     for key, value in SMALL_FIT.items():
         if key != "supervisor.enabled":
             argv += ["--set", f"{key}={json.dumps(value)}"]

@@ -11,11 +11,24 @@ from clients.cli import main
 from clients.plotting import load_eval_curves
 
 TINY = [
-    "--steps", "200", "--eval-every", "100", "--no-progress",
-    "--set", "td3.hidden=[32,32]", "--set", "schedule.train_every=100",
-    "--set", "schedule.gradient_steps=10", "--set", "schedule.learning_starts=100",
-    "--set", "schedule.test_set_size=2", "--set", "replay.capacity=5000",
-]  # fmt: skip
+    "--steps",
+    "200",
+    "--eval-every",
+    "100",
+    "--no-progress",
+    "--set",
+    "td3.hidden=[32,32]",
+    "--set",
+    "schedule.train_every=100",
+    "--set",
+    "schedule.gradient_steps=10",
+    "--set",
+    "schedule.learning_starts=100",
+    "--set",
+    "schedule.test_set_size=2",
+    "--set",
+    "replay.capacity=5000",
+]
 
 
 def snapshot(path):
@@ -107,8 +120,10 @@ def test_plot_aggregates_seeds_of_a_method_as_mean_and_std(tmp_path, capsys):
 def test_console_script_runs_as_a_process(tmp_path):
     result = subprocess.run(
         [sys.executable, "-m", "clients.cli", "train", "--task", "NoSuchTask-v0"],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert result.returncode == 2
     assert result.stderr.strip() == "shepherd: error: unknown task 'NoSuchTask-v0'"
     assert "Traceback" not in result.stderr
@@ -117,8 +132,20 @@ def test_console_script_runs_as_a_process(tmp_path):
 def test_short_fetch_reach_run_learns(tmp_path):
     """End to end at the paper's settings: FetchReach reaches a high test success rate."""
     run = tmp_path / "reach"
-    argv = ["train", "--task", "FetchReach-v4", "--steps", "4000", "--eval-every", "4000",
-            "--run-dir", str(run), "--no-progress", "--set", "schedule.test_set_size=50"]  # fmt: skip
+    argv = [
+        "train",
+        "--task",
+        "FetchReach-v4",
+        "--steps",
+        "4000",
+        "--eval-every",
+        "4000",
+        "--run-dir",
+        str(run),
+        "--no-progress",
+        "--set",
+        "schedule.test_set_size=50",
+    ]
     assert main(argv) == 0
     rows = RunDirectory.open(run).read_metrics()
     final = [r for r in rows if r["kind"] == "eval"][-1]
@@ -132,9 +159,19 @@ def test_sigkilled_run_resumes_to_the_same_metrics(tmp_path):
     import signal
     import time
 
-    args = ["--task", "FetchReach-v4", "--steps", "600", "--eval-every", "200",
-            *TINY[4:], "--set", "schedule.checkpoint_every=200",
-            "--set", "schedule.gradient_steps=100"]  # fmt: skip
+    args = [
+        "--task",
+        "FetchReach-v4",
+        "--steps",
+        "600",
+        "--eval-every",
+        "200",
+        *TINY[4:],
+        "--set",
+        "schedule.checkpoint_every=200",
+        "--set",
+        "schedule.gradient_steps=100",
+    ]
     base = [sys.executable, "-m", "clients.cli", "train"]
     subprocess.run([*base, *args, "--run-dir", str(tmp_path / "full")], check=True, timeout=300)
 
@@ -161,8 +198,19 @@ def test_a_compiled_run_repeats_its_metrics_in_another_process(tmp_path):
     same seeded run, in two processes (the second compiles from inductor's cache)."""
     args = ["--task", "FetchReach-v4", *TINY, "--set", "td3_update=compiled"]
     for name in ("first", "second"):
-        subprocess.run([sys.executable, "-m", "clients.cli", "train", *args,
-                        "--run-dir", str(tmp_path / name)], check=True, timeout=600)  # fmt: skip
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "clients.cli",
+                "train",
+                *args,
+                "--run-dir",
+                str(tmp_path / name),
+            ],
+            check=True,
+            timeout=600,
+        )
     first = learning(tmp_path / "first")
     assert any("critic_loss" in r for r in first)  # it trained
     assert RunDirectory.open(tmp_path / "first").load_config().td3_update == "compiled"
@@ -185,12 +233,25 @@ def test_sigint_stops_a_run_started_with_sigint_ignored(tmp_path, capsys):
 
     run = tmp_path / "bg"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "clients.cli", "train", "--task", "FetchReach-v4",
-         "--steps", "100000", *TINY[4:], "--set", "schedule.checkpoint_every=200",
-         "--run-dir", str(run)],
+        [
+            sys.executable,
+            "-m",
+            "clients.cli",
+            "train",
+            "--task",
+            "FetchReach-v4",
+            "--steps",
+            "100000",
+            *TINY[4:],
+            "--set",
+            "schedule.checkpoint_every=200",
+            "--run-dir",
+            str(run),
+        ],
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
-        stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         deadline = time.monotonic() + 300
         while not (run / "checkpoint.pt").exists():
@@ -232,8 +293,17 @@ def test_guide_eval_prints_the_unsafe_episodes_of_the_guide_per_predicate(capsys
 
 def test_guided_train_with_a_bad_guide_writes_nothing(tmp_path, capsys):
     run = tmp_path / "run"
-    argv = ["train", "--task", "FetchPush-v4", "--method", "naive", "--guide", "nope:fn",
-            "--run-dir", str(run)]  # fmt: skip
+    argv = [
+        "train",
+        "--task",
+        "FetchPush-v4",
+        "--method",
+        "naive",
+        "--guide",
+        "nope:fn",
+        "--run-dir",
+        str(run),
+    ]
     assert main(argv) == 2
     assert "cannot import guide module 'nope'" in capsys.readouterr().err
     assert not run.exists()
@@ -241,8 +311,21 @@ def test_guided_train_with_a_bad_guide_writes_nothing(tmp_path, capsys):
 
 def test_guided_train_logs_the_bc_metrics(tmp_path):
     run = tmp_path / "run"
-    assert main(["train", "--task", "FetchPickAndPlace-v4", "--method", "linear",
-                 "--run-dir", str(run), *TINY]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "train",
+                "--task",
+                "FetchPickAndPlace-v4",
+                "--method",
+                "linear",
+                "--run-dir",
+                str(run),
+                *TINY,
+            ]
+        )
+        == 0
+    )
     rows = [r for r in RunDirectory.open(run).read_metrics() if r["kind"] == "train"]
     trained = [r for r in rows if r["gradient_steps"] > 0]
     assert trained and all(r["qfilter_fraction"] == 1.0 for r in trained)

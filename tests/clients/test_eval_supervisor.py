@@ -12,15 +12,26 @@ from agent.run_dir import RunDirectory
 from clients.cli import main
 
 FAST_ESTIMATE = [
-    "--set", "supervisor.starts=4",
-    "--set", "supervisor.check_samples=30",
-    "--set", "supervisor.conservatism_samples=30",
-]  # fmt: skip
+    "--set",
+    "supervisor.starts=4",
+    "--set",
+    "supervisor.check_samples=30",
+    "--set",
+    "supervisor.conservatism_samples=30",
+]
 TINY = [
-    "--steps", "200", "--eval-every", "200", "--no-progress",
-    "--set", "schedule.test_set_size=4", "--set", "td3.hidden=[16]",
-    "--set", "schedule.gradient_steps=5",
-]  # fmt: skip
+    "--steps",
+    "200",
+    "--eval-every",
+    "200",
+    "--no-progress",
+    "--set",
+    "schedule.test_set_size=4",
+    "--set",
+    "td3.hidden=[16]",
+    "--set",
+    "schedule.gradient_steps=5",
+]
 
 
 def test_eval_with_and_without_the_runs_supervisor(

@@ -14,13 +14,26 @@ from agent.run_dir import RunDirectory, RunDirError
 from clients.cli import main
 
 TINY = [
-    "--set", "td3.hidden=[32,32]", "--set", "schedule.train_every=100",
-    "--set", "schedule.gradient_steps=10", "--set", "schedule.learning_starts=100",
-    "--set", "schedule.test_set_size=2", "--set", "replay.capacity=5000",
-    "--set", "schedule.checkpoint_every=100",
-    "--set", "guidance.qg_collect_steps=100", "--set", "guidance.qg_gradient_steps=10",
+    "--set",
+    "td3.hidden=[32,32]",
+    "--set",
+    "schedule.train_every=100",
+    "--set",
+    "schedule.gradient_steps=10",
+    "--set",
+    "schedule.learning_starts=100",
+    "--set",
+    "schedule.test_set_size=2",
+    "--set",
+    "replay.capacity=5000",
+    "--set",
+    "schedule.checkpoint_every=100",
+    "--set",
+    "guidance.qg_collect_steps=100",
+    "--set",
+    "guidance.qg_gradient_steps=10",
     "--no-progress",
-]  # fmt: skip
+]
 
 
 @pytest.fixture(autouse=True)
@@ -103,8 +116,22 @@ def test_rerun_skips_complete_cells_and_resumes_a_larger_budget(tmp_path, capsys
 
 def grid_process_with_a_checkpoint(out: Path) -> tuple[subprocess.Popen[str], Path]:
     """A real `shepherd experiment` process of one long cell, once the cell has checkpointed."""
-    argv = ["experiment", "--tasks", "FetchReach-v4", "--methods", "none", "--seeds", "0",
-            "--steps", "100000", "--eval-every", "100000", "--out", str(out), *TINY]  # fmt: skip
+    argv = [
+        "experiment",
+        "--tasks",
+        "FetchReach-v4",
+        "--methods",
+        "none",
+        "--seeds",
+        "0",
+        "--steps",
+        "100000",
+        "--eval-every",
+        "100000",
+        "--out",
+        str(out),
+        *TINY,
+    ]
     proc = subprocess.Popen(
         [sys.executable, "-m", "clients.cli", *argv], stderr=subprocess.PIPE, text=True
     )

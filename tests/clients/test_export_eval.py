@@ -4,6 +4,7 @@ of real MuJoCo tasks through the command line."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import subprocess
 import sys
@@ -17,19 +18,35 @@ from PIL import Image
 
 from agent.export import FORMAT, load_policy
 from agent.learner import Learner
+from agent.onnx_policy import OnnxPolicy
 from agent.run_dir import RunDirectory
+from clients.cli import eval as policy_eval  # not its test_set_episodes: pytest would collect it
 from clients.cli import main
+from clients.cli.export import load_source
 from controllers.offscreen import BACKENDS, probe_backend
 from controllers.tasks import GymTask, fixed_test_seeds
 from tests.conftest import tiny_config
 from tests.service.live import child_env
 
 TINY = [
-    "--steps", "400", "--eval-every", "200", "--no-progress",
-    "--set", "td3.hidden=[32,32]", "--set", "schedule.train_every=100",
-    "--set", "schedule.gradient_steps=20", "--set", "schedule.learning_starts=100",
-    "--set", "schedule.test_set_size=3", "--set", "replay.capacity=5000",
-]  # fmt: skip
+    "--steps",
+    "400",
+    "--eval-every",
+    "200",
+    "--no-progress",
+    "--set",
+    "td3.hidden=[32,32]",
+    "--set",
+    "schedule.train_every=100",
+    "--set",
+    "schedule.gradient_steps=20",
+    "--set",
+    "schedule.learning_starts=100",
+    "--set",
+    "schedule.test_set_size=3",
+    "--set",
+    "replay.capacity=5000",
+]
 
 
 @pytest.fixture(scope="module")
@@ -117,10 +134,94 @@ def test_eval_scores_as_the_runs_own_evaluation(run: Path, tmp_path: Path, capsy
     )
 
 
+@pytest.fixture(scope="module")
+def onnx_file(run: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The run's actor exported as ONNX through the command line."""
+    out = tmp_path_factory.mktemp("onnx") / "policy.onnx"
+    assert main(["export", str(run), "--format", "onnx", "-o", str(out)]) == 0
+    return out
+
+
+def test_onnx_export_acts_as_the_run_on_its_test_pairs(run: Path, onnx_file: Path) -> None:
+    loaded = load_source(str(run))
+    onnx = load_source(str(onnx_file), "FetchReach-v4")
+    assert isinstance(onnx.policy, OnnxPolicy) and onnx.policy.trained == loaded.policy.trained
+    task = GymTask("FetchReach-v4")
+    # The run's own policy on the first 10 pairs of the fixed test set, and the ONNX file
+    # under onnxruntime fed every state those episodes visited.
+    episodes = policy_eval.test_set_episodes(loaded, task, None, 10)
+    obs = np.concatenate([e.obs[:-1] for e in episodes])
+    goal = np.concatenate([e.desired_goal for e in episodes])
+    actions = np.concatenate([e.actions for e in episodes])
+    assert obs.shape == (500, 10) and np.ptp(actions, axis=0).min() > 1e-3  # not constant
+    difference = np.abs(onnx.policy.act(obs, goal) - actions).max()
+    assert difference < 1e-5, difference
+    # Run as eval runs it, the ONNX file goes through the same test episodes.
+    again = policy_eval.test_set_episodes(onnx, task, None, 10)
+    for mine, theirs in zip(again, episodes, strict=True):
+        np.testing.assert_allclose(mine.actions, theirs.actions, atol=1e-5, rtol=0)
+        np.testing.assert_allclose(mine.obs, theirs.obs, atol=1e-4, rtol=0)
+        assert (mine.success, mine.total_reward) == (theirs.success, theirs.total_reward)
+
+
+def test_eval_of_the_onnx_file_scores_the_runs_last_evaluation(
+    run: Path, onnx_file: Path, capsys
+) -> None:
+    capsys.readouterr()
+    last = [r for r in RunDirectory.open(run).read_metrics() if r["kind"] == "eval"][-1]
+    assert last["episodes"] == 3  # the run's (unsupervised) evaluation: its 3 test pairs
+    argv = ["eval", str(onnx_file), "--task", "FetchReach-v4", "--episodes", "3", "--json"]
+    assert main(argv) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["source"].startswith("ONNX policy file") and report["supervisor"] is False
+    assert report["episodes"] == 3 and report["success_rate"] == last["success_rate"]
+    assert report["mean_return"] == pytest.approx(last["mean_return"])
+    assert report["unsafe_episodes"] == last["safety_violations"]
+    unsafe_by = {k.removeprefix("safety_violations/"): v for k, v in last.items() if "/" in k}
+    assert {k.replace(" ", "_"): v for k, v in report["unsafe_by"].items()} == unsafe_by
+
+
+@pytest.mark.parametrize(
+    ("argv", "missing", "message"),
+    [
+        (
+            ["export", "RUN", "--format", "onnx", "-o", "OUT"],
+            "onnxscript",
+            "--format onnx needs the export extra (onnxscript missing): pip install 'shepherd[export]'",
+        ),
+        (
+            ["eval", "ONNX"],
+            "onnxruntime",
+            "running an ONNX policy needs onnxruntime: pip install 'shepherd[export]'",
+        ),
+    ],
+)
+def test_a_missing_export_extra_is_one_line(
+    run: Path, onnx_file: Path, tmp_path: Path, capsys, monkeypatch, argv, missing, message
+) -> None:
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util,
+        "find_spec",
+        lambda name, *a: None if name == missing else find_spec(name, *a),
+    )
+    places = {"RUN": run, "ONNX": onnx_file, "OUT": tmp_path / "policy.onnx"}
+    assert main([str(places.get(a, a)) for a in argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("shepherd: error:") and message in err
+    assert not (tmp_path / "policy.onnx").exists()
+
+
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
         (["export", "RUN_NO_CHECKPOINT"], "has no checkpoint yet"),
+        (
+            ["export", "RUN", "--format", "onnx", "-o", "policy.pt"],
+            "an ONNX policy file's name must end in .onnx",
+        ),
+        (["export", "RUN", "-o", "policy.onnx", "--format", "pt"], "only ONNX files end in .onnx"),
+        (["eval", "NOT_AN_ONNX_POLICY"], "cannot read ONNX policy"),
         (["export", "/nonexistent/run"], "does not exist"),
         (["eval", "NOT_A_POLICY"], "is not a policy file"),
         (["eval", "RUN", "--supervisor", "on"], "trained without the supervisor"),
@@ -134,7 +235,13 @@ def test_bad_input_is_one_line(
     bare = tmp_path / "bare"
     RunDirectory.create(bare, tiny_config())
     (tmp_path / "notes.txt").write_text("not a policy")
-    places = {"RUN": run, "RUN_NO_CHECKPOINT": bare, "NOT_A_POLICY": tmp_path / "notes.txt"}
+    (tmp_path / "notes.onnx").write_text("not a model")
+    places = {
+        "RUN": run,
+        "RUN_NO_CHECKPOINT": bare,
+        "NOT_A_POLICY": tmp_path / "notes.txt",
+        "NOT_AN_ONNX_POLICY": tmp_path / "notes.onnx",
+    }
     before = sorted(p.name for p in run.iterdir())
     assert main([str(places.get(a, a)) for a in argv]) == 2
     err = capsys.readouterr().err.strip()

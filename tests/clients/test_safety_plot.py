@@ -85,16 +85,21 @@ def test_the_safety_figure_draws_each_task_supervisor_on_against_off_over_seeds(
             assert std == pytest.approx(cumulative[:, i].std())
         # Training successes so far: each round's success rate times its episodes.
         successes = np.array(
-            [np.cumsum([r["train_success_rate"] * 2 for r in m if r["kind"] == "train"])
-             for m in runs]
-        )  # fmt: skip
+            [
+                np.cumsum([r["train_success_rate"] * 2 for r in m if r["kind"] == "train"])
+                for m in runs
+            ]
+        )
         assert all(r["episodes"] == 2 * r["round"] for m in runs for r in m if r["kind"] == "train")
         assert [p[0] for p in numbers[name, "successes"].values()] == pytest.approx(
             successes.mean(axis=0)
         )
         final = numbers[name, "violations"][300][0]
-        group_line = next(line for line in printed.splitlines()
-                          if line.startswith(f"FetchPush-v4 none, supervisor {name}:"))  # fmt: skip
+        group_line = next(
+            line
+            for line in printed.splitlines()
+            if line.startswith(f"FetchPush-v4 none, supervisor {name}:")
+        )
         if final > 0:
             ratio = successes[:, -1].mean() / final
             assert f"{ratio:.3g} training successes per unsafe episode" in group_line
@@ -107,23 +112,28 @@ def test_the_safety_figure_draws_each_task_supervisor_on_against_off_over_seeds(
         assert [p[1] for p in drawn_success.values()] == pytest.approx(success.std(axis=0))
     # The policy alone is drawn for the supervised runs only, from their unsupervised evaluations.
     bare = np.array(
-        [[r["success_rate_unsupervised"] for r in metrics["on", s] if r["kind"] == "eval"]
-         for s in (0, 1)]
-    )  # fmt: skip
+        [
+            [r["success_rate_unsupervised"] for r in metrics["on", s] if r["kind"] == "eval"]
+            for s in (0, 1)
+        ]
+    )
     assert [p[0] for p in numbers["on", "success_rate_unsupervised"].values()] == pytest.approx(
         bare.mean(axis=0)
     )
     assert ("off", "success_rate_unsupervised") not in numbers
     assert all(p[0] == 0.0 for p in numbers["off", "takeover_fraction"].values())
-    takeovers = [[r["takeover_fraction"] for r in metrics["on", s] if r["kind"] == "train"]
-                 for s in (0, 1)]  # fmt: skip
+    takeovers = [
+        [r["takeover_fraction"] for r in metrics["on", s] if r["kind"] == "train"] for s in (0, 1)
+    ]
     assert [p[0] for p in numbers["on", "takeover_fraction"].values()] == pytest.approx(
         np.mean(takeovers, axis=0)
     )
     assert set(drawn(reach.with_suffix(".csv"))) == {
-        ("off", "success_rate"), ("off", "violations"), ("off", "takeover_fraction"),
+        ("off", "success_rate"),
+        ("off", "violations"),
+        ("off", "takeover_fraction"),
         ("off", "successes"),
-    }  # fmt: skip
+    }
 
 
 def test_a_folder_without_runs_is_refused_in_one_line(
@@ -137,24 +147,33 @@ def test_a_folder_without_runs_is_refused_in_one_line(
 
 def curve(method: str, supervised: bool, metric: str, last: float) -> SafetyCurve:
     steps = np.array([1000, 2000])
-    return SafetyCurve("T", method, supervised, metric, (0, 1), steps,
-                       np.array([0.0, last]), np.zeros(2))  # fmt: skip
+    return SafetyCurve(
+        "T", method, supervised, metric, (0, 1), steps, np.array([0.0, last]), np.zeros(2)
+    )
 
 
 def test_recovery_rls_measure_on_hand_built_curves() -> None:
     curves = [
-        curve("none", False, "violations", 800.0), curve("none", False, "successes", 40.0),
-        curve("none", True, "violations", 50.0), curve("none", True, "successes", 700.0),
-        curve("qfilter", False, "violations", 4.0), curve("qfilter", False, "successes", 600.0),
-        curve("qfilter", True, "violations", 0.0), curve("qfilter", True, "successes", 750.0),
-    ]  # fmt: skip
+        curve("none", False, "violations", 800.0),
+        curve("none", False, "successes", 40.0),
+        curve("none", True, "violations", 50.0),
+        curve("none", True, "successes", 700.0),
+        curve("qfilter", False, "violations", 4.0),
+        curve("qfilter", False, "successes", 600.0),
+        curve("qfilter", True, "violations", 0.0),
+        curve("qfilter", True, "successes", 750.0),
+    ]
     ratios = successes_per_violation(curves)
     assert ratios[("T", "none", False)] == pytest.approx(0.05)
     assert ratios[("T", "none", True)] == pytest.approx(14.0)
     assert ratios[("T", "qfilter", True)] == float("inf")
     lines = summary_lines(curves)
-    assert "T none: the supervisor gives 280 times the training successes per unsafe episode " \
-        "of the unsupervised run" in lines  # fmt: skip
+    assert (
+        "T none: the supervisor gives 280 times the training successes per unsafe episode "
+        "of the unsupervised run" in lines
+    )
     assert "T qfilter: supervised, no training episode was unsafe" in lines
-    assert any(line.startswith("T none, supervisor on:") and "14 training successes" in line
-               for line in lines)  # fmt: skip
+    assert any(
+        line.startswith("T none, supervisor on:") and "14 training successes" in line
+        for line in lines
+    )

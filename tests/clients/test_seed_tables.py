@@ -9,8 +9,14 @@ def test_seven_evaluations_are_the_first_the_last_and_evenly_between():
     assert chosen_evaluations([10, 20, 30]) == [10, 20, 30]
     every_20k = list(range(20_000, 300_001, 20_000))  # 15 evaluations
     assert chosen_evaluations(every_20k) == [
-        20_000, 60_000, 120_000, 160_000, 200_000, 260_000, 300_000
-    ]  # fmt: skip
+        20_000,
+        60_000,
+        120_000,
+        160_000,
+        200_000,
+        260_000,
+        300_000,
+    ]
 
 
 def test_filter_fraction_is_averaged_per_sixth_of_the_budget():

@@ -14,11 +14,28 @@ from clients.cli import main
 from service.progress import read_phase
 
 SMALL_QG = ["--set", "guidance.qg_collect_steps=500", "--set", "guidance.qg_gradient_steps=60"]
-FAST_ROA = ["--set", "supervisor.starts=4", "--set", "supervisor.check_samples=30",
-            "--set", "supervisor.conservatism_samples=30"]  # fmt: skip
-TINY = ["--steps", "200", "--eval-every", "200", "--set", "schedule.test_set_size=3",
-        "--set", "td3.hidden=[16]", "--set", "td3.batch_size=16",
-        "--set", "schedule.gradient_steps=5"]  # fmt: skip
+FAST_ROA = [
+    "--set",
+    "supervisor.starts=4",
+    "--set",
+    "supervisor.check_samples=30",
+    "--set",
+    "supervisor.conservatism_samples=30",
+]
+TINY = [
+    "--steps",
+    "200",
+    "--eval-every",
+    "200",
+    "--set",
+    "schedule.test_set_size=3",
+    "--set",
+    "td3.hidden=[16]",
+    "--set",
+    "td3.batch_size=16",
+    "--set",
+    "schedule.gradient_steps=5",
+]
 PHASES = (ROA_CALIBRATION, ROA_FIT, GUIDE_ROLLOUTS, FITTING_QG, MEASURING_QG)
 
 
@@ -40,8 +57,9 @@ def test_each_long_step_shows_a_bar_and_no_progress_silences_them(
     monkeypatch.setenv("SHEPHERD_CACHE", str(tmp_path / "cache-a"))
     assert _train(tmp_path / "shown") == 0
     err = capsys.readouterr().err.replace("\r", "\n")
-    finals = {p: [line for line in err.splitlines() if line.startswith(f"{p}: 100%")]
-              for p in PHASES}  # fmt: skip
+    finals = {
+        p: [line for line in err.splitlines() if line.startswith(f"{p}: 100%")] for p in PHASES
+    }
     assert all(finals.values()), {p: bool(v) for p, v in finals.items()}
     # Count, total and rate in each phase's own unit, as tqdm prints them.
     assert "| 500/500 [" in finals[GUIDE_ROLLOUTS][-1] and "step/s" in finals[GUIDE_ROLLOUTS][-1]

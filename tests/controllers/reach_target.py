@@ -34,8 +34,11 @@ class ReachTarget(gym.Env):
         self.goal = np.zeros(2, np.float32)
 
     def _obs(self) -> dict[str, np.ndarray]:
-        return {"observation": self.x.copy(), "achieved_goal": self.x.copy(),
-                "desired_goal": self.goal.copy()}  # fmt: skip
+        return {
+            "observation": self.x.copy(),
+            "achieved_goal": self.x.copy(),
+            "desired_goal": self.goal.copy(),
+        }
 
     def reset(self, *, seed: int | None = None, options: Any = None) -> tuple[dict, dict]:
         super().reset(seed=seed)
@@ -97,5 +100,6 @@ LACKING = {
 gym.register("ReachTarget-v0", entry_point=ReachTarget, max_episode_steps=20)
 for _env_id, (_env, _) in LACKING.items():
     gym.register(_env_id, entry_point=_env, max_episode_steps=20)
-register_task(TaskFamily("ReachTarget", ("ReachTarget-v0",), lambda: None,
-                         guide=towards_the_target))  # fmt: skip
+register_task(
+    TaskFamily("ReachTarget", ("ReachTarget-v0",), lambda: None, guide=towards_the_target)
+)

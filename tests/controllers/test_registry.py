@@ -34,8 +34,12 @@ def test_the_built_in_tasks():
         t.family: t for t in task_families() if t.register_envs.__module__.startswith("controllers")
     }
     assert sorted(families) == [
-        "CartPoleGoal", "FetchPickAndPlace", "FetchPush", "FetchReach", "FetchSlide"
-    ]  # fmt: skip
+        "CartPoleGoal",
+        "FetchPickAndPlace",
+        "FetchPush",
+        "FetchReach",
+        "FetchSlide",
+    ]
     assert families["FetchPush"].guide is fetch_guides.push
     assert families["CartPoleGoal"].guide is cartpole.lqr_guide
     assert families["CartPoleGoal"].env_ids == (cartpole.ENV_ID,)

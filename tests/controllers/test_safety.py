@@ -90,8 +90,7 @@ def test_an_episode_records_each_predicate_and_the_stats_count_them():
     assert e.unsafe_by.shape == (len(e), 1)
     assert e.violated_by() == {"gripper outside its workspace": True}
     assert np.array_equal(e.unsafe, e.unsafe_by.any(axis=1))
-    plain = Episode(0, 0, e.obs, e.achieved_goal, e.desired_goal, e.actions, e.rewards,
-                    False, 0.0)  # fmt: skip
+    plain = Episode(0, 0, e.obs, e.achieved_goal, e.desired_goal, e.actions, e.rewards, False, 0.0)
     assert plain.unsafe_by.shape == (len(e), 0) and plain.violated_by() == {}
     stats = supervision_stats([e, e, plain])
     assert stats["safety_violations"] == 2

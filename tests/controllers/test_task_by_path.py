@@ -14,11 +14,27 @@ from clients.cli import main
 from tests.controllers.reach_target import LACKING, MODULE
 
 TASK = f"{MODULE}:ReachTarget-v0"
-TINY = ["--steps", "300", "--eval-every", "100", "--set", "schedule.test_set_size=5",
-        "--set", "td3.hidden=[16]", "--set", "td3.batch_size=16",
-        "--set", "schedule.gradient_steps=10", "--set", "schedule.learning_starts=100",
-        "--set", "schedule.train_every=100", "--set", "schedule.checkpoint_every=100",
-        "--no-progress"]  # fmt: skip
+TINY = [
+    "--steps",
+    "300",
+    "--eval-every",
+    "100",
+    "--set",
+    "schedule.test_set_size=5",
+    "--set",
+    "td3.hidden=[16]",
+    "--set",
+    "td3.batch_size=16",
+    "--set",
+    "schedule.gradient_steps=10",
+    "--set",
+    "schedule.learning_starts=100",
+    "--set",
+    "schedule.train_every=100",
+    "--set",
+    "schedule.checkpoint_every=100",
+    "--no-progress",
+]
 
 
 def test_a_task_by_import_path_trains_with_its_own_guide(tmp_path: Path, capsys) -> None:

@@ -103,12 +103,21 @@ class ServiceProcess:
         self.url = f"http://127.0.0.1:{port}"
         log = open(self.data_dir.parent / "serve.log", "ab")  # noqa: SIM115
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "clients.cli", "serve", "--port", str(port),
-             "--data-dir", str(self.data_dir), *self.args],
+            [
+                sys.executable,
+                "-m",
+                "clients.cli",
+                "serve",
+                "--port",
+                str(port),
+                "--data-dir",
+                str(self.data_dir),
+                *self.args,
+            ],
             env={**child_env(), "SHEPHERD_TOKEN": TOKEN},
             stdout=log,
             stderr=subprocess.STDOUT,
-        )  # fmt: skip
+        )
         log.close()
 
         def healthy() -> bool:

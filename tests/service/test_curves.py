@@ -66,8 +66,13 @@ def test_no_rows_no_band_and_a_bad_step_is_refused() -> None:
 
 
 def test_groups_are_task_method_guide_and_supervisor() -> None:
-    spec = {"task": "CartPoleGoal-v0", "method": "qfilter", "seed": 3,
-            "guidance": {"guide": None}, "supervisor": {"enabled": True, "estimator": "model"}}  # fmt: skip
+    spec = {
+        "task": "CartPoleGoal-v0",
+        "method": "qfilter",
+        "seed": 3,
+        "guidance": {"guide": None},
+        "supervisor": {"enabled": True, "estimator": "model"},
+    }
     assert group_label(spec) == "CartPoleGoal-v0 · qfilter · supervisor model"
     off = {**spec, "guidance": {"guide": "my_guides:pid"}, "supervisor": {"enabled": False}}
     assert group_label(off) == "CartPoleGoal-v0 · qfilter · guide my_guides:pid · supervisor off"
@@ -80,5 +85,8 @@ def test_the_csv_holds_every_number_exactly() -> None:
     assert [float(r[3]) for r in rows[1:]] == list(band.mean)
     assert [float(r[4]) for r in rows[1:]] == list(band.std)
     each = series_csv([("j1", "g", {"bc_loss": Series((5, 6), (0.5, 1e-9))})])
-    assert each.splitlines() == ["job_id,group,metric,env_steps,value", "j1,g,bc_loss,5,0.5",
-                                 "j1,g,bc_loss,6,1e-09"]  # fmt: skip
+    assert each.splitlines() == [
+        "job_id,group,metric,env_steps,value",
+        "j1,g,bc_loss,5,0.5",
+        "j1,g,bc_loss,6,1e-09",
+    ]

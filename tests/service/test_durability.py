@@ -25,8 +25,9 @@ def test_sigkill_mid_job_then_restart_resumes_with_continuous_metrics(tmp_path):
     data = tmp_path / "data"
     service = ServiceProcess(data, "--max-jobs", "1").start()
     try:
-        spec = tiny_spec(steps=1200, **{"schedule.checkpoint_every": 200,
-                                        "schedule.eval_every": 400})  # fmt: skip
+        spec = tiny_spec(
+            steps=1200, **{"schedule.checkpoint_every": 200, "schedule.eval_every": 400}
+        )
         with service.client() as http:
             job = http.post("/jobs", json=spec).json()
             run = RunDirectory(data / "runs" / job["id"])

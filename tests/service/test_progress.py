@@ -18,9 +18,8 @@ def test_progress_reports_what_the_rows_carry():
     rows = [
         train(1000, bc_loss=0.5, qfilter_fraction=0.25),
         evaluation(1000, 0.1),
-        train(2000, bc_loss=0.4, qfilter_fraction=0.5, takeover_fraction=0.02,
-              safety_violations=1),
-    ]  # fmt: skip
+        train(2000, bc_loss=0.4, qfilter_fraction=0.5, takeover_fraction=0.02, safety_violations=1),
+    ]
     p = progress_of(rows, 10_000, live_workers=1)
     assert (p.env_steps, p.total_steps, p.fraction) == (2000, 10_000, 0.2)
     assert p.steps_per_second == 100.0 and p.eta_seconds == 80.0
@@ -46,8 +45,14 @@ def test_pages_never_split_a_step_and_end_with_no_cursor():
 
 def test_a_line_being_written_or_torn_is_left_out(tmp_path):
     path = tmp_path / "metrics.jsonl"
-    path.write_text(json.dumps(train(100)) + "\n" + '{"kind": "tr\n' + json.dumps(train(200))
-                    + "\n" + '{"kind": "train", "env_st')  # fmt: skip
+    path.write_text(
+        json.dumps(train(100))
+        + "\n"
+        + '{"kind": "tr\n'
+        + json.dumps(train(200))
+        + "\n"
+        + '{"kind": "train", "env_st'
+    )
     assert read_complete_rows(path) == [train(100), train(200)]
     assert read_complete_rows(tmp_path / "none.jsonl") == []
 

@@ -10,8 +10,7 @@ def status_of(http, job_id):
 
 
 def test_a_stopped_job_resumes_from_its_checkpoint_with_continuous_metrics(tmp_path):
-    spec = tiny_spec(steps=1200, **{"schedule.checkpoint_every": 200,
-                                    "schedule.eval_every": 400})  # fmt: skip
+    spec = tiny_spec(steps=1200, **{"schedule.checkpoint_every": 200, "schedule.eval_every": 400})
     with ThreadServer(tmp_path / "data", max_jobs=1, poll_seconds=0.2, workers=0) as server:
         http = server.client()
         job = http.post("/jobs", json=spec).json()

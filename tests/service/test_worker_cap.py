@@ -15,9 +15,13 @@ def status_of(http, job_id):
 def test_a_job_whose_workers_do_not_fit_waits_for_the_running_one(tmp_path):
     spec = tiny_spec(steps=600)
     with ThreadServer(
-        tmp_path / "data", max_jobs=2, max_workers_per_job=2, max_workers_total=2,
-        poll_seconds=0.2, workers=0,
-    ) as server:  # fmt: skip
+        tmp_path / "data",
+        max_jobs=2,
+        max_workers_per_job=2,
+        max_workers_total=2,
+        poll_seconds=0.2,
+        workers=0,
+    ) as server:
         http = server.client()
         first = http.post("/jobs", json={**spec, "workers": 2}).json()
         wait_for("the first job to run", lambda: status_of(http, first["id"]) == "running")
@@ -25,8 +29,11 @@ def test_a_job_whose_workers_do_not_fit_waits_for_the_running_one(tmp_path):
         # max_jobs would let it start; the workers' total does not: it starts once the
         # first has ended.
         for job in (first, second):
-            wait_for("the jobs to end",
-                     lambda j=job: status_of(http, j["id"]) in ("succeeded", "failed"), 300)  # fmt: skip
+            wait_for(
+                "the jobs to end",
+                lambda j=job: status_of(http, j["id"]) in ("succeeded", "failed"),
+                300,
+            )
         a, b = (http.get(f"/jobs/{j['id']}").json() for j in (first, second))
         assert a["status"] == b["status"] == "succeeded"
         assert b["started_at"] >= a["finished_at"]

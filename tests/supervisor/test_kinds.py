@@ -14,38 +14,93 @@ from supervisor.estimators.classifier import ClassifierReport
 from supervisor.estimators.model_report import ModelReport
 from supervisor.estimators.value import ValueReport
 
-CALIBRATION = {"threshold": -7.5, "precision": 0.92, "inside": 0.3, "recovered": 0.5,
-               "missed": 0.41}  # fmt: skip
-LEVEL_SET = {"level": 13.6, "level_decrease": 13.61, "level_safe": 22.4, "starts_feasible": 24,
-             "shrinks": 0, "escaped_before_shrinking": 0, "check_samples": 200,
-             "holds_in_simulation": 1.0, "conservatism": 0.93, "recovered_in_box": 0.168,
-             "inside_in_box": 0.012, "spectral_radius": 0.98, "takeover_margin": 0.558,
-             "seconds": 12.5, "settings": {"starts": 24}, "cache": "hit",
-             "cache_path": "/c/k.json"}  # fmt: skip
-LOOKAHEAD = {"lookahead": 100, "samples": 600, "recovered_in_box": 0.2, "inside_in_box": 0.195,
-             "conservatism": 0.01, "precision": 0.93, "precision_converging": 1.0,
-             "level_set_inside_in_box": 0.01, "level_set_conservatism": 0.95,
-             "cache": "miss"}  # fmt: skip
+CALIBRATION = {
+    "threshold": -7.5,
+    "precision": 0.92,
+    "inside": 0.3,
+    "recovered": 0.5,
+    "missed": 0.41,
+}
+LEVEL_SET = {
+    "level": 13.6,
+    "level_decrease": 13.61,
+    "level_safe": 22.4,
+    "starts_feasible": 24,
+    "shrinks": 0,
+    "escaped_before_shrinking": 0,
+    "check_samples": 200,
+    "holds_in_simulation": 1.0,
+    "conservatism": 0.93,
+    "recovered_in_box": 0.168,
+    "inside_in_box": 0.012,
+    "spectral_radius": 0.98,
+    "takeover_margin": 0.558,
+    "seconds": 12.5,
+    "settings": {"starts": 24},
+    "cache": "hit",
+    "cache_path": "/c/k.json",
+}
+LOOKAHEAD = {
+    "lookahead": 100,
+    "samples": 600,
+    "recovered_in_box": 0.2,
+    "inside_in_box": 0.195,
+    "conservatism": 0.01,
+    "precision": 0.93,
+    "precision_converging": 1.0,
+    "level_set_inside_in_box": 0.01,
+    "level_set_conservatism": 0.95,
+    "cache": "miss",
+}
 RECORDS = {
-    "model": {"estimator": "model", "estimate": {"p": [[1.0]], "level": 13.6,
-              "goal_to_state": [[1.0]], "wrap_dims": []}, "report": LEVEL_SET,
-              "lookahead": LOOKAHEAD},
-    "value": {"estimator": "value", "report": {**CALIBRATION, "episodes": 200, "seconds": 3.5,
-              "cache": "miss", "cache_path": "/c/value-k.json"}},
-    "classifier": {"estimator": "classifier", "report": {**CALIBRATION, "fit_states": 1500,
-                   "threshold_states": 500, "fit_loss": 0.5, "fit_accuracy": 0.7,
-                   "held_out": {"states": 500, "inside": 0.4, "precision": 0.88,
-                                "coverage": 0.61, "recovered": 0.5},
-                   "episodes": 2500, "gather_seconds": 100.0, "fit_seconds": 2.0,
-                   "cache": "hit", "cache_path": "/c/classifier-k.json"}},
-}  # fmt: skip
+    "model": {
+        "estimator": "model",
+        "estimate": {"p": [[1.0]], "level": 13.6, "goal_to_state": [[1.0]], "wrap_dims": []},
+        "report": LEVEL_SET,
+        "lookahead": LOOKAHEAD,
+    },
+    "value": {
+        "estimator": "value",
+        "report": {
+            **CALIBRATION,
+            "episodes": 200,
+            "seconds": 3.5,
+            "cache": "miss",
+            "cache_path": "/c/value-k.json",
+        },
+    },
+    "classifier": {
+        "estimator": "classifier",
+        "report": {
+            **CALIBRATION,
+            "fit_states": 1500,
+            "threshold_states": 500,
+            "fit_loss": 0.5,
+            "fit_accuracy": 0.7,
+            "held_out": {
+                "states": 500,
+                "inside": 0.4,
+                "precision": 0.88,
+                "coverage": 0.61,
+                "recovered": 0.5,
+            },
+            "episodes": 2500,
+            "gather_seconds": 100.0,
+            "fit_seconds": 2.0,
+            "cache": "hit",
+            "cache_path": "/c/classifier-k.json",
+        },
+    },
+}
 
 
 @pytest.mark.parametrize("name", RECORDS)
 def test_a_records_typed_report_writes_the_same_record(name):
     report = roa_report(RECORDS[name])
-    assert type(report) is {"model": ModelReport, "value": ValueReport,
-                            "classifier": ClassifierReport}[name]  # fmt: skip
+    assert (
+        type(report)
+        is {"model": ModelReport, "value": ValueReport, "classifier": ClassifierReport}[name]
+    )
     assert report.to_json() == RECORDS[name]
 
 
@@ -125,8 +180,9 @@ def test_cache_keys_are_those_the_estimates_were_cached_under_before(monkeypatch
     )
     live = model_problem("CartPoleGoal-v0").fingerprint
     assert live.split("[[")[0] == fingerprint.split("[[")[0]
-    assert np.allclose(numbers_in(live.split("[[")[1]), numbers_in(fingerprint.split("[[")[1]),
-                       rtol=0, atol=1e-9)  # fmt: skip
+    assert np.allclose(
+        numbers_in(live.split("[[")[1]), numbers_in(fingerprint.split("[[")[1]), rtol=0, atol=1e-9
+    )
     assert cache_key("CartPoleGoal-v0", fingerprint, lyapunov_settings(model)) == (
         "c16c18defc24a2981019"
     )
@@ -134,9 +190,13 @@ def test_cache_keys_are_those_the_estimates_were_cached_under_before(monkeypatch
     value = tiny_config(**{"supervisor.estimator": "value", "supervisor.calibration_episodes": 20})
     ctx = JobFitContext(value, None, None, guide)  # type: ignore[arg-type]
     assert calibration_key(ctx, value.supervisor) == "f804d7c39c483277aa33"  # type: ignore[arg-type]
-    classifier = tiny_config(**{"supervisor.estimator": "classifier",
-                                "supervisor.classifier_episodes": 40,
-                                "supervisor.classifier_hidden": [16]})  # fmt: skip
+    classifier = tiny_config(
+        **{
+            "supervisor.estimator": "classifier",
+            "supervisor.classifier_episodes": 40,
+            "supervisor.classifier_hidden": [16],
+        }
+    )
     ctx = JobFitContext(classifier, None, None, guide)  # type: ignore[arg-type]
     assert classifier_key(ctx, classifier.supervisor) == "479e208f1ec3de645183"  # type: ignore[arg-type]
     monkeypatch.setattr(registry, "unsafe_predicates", lambda env_id: named)

@@ -210,8 +210,9 @@ def test_a_fit_learns_that_one_action_is_unsafe_and_the_other_is_not():
         cost=cost,
         terminal=1.0 - cost,
     )
-    learner, losses = fit_risk(data, StillGuide(), RiskSettings(hidden=(16,), batch_size=64),
-                               gradient_steps=1000, seed=0)  # fmt: skip
+    learner, losses = fit_risk(
+        data, StillGuide(), RiskSettings(hidden=(16,), batch_size=64), gradient_steps=1000, seed=0
+    )
     risk = learner.net().risk(np.zeros((2, 1)), np.zeros((2, 0)), np.array([[1.0], [-1.0]]))
     assert risk[0] > 0.9 and risk[1] < 0.1, risk
     assert losses[-1] < losses[0]
@@ -228,8 +229,9 @@ def test_online_updates_learn_a_new_violation_and_hand_the_estimate_new_weights(
     estimate.online = OnlineRisk(estimate, data, settings, 300, 1000, seed=0)
     before = estimate.net
     # In this round every step from state 2 on is unsafe.
-    round_ = [episode([False, True, True, True], terminated=False, episode_id=100 + i)
-              for i in range(8)]  # fmt: skip
+    round_ = [
+        episode([False, True, True, True], terminated=False, episode_id=100 + i) for i in range(8)
+    ]
     row = estimate.update_online(round_, env_steps=32)
     assert estimate.net is not before and row["risk_buffer_costs"] == 24
     assert {"risk_loss", "risk_mean", "risk_flagged", "risk_seconds"} <= set(row)

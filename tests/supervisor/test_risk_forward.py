@@ -56,11 +56,13 @@ def test_the_forward_equals_the_textbook_formula_up_to_rounding(hidden, batch) -
     heads = net.heads(obs, goal, action)
     assert heads.shape == (2, batch)
     np.testing.assert_allclose(heads, expected, rtol=1e-12, atol=1e-15)
-    np.testing.assert_allclose(net.risk(obs, goal, action), expected.max(axis=0),
-                               rtol=1e-12, atol=1e-15)  # fmt: skip
+    np.testing.assert_allclose(
+        net.risk(obs, goal, action), expected.max(axis=0), rtol=1e-12, atol=1e-15
+    )
     # The episode loop's call: one row at a time gives the batch's numbers.
-    one = np.array([net.risk(obs[i : i + 1], goal[i : i + 1], action[i : i + 1])[0]
-                    for i in range(batch)])  # fmt: skip
+    one = np.array(
+        [net.risk(obs[i : i + 1], goal[i : i + 1], action[i : i + 1])[0] for i in range(batch)]
+    )
     np.testing.assert_allclose(one, expected.max(axis=0), rtol=1e-12, atol=1e-15)
     # The standardisation, in place, works on its own copy, never on the caller's arrays.
     np.testing.assert_array_equal(obs, given)

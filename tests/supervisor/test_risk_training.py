@@ -83,11 +83,27 @@ def learning_rows(run: Path) -> list[dict]:
 def test_a_risk_run_on_a_worker_equals_the_local_run(tmp_path: Path) -> None:
     """The online updates reach the worker with the rounds after them: every metric of a
     run on one worker equals the local run's (the critic's losses and risks included)."""
-    settings = {**SMALL_RISK_FIT, "schedule.train_every": 100, "schedule.learning_starts": 100,
-                "schedule.gradient_steps": 20, "schedule.test_set_size": 3,
-                "td3.hidden": "[16]", "td3.batch_size": 32}  # fmt: skip
-    argv = ["train", "--task", TASK, "--supervisor", "on", "--steps", "300",
-            "--eval-every", "300", "--no-progress"]  # fmt: skip
+    settings = {
+        **SMALL_RISK_FIT,
+        "schedule.train_every": 100,
+        "schedule.learning_starts": 100,
+        "schedule.gradient_steps": 20,
+        "schedule.test_set_size": 3,
+        "td3.hidden": "[16]",
+        "td3.batch_size": 32,
+    }
+    argv = [
+        "train",
+        "--task",
+        TASK,
+        "--supervisor",
+        "on",
+        "--steps",
+        "300",
+        "--eval-every",
+        "300",
+        "--no-progress",
+    ]
     for key, value in settings.items():
         if key != "supervisor.enabled":
             text = json.dumps(value) if isinstance(value, list) else str(value)
@@ -108,12 +124,21 @@ def test_a_short_risk_supervised_fetch_run_has_no_more_violations_than_unsupervi
 ) -> None:
     """FetchPush, ``none``, seed 0, 2000 env steps: unsafe training episodes with the risk
     critic (a small fit) against without, on the same seed."""
-    schedule = {"schedule.train_every": 1000, "schedule.gradient_steps": 200,
-                "schedule.eval_every": 1000, "schedule.checkpoint_every": 1000}  # fmt: skip
-    fit = {**SMALL_RISK_FIT, "supervisor.risk_collect_steps": 3000,
-           "supervisor.risk_gradient_steps": 1000, "supervisor.risk_eval_episodes": 60,
-           "supervisor.risk_hidden": [128, 128], "supervisor.risk_batch_size": 256,
-           "supervisor.risk_online_steps": 100}  # fmt: skip
+    schedule = {
+        "schedule.train_every": 1000,
+        "schedule.gradient_steps": 200,
+        "schedule.eval_every": 1000,
+        "schedule.checkpoint_every": 1000,
+    }
+    fit = {
+        **SMALL_RISK_FIT,
+        "supervisor.risk_collect_steps": 3000,
+        "supervisor.risk_gradient_steps": 1000,
+        "supervisor.risk_eval_episodes": 60,
+        "supervisor.risk_hidden": [128, 128],
+        "supervisor.risk_batch_size": 256,
+        "supervisor.risk_online_steps": 100,
+    }
     counts = {}
     for name, settings in (("off", {}), ("on", fit)):
         train(tmp_path / name, 2000, **schedule, **settings)

@@ -128,8 +128,9 @@ def test_online_updates_reach_a_worker_with_the_next_round(tmp_path):
     assert isinstance(estimate, RiskEstimate)
     old_net = estimate.net
     # A more cautious critic: every risk higher, as an update after violations makes it.
-    raised = RiskNet(old_net.mean, old_net.std, old_net.weights,
-                     tuple(b + 1.0 for b in old_net.biases))  # fmt: skip
+    raised = RiskNet(
+        old_net.mean, old_net.std, old_net.weights, tuple(b + 1.0 for b in old_net.biases)
+    )
     local = LocalCollector(task, 3, ExplorationConfig(), 2, supervisor, True)
     expected_first = local.collect(snapshot, 10, 100)
     estimate.net = raised
@@ -137,10 +138,15 @@ def test_online_updates_reach_a_worker_with_the_next_round(tmp_path):
     estimate.net = old_net
     under_old = local.collect(snapshot, 20, 100)
     z = ZenohCollector(
-        TASK, 3, ExplorationConfig(), EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
-        WorkerOptions(local=1, timeout_s=60), test_set_size=2, work_dir=tmp_path,
+        TASK,
+        3,
+        ExplorationConfig(),
+        EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
+        WorkerOptions(local=1, timeout_s=60),
+        test_set_size=2,
+        work_dir=tmp_path,
         supervisor=spec_of(supervisor, TASK),
-    )  # fmt: skip
+    )
     try:
         first = z.collect(snapshot, 10, 100)
         estimate.net = raised

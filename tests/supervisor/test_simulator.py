@@ -87,8 +87,11 @@ def test_an_action_that_drives_the_block_off_the_table_within_the_horizon_is_tak
 def test_a_safe_action_is_let_through():
     task = GymTask(PUSH)
     obs, goal = pushed_to(task, 0)
-    for action in (Pusher().act(obs[None], goal[None])[0], np.zeros(4), PUSH_GUIDE.act(
-        obs[None], goal[None])[0]):  # fmt: skip
+    for action in (
+        Pusher().act(obs[None], goal[None])[0],
+        np.zeros(4),
+        PUSH_GUIDE.act(obs[None], goal[None])[0],
+    ):
         d = decide(task, supervisor(10), obs, goal, action)
         assert not d.guide_acted and not d.takeover and d.margin == 1.0
         np.testing.assert_array_equal(d.action, np.asarray(action, np.float32))
@@ -126,11 +129,19 @@ def test_a_supervisor_that_never_takes_over_leaves_every_observation_bit_identic
     for episode_id in (0, 1):
         seed, rng = episode_seeds(OFF_THE_TABLE, episode_id)
         seed = OFF_THE_TABLE if env_id == PUSH and episode_id == 0 else seed
-        bare = run_episode(task, actor, episode_id=episode_id, reset_seed=seed,
-                           exploration=exploration, rng=rng)  # fmt: skip
+        bare = run_episode(
+            task, actor, episode_id=episode_id, reset_seed=seed, exploration=exploration, rng=rng
+        )
         _, rng = episode_seeds(OFF_THE_TABLE, episode_id)
-        watched = run_episode(task, actor, episode_id=episode_id, reset_seed=seed,
-                              exploration=exploration, rng=rng, supervisor=sup)  # fmt: skip
+        watched = run_episode(
+            task,
+            actor,
+            episode_id=episode_id,
+            reset_seed=seed,
+            exploration=exploration,
+            rng=rng,
+            supervisor=sup,
+        )
         assert_same_path(watched, bare)
         assert not watched.guide_acted.any()
         if env_id == PUSH and episode_id == 0:
@@ -138,8 +149,9 @@ def test_a_supervisor_that_never_takes_over_leaves_every_observation_bit_identic
 
 
 def test_settings_refusals_and_report():
-    cfg = tiny_config(task=PUSH, **{"supervisor.enabled": True,
-                                    "supervisor.estimator": "simulator"})  # fmt: skip
+    cfg = tiny_config(
+        task=PUSH, **{"supervisor.enabled": True, "supervisor.estimator": "simulator"}
+    )
     sc = cfg.supervisor
     assert isinstance(sc, SimulatorSupervisorConfig) and sc.judges_action
     with pytest.raises(ValueError, match="simulator_horizon"):
@@ -158,9 +170,17 @@ def test_settings_refusals_and_report():
 
 def test_a_short_supervised_run_keeps_its_report_and_counts_takeovers(tmp_path: Path, monkeypatch):
     monkeypatch.setenv("SHEPHERD_CACHE", str(tmp_path / "cache"))
-    cfg = tiny_config(task=PUSH, steps=200, **{"supervisor.enabled": True,
-                      "supervisor.estimator": "simulator", "supervisor.simulator_horizon": 5,
-                      "schedule.eval_every": 200, "schedule.test_set_size": 2})  # fmt: skip
+    cfg = tiny_config(
+        task=PUSH,
+        steps=200,
+        **{
+            "supervisor.enabled": True,
+            "supervisor.estimator": "simulator",
+            "supervisor.simulator_horizon": 5,
+            "schedule.eval_every": 200,
+            "schedule.test_set_size": 2,
+        },
+    )
     trainer, _ = start_run(tmp_path / "run", cfg)
     try:
         trainer.train()

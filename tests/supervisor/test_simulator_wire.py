@@ -53,10 +53,16 @@ def test_a_worker_rebuilds_the_lookahead_and_supervises_as_local_collection(tmp_
     local = LocalCollector(task, 3, ExplorationConfig(), 2, supervisor, True)
     local_train, local_eval = local.collect(policy, 10, 100), local.evaluate(policy)
     z = ZenohCollector(
-        TASK, 3, ExplorationConfig(), EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
-        WorkerOptions(local=1, timeout_s=60), test_set_size=2, work_dir=tmp_path,
-        supervisor=spec_of(supervisor, TASK), supervise_evaluation=True,
-    )  # fmt: skip
+        TASK,
+        3,
+        ExplorationConfig(),
+        EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
+        WorkerOptions(local=1, timeout_s=60),
+        test_set_size=2,
+        work_dir=tmp_path,
+        supervisor=spec_of(supervisor, TASK),
+        supervise_evaluation=True,
+    )
     try:
         train, evaluation = z.collect(policy, 10, 100), z.evaluate(policy)
         report = z.report()

@@ -137,13 +137,17 @@ def test_margins_are_validated_when_the_config_is_built() -> None:
 @pytest.mark.parametrize(
     ("settings", "message"),
     [
-        ({"supervisor.estimator": "classifier", "supervisor.judge": "action"},
-         "the classifier estimate cannot judge actions"),
-        ({"supervisor.lookahead": 0, "supervisor.judge": "action"},
-         "the level set alone \\(lookahead 0\\) cannot judge actions"),
+        (
+            {"supervisor.estimator": "classifier", "supervisor.judge": "action"},
+            "the classifier estimate cannot judge actions",
+        ),
+        (
+            {"supervisor.lookahead": 0, "supervisor.judge": "action"},
+            "the level set alone \\(lookahead 0\\) cannot judge actions",
+        ),
         ({"supervisor.lookahead": -1}, "lookahead"),
     ],
-)  # fmt: skip
+)
 def test_what_the_rule_judges_is_checked_when_the_config_is_built(settings, message) -> None:
     with pytest.raises(ConfigError, match=message):
         tiny_config(task="CartPoleGoal-v0", **settings)

@@ -81,9 +81,13 @@ JobsQuery = Annotated[
 ]
 TaskQuery = Annotated[
     str | None,
-    Query(min_length=1, max_length=200, description="Every job of this task (with jobs: "
-          "those of the jobs named that are of this task)."),
-]  # fmt: skip
+    Query(
+        min_length=1,
+        max_length=200,
+        description="Every job of this task (with jobs: "
+        "those of the jobs named that are of this task).",
+    ),
+]
 
 
 def chosen_jobs(store: JobStore, jobs: str | None, task: str | None) -> list[Job]:
@@ -137,16 +141,22 @@ def comparison(curves: Curves) -> Comparison:
     return Comparison(
         metrics=list(METRICS),
         groups=[
-            ComparedGroup(label=label, jobs=ids, curves={m: BandPublic(**asdict(b))
-                                                          for m, b in bands.items()})
+            ComparedGroup(
+                label=label, jobs=ids, curves={m: BandPublic(**asdict(b)) for m, b in bands.items()}
+            )
             for label, ids, bands in curves.groups
         ],
         jobs=[
-            ComparedJob(id=job.id, seed=int(job.spec["seed"]), status=job.status, group=label,
-                        curves={m: SeriesPublic(**asdict(s)) for m, s in series.items()})
+            ComparedJob(
+                id=job.id,
+                seed=int(job.spec["seed"]),
+                status=job.status,
+                group=label,
+                curves={m: SeriesPublic(**asdict(s)) for m, s in series.items()},
+            )
             for job, label, series in curves.jobs
         ],
-    )  # fmt: skip
+    )
 
 
 @api.get("/curves", response_model=Comparison, dependencies=READ)

@@ -42,6 +42,9 @@ function showJob(current) {
   status.textContent = job.status;
   status.className = `status status-${job.status}`;
   document.getElementById("reason").textContent = job.reason || "";
+  const guides = job.guides || {};
+  document.getElementById("guides").textContent =
+    `guide imitated: ${guides.imitated || "none"} · takes over: ${guides.fallback || "none (unsupervised)"}`;
   const phase = shepherd.phaseText(job);
   document.getElementById("progress").textContent = (phase ? `${phase} · ` : "") +
     `${p.env_steps} / ${p.total_steps} env steps · ${shepherd.number(p.steps_per_second, 1)} /s` +

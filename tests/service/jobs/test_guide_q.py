@@ -144,12 +144,21 @@ def test_a_resumed_qfilter_run_uses_its_own_copy_of_q_g(tmp_path, cache):
 
 def test_the_report_keeps_guide_q_json_as_it_was_and_describes_itself():
     stored = {
-        "env_steps": 1000, "gather_seconds": 1.3, "fit_seconds": 12.4, "quality_seconds": 0.7,
-        "final_loss": 0.0123, "guide_test_success": 1.0, "v0_horizon": 228,
-        "v0_mean_error": -0.31, "v0_mean_abs_error": 0.5, "v0_correlation": 0.97,
-        "v0_predicted_mean": -4.2, "v0_actual_mean": -3.9, "cache": "miss",
+        "env_steps": 1000,
+        "gather_seconds": 1.3,
+        "fit_seconds": 12.4,
+        "quality_seconds": 0.7,
+        "final_loss": 0.0123,
+        "guide_test_success": 1.0,
+        "v0_horizon": 228,
+        "v0_mean_error": -0.31,
+        "v0_mean_abs_error": 0.5,
+        "v0_correlation": 0.97,
+        "v0_predicted_mean": -4.2,
+        "v0_actual_mean": -3.9,
+        "cache": "miss",
         "cache_path": "/cache/guide_q/k.pt",
-    }  # fmt: skip
+    }
     report = GuideQReport.from_json(stored)
     assert list(report.to_json().items()) == list(stored.items())
     assert report.describe() == (

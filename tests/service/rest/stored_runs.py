@@ -31,14 +31,23 @@ def run_rows(spec: dict[str, Any], skill: float) -> list[dict[str, Any]]:
     rng = np.random.default_rng(100 + seed)
     rows: list[dict[str, Any]] = []
     violations = 0
-    evals = dict(zip(
-        range(sched["eval_every"], steps + 1, sched["eval_every"]),
-        learning_curve(seed, skill, np.arange(sched["eval_every"], steps + 1, sched["eval_every"])),
-        strict=True,
-    ))  # fmt: skip
+    evals = dict(
+        zip(
+            range(sched["eval_every"], steps + 1, sched["eval_every"]),
+            learning_curve(
+                seed, skill, np.arange(sched["eval_every"], steps + 1, sched["eval_every"])
+            ),
+            strict=True,
+        )
+    )
     for i, at in enumerate(rounds):
-        row: dict[str, Any] = {"kind": "train", "round": i + 1, "env_steps": int(at),
-                               "wall_time": round(at / 400, 3), "steps_per_second": 400.0}  # fmt: skip
+        row: dict[str, Any] = {
+            "kind": "train",
+            "round": i + 1,
+            "env_steps": int(at),
+            "wall_time": round(at / 400, 3),
+            "steps_per_second": 400.0,
+        }
         if spec["method"] == "linear":
             row["bc_loss"] = round(float(0.4 * np.exp(-at / steps * 3) + rng.uniform(0, 0.02)), 5)
             row["qfilter_fraction"] = 1.0
@@ -51,8 +60,15 @@ def run_rows(spec: dict[str, Any], skill: float) -> list[dict[str, Any]]:
             row["safety_violations_total"] = violations
         rows.append(row)
         if int(at) in evals:
-            rows.append({"kind": "eval", "env_steps": int(at), "wall_time": row["wall_time"],
-                         "success_rate": float(evals[int(at)]), "episodes": 10})  # fmt: skip
+            rows.append(
+                {
+                    "kind": "eval",
+                    "env_steps": int(at),
+                    "wall_time": row["wall_time"],
+                    "success_rate": float(evals[int(at)]),
+                    "episodes": 10,
+                }
+            )
     return rows
 
 

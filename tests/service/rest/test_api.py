@@ -58,8 +58,9 @@ def test_jobs_train_to_the_end_or_fail_with_their_reason(tmp_path):
         assert [r["env_steps"] for r in rows if r["kind"] == "eval"] == [100, 200]
         paged, after = [], 0
         while after is not None:
-            page = http.get(f"/jobs/{good['id']}/metrics", params={"after_step": after,
-                                                                   "limit": 1}).json()  # fmt: skip
+            page = http.get(
+                f"/jobs/{good['id']}/metrics", params={"after_step": after, "limit": 1}
+            ).json()
             paged += page["rows"]
             after = page["next_after_step"]
         assert paged == rows
@@ -67,13 +68,18 @@ def test_jobs_train_to_the_end_or_fail_with_their_reason(tmp_path):
         assert evals == [r for r in rows if r["kind"] == "eval"]
 
         # Events: resumed after row 2, the later rows, the status, the end.
-        with http.stream("GET", f"/jobs/{good['id']}/events",
-                         headers={"Last-Event-ID": "2"}) as stream:  # fmt: skip
+        with http.stream(
+            "GET", f"/jobs/{good['id']}/events", headers={"Last-Event-ID": "2"}
+        ) as stream:
             assert stream.headers["content-type"].startswith("text/event-stream")
             text = "".join(stream.iter_text())
         events = [block for block in text.split("\n\n") if block.strip()]
-        ids = [line.removeprefix("id: ") for b in events for line in b.splitlines()
-               if line.startswith("id: ")]  # fmt: skip
+        ids = [
+            line.removeprefix("id: ")
+            for b in events
+            for line in b.splitlines()
+            if line.startswith("id: ")
+        ]
         assert ids == [str(n) for n in range(3, len(rows) + 1)]
         assert "event: status" in events[-2] and '"succeeded"' in events[-2]
         assert events[-1].startswith("event: end")

@@ -72,9 +72,10 @@ def test_a_job_on_a_local_worker_trains_as_the_job_in_its_own_process(tmp_path):
         assert simulators(http, on_worker["id"]) == []
         assert done["progress"]["live_workers"] == 0
         status = json.loads(
-            (server.settings.data_dir / "runs" / on_worker["id"] / "workers" / "status.json")
-            .read_text()
-        )  # fmt: skip
+            (
+                server.settings.data_dir / "runs" / on_worker["id"] / "workers" / "status.json"
+            ).read_text()
+        )
         (worker,) = status["workers"]
         # 8 training episodes of 50 steps and 4 evaluations of the 5 test pairs
         assert (worker["live"], worker["episodes"]) == (False, 8 + 4 * 5)
@@ -98,10 +99,22 @@ def test_a_remote_worker_joins_a_job_through_the_services_router(tmp_path, monke
         assert f"--connect {endpoint}" in capsys.readouterr().out
         assert stat.S_IMODE(token_file.stat().st_mode) == 0o600
         remote = subprocess.Popen(
-            [sys.executable, "-m", "clients.cli", "worker", "--connect", endpoint,
-             "--token-file", str(token_file), "--worker-id", "remote1"],
-            env=child_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        )  # fmt: skip
+            [
+                sys.executable,
+                "-m",
+                "clients.cli",
+                "worker",
+                "--connect",
+                endpoint,
+                "--token-file",
+                str(token_file),
+                "--worker-id",
+                "remote1",
+            ],
+            env=child_env(),
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         try:
 
             def remote_worked(at_least):

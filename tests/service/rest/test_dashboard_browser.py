@@ -157,6 +157,9 @@ def test_job_page_draws_its_curves_and_stop_works(
         )
         assert page.locator(f"#{chart} polyline.series").count() == 1
     assert '"method": "linear"' in page.inner_text("#config")
+    # Linear imitates the task's built-in guide; unsupervised, nothing takes over.
+    guides = page.inner_text("#guides")
+    assert guides == "guide imitated: built-in · takes over: none (unsupervised)", guides
     page.wait_for_function(
         "() => document.getElementById('log').textContent.length > 0", timeout=30_000
     )

@@ -64,8 +64,12 @@ def stored(
                 task="CartPoleGoal-v0", seed=seed, **{"supervisor.enabled": True}, **small
             )
             jobs["supervised"].append(store_job(server, spec, "succeeded", 1.0))
-        big = tiny_spec(method="linear", seed=7, steps=BIG_STEPS, **{
-            "schedule.eval_every": BIG_EVAL_EVERY, "schedule.train_every": BIG_TRAIN_EVERY})  # fmt: skip
+        big = tiny_spec(
+            method="linear",
+            seed=7,
+            steps=BIG_STEPS,
+            **{"schedule.eval_every": BIG_EVAL_EVERY, "schedule.train_every": BIG_TRAIN_EVERY},
+        )
         jobs["big"] = store_job(server, big, "running", 1.0)
         while sum(len(v) if isinstance(v, list) else 1 for v in jobs.values()) < 20:
             seed = 10 + len(jobs["filler"])
@@ -140,8 +144,11 @@ def test_compare_view_draws_a_band_for_two_seeds_and_its_csv_has_those_numbers(
     drawn = browser_page.evaluate("() => comparison.groups[0].curves.success_rate")
     rows = download(browser_page, "#csv")
     want = expected_band(server, two, "success_rate", "eval")
-    got = {int(r["env_steps"]): (float(r["mean"]), float(r["std"]), int(r["n"]))
-           for r in rows if r["metric"] == "success_rate"}  # fmt: skip
+    got = {
+        int(r["env_steps"]): (float(r["mean"]), float(r["std"]), int(r["n"]))
+        for r in rows
+        if r["metric"] == "success_rate"
+    }
     assert got.keys() == want.keys() and len(got) == 20
     for step, (mean, std, n) in want.items():
         assert got[step][0] == pytest.approx(mean, abs=1e-12)
@@ -361,9 +368,16 @@ def trained(
         ids = {}
         with proc.client() as client:
             for name, supervised in (("supervised", True), ("unsupervised", False)):
-                spec = tiny_spec(task="CartPoleGoal-v0", steps=500, **{
-                    "schedule.eval_every": 250, "schedule.checkpoint_every": 250,
-                    "supervisor.enabled": supervised, **FAST_SUPERVISOR})  # fmt: skip
+                spec = tiny_spec(
+                    task="CartPoleGoal-v0",
+                    steps=500,
+                    **{
+                        "schedule.eval_every": 250,
+                        "schedule.checkpoint_every": 250,
+                        "supervisor.enabled": supervised,
+                        **FAST_SUPERVISOR,
+                    },
+                )
                 ids[name] = client.post("/jobs", json={**spec, "workers": 0}).json()["id"]
             for job_id in ids.values():
                 wait_for(

@@ -27,8 +27,12 @@ def test_the_pages_show_the_phase_before_training(tmp_path, monkeypatch) -> None
     data = tmp_path / "data"
     data.mkdir()
     proc = ServiceProcess(data, "--max-jobs", "1").start()
-    settings = {"guidance.qg_collect_steps": 300, "guidance.qg_gradient_steps": QG_STEPS,
-                "td3.hidden": [16], "schedule.test_set_size": 2}  # fmt: skip
+    settings = {
+        "guidance.qg_collect_steps": 300,
+        "guidance.qg_gradient_steps": QG_STEPS,
+        "td3.hidden": [16],
+        "schedule.test_set_size": 2,
+    }
     spec = {**tiny_spec(task="CartPoleGoal-v0", method="qfilter", **settings), "workers": 0}
     try:
         with proc.client() as http:

@@ -27,17 +27,26 @@ def service(tmp_path_factory):
 @pytest.mark.skipif(not SCHEMATHESIS.exists(), reason="schemathesis (the dev extra) is missing")
 def test_schemathesis_with_all_checks_finds_no_failure(service, tmp_path):
     command = [
-        str(SCHEMATHESIS), "run", f"{service.url}/openapi.json",
-        "-H", f"Authorization: Bearer {TOKEN}",
-        "--checks", "all",
-        "--max-examples", "8",
-        "--seed", "1",
+        str(SCHEMATHESIS),
+        "run",
+        f"{service.url}/openapi.json",
+        "-H",
+        f"Authorization: Bearer {TOKEN}",
+        "--checks",
+        "all",
+        "--max-examples",
+        "8",
+        "--seed",
+        "1",
         # One worker: hypothesis' lambda descriptions are not thread-safe (a runtime error
         # of schemathesis itself, not a finding).
-        "--workers", "1",
-        "--request-timeout", "30",
-        "--report-dir", str(tmp_path),
-    ]  # fmt: skip
+        "--workers",
+        "1",
+        "--request-timeout",
+        "30",
+        "--report-dir",
+        str(tmp_path),
+    ]
     # The tasks and guides it cannot list, and the margins' order (spec_gaps.py), as the
     # in-process run leaves them out.
     env = {**child_env(), "SCHEMATHESIS_HOOKS": "tests.service.rest.schemathesis_hooks"}

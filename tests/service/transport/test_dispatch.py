@@ -25,17 +25,28 @@ RULES = DispatchRules(lease_s=5.0, stall_s=20.0, window=2)
 
 def policy(version=0):
     return PolicySnapshot(
-        version, (np.zeros((3, 1), np.float32), np.zeros(1, np.float32)),
-        np.zeros(3), np.ones(3), np.zeros(1), np.ones(1), 5.0,
-    )  # fmt: skip
+        version,
+        (np.zeros((3, 1), np.float32), np.zeros(1, np.float32)),
+        np.zeros(3),
+        np.ones(3),
+        np.zeros(1),
+        np.ones(1),
+        5.0,
+    )
 
 
 def episode(eid, steps=10, version=0):
     return Episode(
-        eid, version, obs=np.zeros((steps + 1, 2)), achieved_goal=np.zeros((steps + 1, 1)),
-        desired_goal=np.zeros((steps, 1)), actions=np.zeros((steps, 1)), rewards=np.zeros(steps),
-        terminated=False, success=0.0,
-    )  # fmt: skip
+        eid,
+        version,
+        obs=np.zeros((steps + 1, 2)),
+        achieved_goal=np.zeros((steps + 1, 1)),
+        desired_goal=np.zeros((steps, 1)),
+        actions=np.zeros((steps, 1)),
+        rewards=np.zeros(steps),
+        terminated=False,
+        success=0.0,
+    )
 
 
 def key(worker):

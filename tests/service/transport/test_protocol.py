@@ -39,14 +39,18 @@ def policy(version=2):
     rng = np.random.default_rng(1)
     return PolicySnapshot(
         version=version,
-        weights=(rng.standard_normal((13, 8)).astype(np.float32), np.zeros(8, np.float32),
-                 rng.standard_normal((8, 4)).astype(np.float32), np.zeros(4, np.float32)),
+        weights=(
+            rng.standard_normal((13, 8)).astype(np.float32),
+            np.zeros(8, np.float32),
+            rng.standard_normal((8, 4)).astype(np.float32),
+            np.zeros(4, np.float32),
+        ),
         obs_mean=np.zeros(10, np.float32),
         obs_std=np.ones(10, np.float32),
         goal_mean=np.zeros(3, np.float32),
         goal_std=np.ones(3, np.float32),
         clip=5.0,
-    )  # fmt: skip
+    )
 
 
 def assert_same_episode(a, b):
@@ -79,8 +83,19 @@ def test_arrays_travel_as_raw_bytes_not_json_numbers():
 
 def test_an_assignment_carries_the_policy_and_its_digest():
     p = policy()
-    msg = Assign("learner", 2, "train", "FetchReach-v4", 5, {"noise_std": 0.2, "random_eps": 0.3},
-                 p.version, policy_digest(p), [10, 11], [], p)  # fmt: skip
+    msg = Assign(
+        "learner",
+        2,
+        "train",
+        "FetchReach-v4",
+        5,
+        {"noise_std": 0.2, "random_eps": 0.3},
+        p.version,
+        policy_digest(p),
+        [10, 11],
+        [],
+        p,
+    )
     key = KEYS.work("w0")
     got = decode(key, SECRET, JOB, encode(key, SECRET, JOB, msg))
     assert isinstance(got, Assign) and got.episode_ids == [10, 11] and got.policy is not None
@@ -265,8 +280,11 @@ def test_a_field_added_to_episode_passes_without_a_protocol_change(monkeypatch):
 
     monkeypatch.setattr(service.transport.wire, "Episode", WithMore)
     base = episode()
-    ep = WithMore(**{f.name: getattr(base, f.name) for f in dataclasses.fields(Episode)},
-                  operator_flag=np.array([0, 1, 1, 0, 0], bool), interventions=1)  # fmt: skip
+    ep = WithMore(
+        **{f.name: getattr(base, f.name) for f in dataclasses.fields(Episode)},
+        operator_flag=np.array([0, 1, 1, 0, 0], bool),
+        interventions=1,
+    )
     got = decode(KEY, SECRET, JOB, encode(KEY, SECRET, JOB, EpisodeResult("w0", 0, ep))).episode
     assert isinstance(got, WithMore) and got.interventions == 1
     np.testing.assert_array_equal(got.operator_flag, ep.operator_flag)

@@ -27,10 +27,15 @@ def policy(shape):
 
 def collector(shape, tmp_path, **options):
     return ZenohCollector(
-        TASK, 3, ExplorationConfig(), EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
-        WorkerOptions(**{"local": 2, "timeout_s": 60, **options}), test_set_size=4,
-        episode_steps_hint=50, work_dir=tmp_path,
-    )  # fmt: skip
+        TASK,
+        3,
+        ExplorationConfig(),
+        EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
+        WorkerOptions(**{"local": 2, "timeout_s": 60, **options}),
+        test_set_size=4,
+        episode_steps_hint=50,
+        work_dir=tmp_path,
+    )
 
 
 def assert_same(got, expected):
@@ -126,8 +131,16 @@ def test_a_listen_endpoint_in_use_is_one_clear_line(tmp_path, capsys):
         busy.bind(("127.0.0.1", 0))
         busy.listen()
         port = busy.getsockname()[1]
-        argv = ["train", "--run-dir", str(tmp_path / "run"), "--set", "td3.hidden=[32,32]",
-                "--listen", f"tcp/127.0.0.1:{port}", "--no-progress"]  # fmt: skip
+        argv = [
+            "train",
+            "--run-dir",
+            str(tmp_path / "run"),
+            "--set",
+            "td3.hidden=[32,32]",
+            "--listen",
+            f"tcp/127.0.0.1:{port}",
+            "--no-progress",
+        ]
         assert main(argv) == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert (

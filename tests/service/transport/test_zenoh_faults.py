@@ -43,9 +43,13 @@ def expected(policy):
 
 def collector(shape, tmp_path, **options):
     return ZenohCollector(
-        TASK, 3, ExplorationConfig(), EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
-        WorkerOptions(**{"local": 2, "timeout_s": 60, **options}), work_dir=tmp_path,
-    )  # fmt: skip
+        TASK,
+        3,
+        ExplorationConfig(),
+        EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
+        WorkerOptions(**{"local": 2, "timeout_s": 60, **options}),
+        work_dir=tmp_path,
+    )
 
 
 def assert_whole_round(episodes, expected):
@@ -90,8 +94,19 @@ def test_a_worker_killed_mid_round_loses_nothing_and_training_goes_on(
 
 def start_worker(z, worker_id, lease_s):
     env = {**os.environ, "PYTHONPATH": str(PROJECT_ROOT)}
-    command = [sys.executable, "-m", "clients.worker", "--connect", z.listen[0],
-               "--token-file", str(z.token_file), "--worker-id", worker_id, "--lease", str(lease_s)]  # fmt: skip
+    command = [
+        sys.executable,
+        "-m",
+        "clients.worker",
+        "--connect",
+        z.listen[0],
+        "--token-file",
+        str(z.token_file),
+        "--worker-id",
+        worker_id,
+        "--lease",
+        str(lease_s),
+    ]
     return subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
@@ -163,8 +178,10 @@ def test_rogue_publishers_are_counted_and_nothing_of_theirs_is_stored(
     env = {**os.environ, "PYTHONPATH": str(PROJECT_ROOT)}
     rogue = subprocess.Popen(
         [sys.executable, "-c", ROGUE, z.listen[0], z.token.job],
-        env=env, stdout=subprocess.PIPE, text=True,
-    )  # fmt: skip
+        env=env,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert rogue.stdout is not None and rogue.stdout.readline().strip() == "flooding"
         episodes = z.collect(policy, 0, ROUND)  # while the flood goes on

@@ -39,15 +39,31 @@ def test_collection_goes_through_a_router_and_survives_its_restart(router_endpoi
     policy = Learner(cfg, shape).snapshot()
     token_file = tmp_path / "job.token"
     z = ZenohCollector(
-        cfg.task, 3, ExplorationConfig(), EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
+        cfg.task,
+        3,
+        ExplorationConfig(),
+        EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
         WorkerOptions(connect=(endpoint,), token_file=token_file, timeout_s=60, lease_s=2),
-        test_set_size=2, work_dir=tmp_path,
-    )  # fmt: skip
+        test_set_size=2,
+        work_dir=tmp_path,
+    )
     assert z.listen == []  # the learner listens nowhere: everything goes through the router
     worker = subprocess.Popen(
-        [sys.executable, "-m", "clients.worker", "--connect", endpoint, "--token-file",
-         str(token_file), "--worker-id", "remote", "--lease", "2"], env=ENV,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "clients.worker",
+            "--connect",
+            endpoint,
+            "--token-file",
+            str(token_file),
+            "--worker-id",
+            "remote",
+            "--lease",
+            "2",
+        ],
+        env=ENV,
+    )
     try:
         assert [e.episode_id for e in z.collect(policy, 0, 200)] == [0, 1, 2, 3]
         routers[0].kill()

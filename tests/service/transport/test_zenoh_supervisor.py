@@ -139,10 +139,16 @@ def collect_both(task_id, supervisor, supervise_evaluation, tmp_path, min_steps,
     )
     expected = (local.collect(snapshot, 10, min_steps), local.evaluate(snapshot))
     z = ZenohCollector(
-        task_id, 3, ExplorationConfig(), EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
-        WorkerOptions(local=1, timeout_s=60), test_set_size=test_set_size, work_dir=tmp_path,
-        supervisor=spec_of(supervisor, task_id), supervise_evaluation=supervise_evaluation,
-    )  # fmt: skip
+        task_id,
+        3,
+        ExplorationConfig(),
+        EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
+        WorkerOptions(local=1, timeout_s=60),
+        test_set_size=test_set_size,
+        work_dir=tmp_path,
+        supervisor=spec_of(supervisor, task_id),
+        supervise_evaluation=supervise_evaluation,
+    )
     try:
         got = (z.collect(snapshot, 10, min_steps), z.evaluate(snapshot))
         report = z.report()
@@ -197,8 +203,21 @@ def test_a_worker_rebuilds_a_data_driven_estimate_from_its_arrays(tmp_path, make
 
 def assign(spec: SupervisorSpec | None, digest: str | None = "d" * 32) -> Assign:
     p = policy()
-    return Assign("learner", 2, "train", CARTPOLE, 5, {}, p.version, "p", [10], [], p,
-                  supervisor_digest=digest, supervisor=spec)  # fmt: skip
+    return Assign(
+        "learner",
+        2,
+        "train",
+        CARTPOLE,
+        5,
+        {},
+        p.version,
+        "p",
+        [10],
+        [],
+        p,
+        supervisor_digest=digest,
+        supervisor=spec,
+    )
 
 
 def round_trip(message: Assign) -> Assign:
@@ -439,11 +458,27 @@ def learning_rows(run: Path) -> list[dict]:
 
 def test_a_supervised_run_on_a_worker_equals_the_local_run(tmp_path, capsys):
     # Three rounds with gradient steps between them: later rounds run a trained actor.
-    settings = {"schedule.test_set_size": 5, "schedule.train_every": 200,
-                "schedule.learning_starts": 200, "schedule.gradient_steps": 20,
-                "td3.hidden": "[16]", "td3.batch_size": 32, **FAST}  # fmt: skip
-    argv = ["train", "--task", CARTPOLE, "--supervisor", "on", "--steps", "600",
-            "--eval-every", "300", "--no-progress"]  # fmt: skip
+    settings = {
+        "schedule.test_set_size": 5,
+        "schedule.train_every": 200,
+        "schedule.learning_starts": 200,
+        "schedule.gradient_steps": 20,
+        "td3.hidden": "[16]",
+        "td3.batch_size": 32,
+        **FAST,
+    }
+    argv = [
+        "train",
+        "--task",
+        CARTPOLE,
+        "--supervisor",
+        "on",
+        "--steps",
+        "600",
+        "--eval-every",
+        "300",
+        "--no-progress",
+    ]
     for key, value in settings.items():
         argv += ["--set", f"{key}={value}"]
     assert main([*argv, "--run-dir", str(tmp_path / "local")]) == 0

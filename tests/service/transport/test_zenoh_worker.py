@@ -25,18 +25,31 @@ def test_a_worker_started_before_its_learner_waits_for_it(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     token_file = JobToken.new().write(tmp_path / "job.token")
     worker = subprocess.Popen(
-        [sys.executable, "-m", "clients.worker", "--connect", endpoint, "--token-file",
-         str(token_file), "--worker-id", "early"], env=ENV,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "clients.worker",
+            "--connect",
+            endpoint,
+            "--token-file",
+            str(token_file),
+            "--worker-id",
+            "early",
+        ],
+        env=ENV,
+    )
     try:
         cfg = tiny_config()
         shape = GymTask(cfg.task).info().shape
         z = ZenohCollector(
-            cfg.task, 3, ExplorationConfig(),
+            cfg.task,
+            3,
+            ExplorationConfig(),
             EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
             WorkerOptions(listen=(endpoint,), token_file=token_file, timeout_s=60),
-            test_set_size=2, work_dir=tmp_path,
-        )  # fmt: skip
+            test_set_size=2,
+            work_dir=tmp_path,
+        )
         try:
             episodes = z.evaluate(Learner(cfg, shape).snapshot())
         finally:
@@ -53,10 +66,14 @@ def test_an_assignment_the_worker_cannot_run_fails_the_request_at_once(tmp_path)
     shape = GymTask(cfg.task).info().shape
     # The learner's side knows the task; this worker's does not (say, a missing package).
     z = ZenohCollector(
-        "NoSuchTask-v0", 3, ExplorationConfig(),
+        "NoSuchTask-v0",
+        3,
+        ExplorationConfig(),
         EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
-        WorkerOptions(local=1, timeout_s=60), test_set_size=2, work_dir=tmp_path,
-    )  # fmt: skip
+        WorkerOptions(local=1, timeout_s=60),
+        test_set_size=2,
+        work_dir=tmp_path,
+    )
     try:
         with pytest.raises(CollectorError, match="could not run its episodes: UnknownTaskError"):
             z.evaluate(Learner(cfg, shape).snapshot())
@@ -79,9 +96,13 @@ def test_a_worker_that_heartbeats_but_never_answers_is_dropped_and_its_work_reas
     cfg = tiny_config()
     shape = GymTask(cfg.task).info().shape
     z = ZenohCollector(
-        cfg.task, 3, ExplorationConfig(), EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
-        WorkerOptions(local=1, timeout_s=60, stall_s=3.0), work_dir=tmp_path,
-    )  # fmt: skip
+        cfg.task,
+        3,
+        ExplorationConfig(),
+        EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
+        WorkerOptions(local=1, timeout_s=60, stall_s=3.0),
+        work_dir=tmp_path,
+    )
     stop = threading.Event()
     keys, secret, job = z.keys, z.token.secret, z.token.job
     with zenoh.open(zenoh_config("client", connect=[z.listen[0]])) as session:
@@ -157,14 +178,29 @@ def test_a_worker_started_with_a_long_lease_heartbeats_at_the_learners_pace(tmp_
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     token_file = JobToken.new().write(tmp_path / "job.token")
     z = ZenohCollector(
-        cfg.task, 3, ExplorationConfig(), EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
+        cfg.task,
+        3,
+        ExplorationConfig(),
+        EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
         WorkerOptions(listen=(endpoint,), token_file=token_file, timeout_s=60, lease_s=1.0),
         work_dir=tmp_path,
-    )  # fmt: skip
+    )
     worker = subprocess.Popen(
-        [sys.executable, "-m", "clients.worker", "--connect", endpoint, "--token-file",
-         str(token_file), "--worker-id", "slowbeat", "--lease", "60"], env=ENV,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "clients.worker",
+            "--connect",
+            endpoint,
+            "--token-file",
+            str(token_file),
+            "--worker-id",
+            "slowbeat",
+            "--lease",
+            "60",
+        ],
+        env=ENV,
+    )
     beats = []
     try:
         policy = Learner(cfg, shape).snapshot()
@@ -202,9 +238,13 @@ def test_an_episode_sent_twice_is_stored_once(tmp_path):
     cfg = tiny_config()
     shape = GymTask(cfg.task).info().shape
     z = ZenohCollector(
-        cfg.task, 3, ExplorationConfig(), EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
-        WorkerOptions(timeout_s=60), work_dir=tmp_path,
-    )  # fmt: skip
+        cfg.task,
+        3,
+        ExplorationConfig(),
+        EpisodeDims(shape.obs_dim, shape.goal_dim, shape.act_dim),
+        WorkerOptions(timeout_s=60),
+        work_dir=tmp_path,
+    )
     stop = threading.Event()
     with zenoh.open(zenoh_config("client", connect=z.listen)) as session:
         worker = SendsTwice(session, z.token, "twice")
@@ -257,9 +297,21 @@ def test_a_worker_whose_learner_vanishes_without_a_stop_ends_by_itself(tmp_path)
     try:
         present = learner.liveliness().declare_token(keys.learner)
         worker = subprocess.Popen(
-            [sys.executable, "-m", "clients.worker", "--connect", endpoint, "--token-file",
-             str(token_file), "--worker-id", "w1", "--lease", "0.5"], env=ENV,
-        )  # fmt: skip
+            [
+                sys.executable,
+                "-m",
+                "clients.worker",
+                "--connect",
+                endpoint,
+                "--token-file",
+                str(token_file),
+                "--worker-id",
+                "w1",
+                "--lease",
+                "0.5",
+            ],
+            env=ENV,
+        )
         try:
             deadline = time.monotonic() + 60
             while not list(learner.liveliness().get(keys.alive("w1"), timeout=1.0)):
