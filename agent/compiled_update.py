@@ -3,11 +3,12 @@
 
 The maths is ``agent.td3``'s, the same function the eager update runs; this module only
 compiles it, once per process and kind of unit: a single step (critics only, or with the
-actor), and ``policy_delay`` steps in one graph (the critics' steps and the last one's
+actor), and ``policy_delay`` steps in one call (the critics' steps and the last one's
 actor and polyak steps), which a round runs so that the per-call costs (dynamo's guards,
 the wrapper's buffers and copies) are paid once per unit. Every BC filter's reference is
-traced into the graph; the fused Adam kernel is called by the graph as it is
-(``agent.td3.adam_``).
+traced into the graphs. Adam is torch's fused kernel, the eager update's own call, run
+between the graphs of a step (``agent.td3.adam_``: torch cannot trace it), so a unit is a
+few graphs with Adam between them.
 
 What is not in the graph: the smoothing noise is drawn eagerly (``smoothing_noise``), and
 Q^G's values come in the batch, computed once per round. Rounding differs from the eager
@@ -42,14 +43,15 @@ def compiled_unit(
     options: tuple[tuple[str, Any], ...] = (),
 ) -> Callable[..., dict[str, torch.Tensor]]:
     """``unit_step`` compiled, once per process and inductor ``options``; each kind of unit
-    (its steps, each BC filter, each precision) is traced and compiled on its first call."""
+    (its steps, each BC filter, each precision) is traced and compiled on its first call.
+    Not ``fullgraph``: Adam runs between the graphs."""
     if options not in _COMPILED:
         # Variants: kinds of unit x the filters x network shapes x precisions; the default
         # limit (8) would silently fall back to eager for the later ones.
         dynamo_config: Any = torch._dynamo.config
         dynamo_config.recompile_limit = max(dynamo_config.recompile_limit, 64)
         _COMPILED[options] = torch.compile(
-            unit_step, fullgraph=True, dynamic=False, options=dict(options) or None
+            unit_step, fullgraph=False, dynamic=False, options=dict(options) or None
         )
     return _COMPILED[options]
 

@@ -326,10 +326,7 @@ class AdamMoments:
         )
 
 
-@torch.library.custom_op(
-    "shepherd::adam_", mutates_args=("params", "exp_avgs", "exp_avg_sqs", "steps")
-)
-def _fused_adam(
+def _fused_adam_body(
     params: list[torch.Tensor],
     grads: list[torch.Tensor],
     exp_avgs: list[torch.Tensor],
@@ -360,21 +357,22 @@ def _fused_adam(
     )
 
 
-@_fused_adam.register_fake
-def _(*args: Any) -> None:
-    """What the graph's tracer needs: the operator returns nothing (it works in place)."""
-    return None
+_adam_between_graphs = torch.compiler.disable(_fused_adam_body)
+"""The same, where ``torch.compile`` traces the update: the fused kernel cannot be traced
+(torch marks it so), and wrapped as a custom operator the graph copied every parameter and
+moment around it (0.61 ms a call against 0.26 eagerly); run between the graph's pieces
+instead, it costs what it costs eagerly."""
 
 
 def adam_(params: Tensors, grads: Tensors, moments: AdamMoments, s: AdamSettings) -> None:
     """One step of torch's fused Adam on ``params`` in place, moments and step counts too.
 
     The one Adam of every update: ``torch.optim.Adam(fused=True).step()`` to the bit,
-    eagerly and inside the compiled graph alike. ``torch.compile`` cannot trace the fused
-    kernel (it is ``torch.compiler.disable``d), so it is wrapped as a custom operator that
-    the graph calls as it is. Gradients must be contiguous (fused CPU Adam mis-updates
-    others); autograd's and ``torch.func``'s are."""
-    _fused_adam(
+    eagerly and in the compiled update alike, which runs it between its graphs.
+    Gradients must be contiguous (fused CPU Adam mis-updates others); autograd's and
+    ``torch.func``'s are."""
+    run = _adam_between_graphs if torch.compiler.is_compiling() else _fused_adam_body
+    run(
         params,
         grads,
         moments.exp_avg,
@@ -392,8 +390,7 @@ def polyak_update(
 ) -> None:
     """``target <- target + tau * (online - target)`` for every pair, in place."""
     with torch.no_grad():
-        for target, param in zip(targets, online, strict=True):
-            target.lerp_(param, tau)
+        torch._foreach_lerp_(list(targets), list(online), tau)
 
 
 # --- the gradient step ----------------------------------------------------------------------

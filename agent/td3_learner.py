@@ -79,23 +79,30 @@ class TD3Learner:
             actor_adam=AdamSettings.of(self.actor_opt),
             bf16=precision == "bf16",
         )
+        self._state: StepState | None = None
         self.compiled: CompiledUpdate | None = None
         if update == "compiled":
             self.compiled = CompiledUpdate(self.constants, cfg.policy_delay)
 
     def step_state(self) -> StepState:
         """The learner's own tensors, as ``unit_step`` reads and writes them: its parameters
-        without autograd, sharing their storage, and its optimisers' state. Taken afresh
-        for every unit, since loading an optimiser's state replaces its tensors (and a
-        copy of the learner has tensors of its own)."""
-        return StepState(
-            detached(self.actor),
-            detached(self.critic),
-            detached(self.actor_target),
-            detached(self.critic_target),
-            AdamMoments.of(self.actor_opt),
-            AdamMoments.of(self.critic_opt),
-        )
+        without autograd, sharing their storage, and its optimisers' state. Kept from one
+        unit to the next (parameters are loaded in place), and taken afresh after the
+        optimisers' state is loaded (which replaces its tensors) or the learner copied."""
+        if self._state is None:
+            self._state = StepState(
+                detached(self.actor),
+                detached(self.critic),
+                detached(self.actor_target),
+                detached(self.critic_target),
+                AdamMoments.of(self.actor_opt),
+                AdamMoments.of(self.critic_opt),
+            )
+        return self._state
+
+    def __getstate__(self) -> dict:
+        # A copy (copy.deepcopy, pickle) has tensors of its own: its views are made anew.
+        return {**self.__dict__, "_state": None}
 
     def warm_up(
         self, batch_size: int, bc_filter: BCFilter | None, guide_q: bool, units: bool = True
@@ -166,4 +173,5 @@ class TD3Learner:
         self.critic_target.load_state_dict(state["critic_target"])
         self.actor_opt.load_state_dict(state["actor_opt"])
         self.critic_opt.load_state_dict(state["critic_opt"])
+        self._state = None  # the optimisers' state tensors are new
         self.updates = int(state["updates"])
