@@ -13,7 +13,7 @@ from agent.normalizer import Normalizer
 from agent.policy import PolicySnapshot
 from agent.replay import Batch, HerReplayBuffer
 from agent.td3 import TensorBatch, actor_steps, return_bounds
-from agent.td3_learner import TD3Learner
+from agent.td3_networks import TD3Networks
 from controllers.protocols import Actor, TaskShape
 
 
@@ -41,7 +41,7 @@ class Learner:
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 0x5EED]))
         bounds = return_bounds(task.reward_range, cfg.td3.gamma)
-        self.td3 = TD3Learner(
+        self.td3 = TD3Networks(
             cfg.td3,
             task.obs_dim + task.goal_dim,
             task.act_dim,

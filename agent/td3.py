@@ -2,7 +2,7 @@
 losses, Adam, the polyak step and the whole gradient step as pure functions of tensors.
 
 Both ways of running the update call these functions. The eager update
-(``td3_update: eager``, ``agent.td3_learner.TD3Learner``) runs ``unit_step`` as it is;
+(``td3_update: eager``, ``agent.td3_networks.TD3Networks``) runs ``unit_step`` as it is;
 the compiled one (``agent.compiled_update``) hands the same ``unit_step`` to
 ``torch.compile``, as Acme jits the ``update_step`` it would otherwise run eagerly. What
 differs between the two is how a gradient is taken (``value_and_grad``: autograd eagerly,

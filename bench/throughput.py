@@ -27,7 +27,7 @@ its end (Shepherd's final evaluation and checkpoint) cancels. Both sides are tim
 way over the same span.
 
 The CPU's fp32 peak is measured here at run time (a 2048 x 2048 matmul at 1 thread, best
-of several), and the gradient step's FLOP rate is Shepherd's ``TD3Learner.update`` timed
+of several), and the gradient step's FLOP rate is Shepherd's ``TD3Networks.update`` timed
 alone on batches from the long run's buffer, as a fraction of that peak.
 
     python bench/throughput.py                         # 2000 and 7000 steps, once each
@@ -250,7 +250,7 @@ def guidance_seconds(learner, steps: int = 1000, repeats: int = 5) -> float | No
 
 
 def gradient_step_rate(learner, steps: int = 1000) -> float:
-    """``TD3Learner.update_stacked`` alone (the updates of a round, as the learner runs
+    """``TD3Networks.update_stacked`` alone (the updates of a round, as the learner runs
     them), on ``steps`` batches sampled from the run's buffer."""
     import numpy as np
 

@@ -8,7 +8,7 @@ batch 100) on seeded random batches, 20 as a round (``update_stacked``) and 20 o
     PYTHONPATH=NEW_TREE python bench/update_dump.py -o new.pt --method qfilter
     python bench/update_dump.py --compare old.pt new.pt       # max_difference=0.0: the same
 
-Works with trees from before ``TD3Learner`` left ``agent/td3.py``. Prints
+Works with trees from before (``TD3Learner``, in ``agent/td3.py``). Prints
 ``max_difference=X`` (the largest absolute difference of any tensor, inf where a non-tensor
 or a key differs) with ``--compare``.
 """
@@ -27,10 +27,13 @@ IN, ACT, BATCH, STEPS = 28, 4, 100, 40
 
 def learner_class() -> Any:
     try:
-        from agent.td3_learner import TD3Learner
-    except ImportError:  # the layout before the update was written once
-        from agent.td3 import TD3Learner  # type: ignore[attr-defined,no-redef]
-    return TD3Learner
+        from agent.td3_networks import TD3Networks
+    except ImportError:  # the layouts before: TD3Learner in agent/td3.py or td3_learner.py
+        try:
+            from agent.td3_learner import TD3Learner as TD3Networks  # type: ignore[no-redef]
+        except ImportError:
+            from agent.td3 import TD3Learner as TD3Networks  # type: ignore[attr-defined,no-redef]
+    return TD3Networks
 
 
 def dump(update: str, method: str, out: str) -> None:

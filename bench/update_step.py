@@ -39,7 +39,7 @@ from throughput import peak_gflops, td3_step_flops
 from agent.config import TD3Config
 from agent.guidance import BCFilter, filter_of, method_names
 from agent.td3 import TensorBatch
-from agent.td3_learner import TD3Learner
+from agent.td3_networks import TD3Networks
 
 OBS, GOAL, ACT = 25, 3, 4
 """FetchPush-v4's sizes."""
@@ -76,7 +76,7 @@ def stack(data: list[TensorBatch]) -> TensorBatch:
 
 
 def run(
-    learner: TD3Learner, data: list[TensorBatch], steps: int, bc_filter: BCFilter
+    learner: TD3Networks, data: list[TensorBatch], steps: int, bc_filter: BCFilter
 ) -> tuple[float, float]:
     """Wall-clock and CPU seconds of this process for ``steps`` updates, cycling
     through ``data``."""
@@ -87,7 +87,7 @@ def run(
     return time.perf_counter() - wall, time.process_time() - cpu
 
 
-def largest_difference(a: TD3Learner, b: TD3Learner) -> float:
+def largest_difference(a: TD3Networks, b: TD3Networks) -> float:
     worst = 0.0
     for name in ("actor", "critic", "actor_target", "critic_target"):
         for p, q in zip(getattr(a, name).parameters(), getattr(b, name).parameters(), strict=True):
@@ -104,22 +104,22 @@ def largest_difference(a: TD3Learner, b: TD3Learner) -> float:
 SIDES = ("eager", "compiled", "units", "bf16")
 
 
-def learners(cfg: TD3Config, sides: list[str]) -> dict[str, TD3Learner]:
+def learners(cfg: TD3Config, sides: list[str]) -> dict[str, TD3Networks]:
     """One learner per side, all with the eager one's weights."""
     torch.manual_seed(0)
-    eager = TD3Learner(cfg, OBS + GOAL, ACT, (-1 / (1 - cfg.gamma), 0.0))
+    eager = TD3Networks(cfg, OBS + GOAL, ACT, (-1 / (1 - cfg.gamma), 0.0))
     out = {"eager": eager}
     for side in sides:
         if side != "eager":
             update, precision = "compiled", "bf16" if side == "bf16" else "fp32"
-            out[side] = TD3Learner(cfg, OBS + GOAL, ACT, eager.target_bounds, update, precision)
+            out[side] = TD3Networks(cfg, OBS + GOAL, ACT, eager.target_bounds, update, precision)
             out[side].load_state_dict(copy.deepcopy(eager.state_dict()))
     return out
 
 
 def timed(
     side: str,
-    learner: TD3Learner,
+    learner: TD3Networks,
     data: list[TensorBatch],
     stacked: TensorBatch,
     steps: int,

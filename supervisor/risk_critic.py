@@ -16,7 +16,7 @@ The supervisor judges the learner's proposed action: the guide takes over when
 margin of a state is that of the guide's own action there, by which the guide hands back.
 
 This module is numpy only (what a simulator worker needs); the fit, with torch, is in
-``supervisor.risk_learner``.
+``supervisor.risk_fit``.
 """
 
 from __future__ import annotations
@@ -113,7 +113,7 @@ class RiskEstimate:
     """``Q_risk`` against ``eps``, as a ``RoAEstimate`` that judges actions.
 
     Not frozen: a run that updates its critic online swaps ``net`` after each round's
-    updates (``supervisor.risk_learner.OnlineRisk``), and the supervisor in this process
+    updates (``supervisor.risk_fit.OnlineRisk``), and the supervisor in this process
     judges with the new one from the next step on."""
 
     def __init__(self, net: RiskNet, guide: Actor, eps: float) -> None:
@@ -123,7 +123,7 @@ class RiskEstimate:
         self.guide = guide
         self.eps = eps
         self.online: LearnsOnline | None = None
-        """What updates ``net`` during a run (``supervisor.risk_learner.OnlineRisk``)."""
+        """What updates ``net`` during a run (``supervisor.risk_fit.OnlineRisk``)."""
 
     def risk_after(self, obs: np.ndarray, goal: np.ndarray, action: np.ndarray) -> np.ndarray:
         return self.net.risk(obs, goal, action)

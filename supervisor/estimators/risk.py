@@ -207,7 +207,7 @@ def _predicate_names(env_id: str) -> list[str]:
 
 
 def _learning(sc: RiskSupervisorConfig) -> Any:
-    from supervisor.risk_learner import RiskSettings
+    from supervisor.risk_fit import RiskSettings
 
     return RiskSettings(gamma=sc.risk_gamma, hidden=sc.risk_hidden, batch_size=sc.risk_batch_size)
 
@@ -217,7 +217,7 @@ def fit_and_choose(
 ) -> tuple[RiskNet, Transitions, RiskReport]:
     """Gather, fit and choose ``eps``; uncached."""
     from controllers.tasks import GymTask
-    from supervisor.risk_learner import fit_risk
+    from supervisor.risk_fit import fit_risk
     from supervisor.risk_rollouts import RolloutPlan, held_out_rollouts, rollouts_for_steps
 
     env = GymTask(ctx.env_id)
@@ -322,7 +322,7 @@ class RiskKind:
             net, data, report = load_or_fit_risk(ctx, settings)
         estimate = RiskEstimate(net, ctx.guide, report.threshold.eps)
         if settings.risk_online_steps > 0:
-            from supervisor.risk_learner import OnlineRisk
+            from supervisor.risk_fit import OnlineRisk
 
             estimate.online = OnlineRisk(
                 estimate,

@@ -18,7 +18,7 @@ from agent.episode import Episode
 from agent.guidance import BCFilter, filter_of, method_names
 from agent.learner import Learner
 from agent.td3 import TensorBatch
-from agent.td3_learner import TD3Learner
+from agent.td3_networks import TD3Networks
 from controllers.guides import resolve_guide
 from controllers.tasks import GymTask
 from service.jobs.compose import start_run
@@ -30,12 +30,12 @@ TOLERANCE = 1e-5
 """After 20 steps the two differ by a few 1e-7 (rounding in another order)."""
 
 
-def twins(precision: str = "fp32", **td3) -> tuple[TD3Learner, TD3Learner]:
+def twins(precision: str = "fp32", **td3) -> tuple[TD3Networks, TD3Networks]:
     """An eager and a compiled learner with the same weights."""
     cfg = tiny_config(**{f"td3.{k}": v for k, v in td3.items()}).td3
     torch.manual_seed(0)
-    eager = TD3Learner(cfg, IN, ACT, (-50.0, 0.0))
-    compiled = TD3Learner(cfg, IN, ACT, (-50.0, 0.0), update="compiled", precision=precision)
+    eager = TD3Networks(cfg, IN, ACT, (-50.0, 0.0))
+    compiled = TD3Networks(cfg, IN, ACT, (-50.0, 0.0), update="compiled", precision=precision)
     compiled.load_state_dict(eager.state_dict())
     return eager, compiled
 
@@ -77,14 +77,14 @@ def batches(n: int, bc_filter: BCFilter, seed: int = 1) -> list[TensorBatch]:
 
 
 def train(
-    learner: TD3Learner, data: list[TensorBatch], bc_filter: BCFilter, seed: int
+    learner: TD3Networks, data: list[TensorBatch], bc_filter: BCFilter, seed: int
 ) -> list[dict[str, torch.Tensor]]:
     torch.manual_seed(seed)  # the target smoothing noise
     weight = 2.0 if bc_filter.needs_guide else 0.0
     return [learner.update(b, weight, bc_filter) for b in data]
 
 
-def max_difference(a: TD3Learner, b: TD3Learner) -> dict[str, float]:
+def max_difference(a: TD3Networks, b: TD3Networks) -> dict[str, float]:
     """The largest absolute difference of every network's parameters and Adam's moments."""
     out = {}
     for name in ("actor", "critic", "actor_target", "critic_target"):
@@ -207,7 +207,7 @@ def test_bf16_needs_the_compiled_update():
     assert flagged.td3_update == "compiled"
     assert TrainConfig.build({}).with_overrides({"seed": 3}).td3_update == "eager"
     with pytest.raises(ValueError, match="needs td3_update 'compiled'"):
-        TD3Learner(tiny_config().td3, IN, ACT, None, precision="bf16")
+        TD3Networks(tiny_config().td3, IN, ACT, None, precision="bf16")
     assert TrainConfig.build({"td3_update": "compiled", "td3_precision": "bf16"}).td3_precision
 
 

@@ -21,7 +21,7 @@ from agent.td3 import (
     smoothing_noise,
     td3_target,
 )
-from agent.td3_learner import TD3Learner
+from agent.td3_networks import TD3Networks
 
 
 class ConstantActor(Actor):
@@ -180,7 +180,7 @@ def test_q1_inference_in_blocks_is_q1_to_the_bit():
 def test_one_update_moves_critics_by_adam_first_step_and_delays_the_actor():
     torch.manual_seed(2)
     cfg = TD3Config(hidden=(16, 16), policy_delay=2, tau=0.1, critic_lr=1e-3, actor_lr=1e-3)
-    learner = TD3Learner(cfg, in_dim=3, act_dim=2, target_bounds=(-50.0, 0.0))
+    learner = TD3Networks(cfg, in_dim=3, act_dim=2, target_bounds=(-50.0, 0.0))
     b = TensorBatch(
         x=torch.randn(10, 3),
         action=torch.rand(10, 2) * 2 - 1,
@@ -273,7 +273,7 @@ def test_polyak_update_moves_each_target_tau_of_the_way_to_its_online_tensor():
 
 def test_an_unknown_update_kind_is_refused_by_name():
     with pytest.raises(ValueError, match="td3_update must be 'eager' or 'compiled', not 'fast'"):
-        TD3Learner(TD3Config(hidden=(4,)), in_dim=3, act_dim=2, target_bounds=None, update="fast")
+        TD3Networks(TD3Config(hidden=(4,)), in_dim=3, act_dim=2, target_bounds=None, update="fast")
 
 
 def one_adam_step(opt: torch.optim.Adam) -> None:

@@ -19,7 +19,7 @@ from supervisor.risk_critic import (
     measure_threshold,
     risk_target,
 )
-from supervisor.risk_learner import OnlineRisk, RiskBuffer, RiskSettings, fit_risk
+from supervisor.risk_fit import OnlineRisk, RiskBuffer, RiskSettings, fit_risk
 from supervisor.takeover import GuideSupervisor, TakeoverRule
 
 

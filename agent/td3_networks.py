@@ -1,6 +1,6 @@
 """TD3's networks, targets and optimisers, and the update that trains them.
 
-``TD3Learner.update_stacked`` is the whole update in one place: it draws each step's
+``TD3Networks.update_stacked`` is the whole update in one place: it draws each step's
 smoothing noise, decides which steps move the actor (TD3's policy delay), and runs
 ``agent.td3.unit_step`` on the learner's own tensors, eagerly or compiled
 (``td3_update``). Both run the same function, so a checkpoint of either resumes with the
@@ -35,7 +35,7 @@ def detached(module: torch.nn.Module) -> list[torch.Tensor]:
     return [p.detach() for p in module.parameters()]
 
 
-class TD3Learner:
+class TD3Networks:
     """Networks, targets and optimisers of TD3, and the update that trains them."""
 
     def __init__(

@@ -88,7 +88,7 @@ class RiskBuffer:
             a[: self.size] = stored
 
 
-class RiskLearner:
+class RiskNetworks:
     """The twin critic (logits), its target, Adam, and fixed input statistics."""
 
     def __init__(self, mean: np.ndarray, std: np.ndarray, settings: RiskSettings) -> None:
@@ -99,12 +99,12 @@ class RiskLearner:
         self.opt = torch.optim.Adam(self.critic.parameters(), lr=settings.learning_rate, fused=True)
 
     @classmethod
-    def for_data(cls, data: Transitions, settings: RiskSettings) -> RiskLearner:
+    def for_data(cls, data: Transitions, settings: RiskSettings) -> RiskNetworks:
         x = np.concatenate([data.obs, data.goal, data.action], -1).astype(np.float64)
         return cls(x.mean(0), np.maximum(x.std(0), STD_FLOOR), settings)
 
     @classmethod
-    def of_net(cls, net: RiskNet, settings: RiskSettings) -> RiskLearner:
+    def of_net(cls, net: RiskNet, settings: RiskSettings) -> RiskNetworks:
         """A learner that continues from ``net`` (its target a copy of it), of its sizes."""
         hidden = tuple(int(w.shape[2]) for w in net.weights[:-1])
         made = cls(net.mean, net.std, replace(settings, hidden=hidden))
@@ -203,7 +203,7 @@ def fit_risk(
     gradient_steps: int,
     seed: int,
     on_steps: Callable[[int], object] | None = None,
-) -> tuple[RiskLearner, list[float]]:
+) -> tuple[RiskNetworks, list[float]]:
     """Policy evaluation of ``guide`` for the cost on ``data``; the learner and its losses.
 
     On one thread: for networks this small a second one only waits on the first (on this
@@ -213,7 +213,7 @@ def fit_risk(
     try:
         torch.manual_seed(seed)
         rng = np.random.default_rng([seed, ONLINE_SEED])
-        learner = RiskLearner.for_data(data, settings)
+        learner = RiskNetworks.for_data(data, settings)
         buffer = RiskBuffer(len(data), *(a.shape[1] for a in (data.obs, data.goal, data.action)))
         buffer.add(data)
         return learner, learner.train(buffer, guide, gradient_steps, rng, on_steps)
@@ -238,7 +238,7 @@ class OnlineRisk:
     ) -> None:
         self.estimate, self.settings = estimate, settings
         self.steps_per_round, self.seed = steps_per_round, seed
-        self.learner = RiskLearner.of_net(estimate.net, settings)
+        self.learner = RiskNetworks.of_net(estimate.net, settings)
         dims = (fitted_on.obs.shape[1], fitted_on.goal.shape[1], fitted_on.action.shape[1])
         self.buffer = RiskBuffer(capacity, *dims)
         self.buffer.add(fitted_on)
