@@ -237,7 +237,6 @@ def start_run(
 
     The run is held (``RunDirectory.hold``) from the moment it is opened or created until
     the trainer is closed, so a second trainer on the same directory is refused."""
-    given = guides
     with contextlib.ExitStack() as on_failure:  # undone unless the trainer is built
         if resume:
             run = RunDirectory.open(run_dir)
@@ -252,7 +251,7 @@ def start_run(
         task = GymTask(cfg.task)
         info = task.info()
         # The run's guides, once: everything below is handed these, never the task id.
-        guides = run_guides(cfg) if given is None else given
+        guides = run_guides(cfg) if guides is None else guides
         guide = guides.imitated
         if guides.fallback is not None:
             # Before anything is run or fitted: a task or fallback the estimator cannot serve.
