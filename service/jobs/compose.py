@@ -28,7 +28,7 @@ from service.jobs.collection import LocalCollector, ProcessCollector
 from service.jobs.guide_check import check_guides
 from service.jobs.guide_q_store import load_or_fit
 from service.jobs.roa_store import JobFitContext
-from service.jobs.run_guides import RunGuides, run_guides
+from service.jobs.run_guides import RunGuides, fallback_guide, run_guides
 from service.transport.checks import EpisodeDims
 from service.transport.collector import WorkerOptions, ZenohCollector
 from service.transport.supervisor_spec import spec_of
@@ -117,8 +117,8 @@ def supervisor_for(
     the task's built-in; resolved from ``cfg`` where not given), undegraded, behind the
     run's own copy of an estimate of that guide or one from the cache."""
     sc = cfg.supervisor
-    guide = run_guides(cfg).fallback if fallback is None else fallback
-    assert guide is not None  # the supervisor is on
+    # Only the fallback: an evaluation's supervisor has no use for the imitated guide.
+    guide = fallback_guide(cfg) if fallback is None else fallback
     kind = estimator_kind(sc.estimator)
     fitted = kind.load_or_fit(JobFitContext(cfg, task, shape, guide, on_phase), sc, run_path)
     takeover = fitted.default_takeover_margin if sc.takeover_margin is None else sc.takeover_margin

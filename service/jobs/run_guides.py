@@ -29,6 +29,11 @@ class RunGuides:
     wrote it, which every estimate is of; None where the supervisor is off."""
 
 
+def fallback_guide(cfg: TrainConfig) -> Guide:
+    """The guide that takes over under the supervisor, undegraded, as the config names it."""
+    return resolve_guide(cfg.task, cfg.fallback_guide)
+
+
 def run_guides(cfg: TrainConfig) -> RunGuides:
     """The run's guides, as its config names them (GuideError where one cannot be had)."""
     g = cfg.guidance
@@ -38,9 +43,12 @@ def run_guides(cfg: TrainConfig) -> RunGuides:
         imitated = resolve_guide(cfg.task, g.guide, proficiency)
     fallback = None
     if cfg.supervisor.enabled:
-        path = cfg.fallback_guide
-        if imitated is not None and imitated.path == path and imitated.proficiency.is_perfect:
+        if (
+            imitated is not None
+            and imitated.path == cfg.fallback_guide
+            and imitated.proficiency.is_perfect
+        ):
             fallback = imitated  # one guide in both roles: loaded once
         else:
-            fallback = resolve_guide(cfg.task, path)
+            fallback = fallback_guide(cfg)
     return RunGuides(imitated, fallback)
