@@ -89,7 +89,7 @@ nav:
           - supervisor/estimators: reference/packages/supervisor-estimators.md
           - service: reference/packages/service.md
           - service/rest: reference/packages/service-rest.md
-          - service/jobs: reference/packages/service-jobs.md
+          - service/runs: reference/packages/service-runs.md
           - service/transport: reference/packages/service-transport.md
           - clients: reference/packages/clients.md
           - clients/cli: reference/packages/clients-cli.md

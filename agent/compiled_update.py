@@ -24,7 +24,7 @@ from typing import Any
 
 import torch
 
-from agent.guidance import BCFilter
+from agent.guidance import GuidanceMethod
 from agent.td3 import AdamMoments, StepConstants, StepState, TensorBatch, unit_step
 
 MAX_UNIT = 4
@@ -43,10 +43,10 @@ def compiled_unit(
     options: tuple[tuple[str, Any], ...] = (),
 ) -> Callable[..., dict[str, torch.Tensor]]:
     """``unit_step`` compiled, once per process and inductor ``options``; each kind of unit
-    (its steps, each BC filter, each precision) is traced and compiled on its first call.
+    (its steps, each method, each precision) is traced and compiled on its first call.
     Not ``fullgraph``: Adam runs between the graphs."""
     if options not in _COMPILED:
-        # Variants: kinds of unit x the filters x network shapes x precisions; the default
+        # Variants: kinds of unit x the methods x network shapes x precisions; the default
         # limit (8) would silently fall back to eager for the later ones.
         dynamo_config: Any = torch._dynamo.config
         dynamo_config.recompile_limit = max(dynamo_config.recompile_limit, 64)
@@ -80,11 +80,11 @@ class CompiledUpdate:
         noise: torch.Tensor,
         with_actor: tuple[bool, ...],
         bc_weight: float,
-        bc_filter: BCFilter | None,
+        guidance_method: GuidanceMethod | None,
     ) -> dict[str, torch.Tensor]:
         """``unit_step`` compiled: ``len(with_actor)`` updates in one graph on a stacked
-        batch ``[K, B, ...]``; ``bc_filter`` None leaves the BC term out."""
-        name = None if bc_filter is None else bc_filter.name
+        batch ``[K, B, ...]``; ``guidance_method`` None leaves the BC term out."""
+        name = None if guidance_method is None else guidance_method.name
         kind = (with_actor, name, batch.x.shape, self.hyper.bf16, self.options)
         first = kind not in _SEEN
         if first:
@@ -95,7 +95,7 @@ class CompiledUpdate:
         # a constant of the graph, compiled anew for each value.
         weight = torch.tensor(bc_weight, dtype=torch.float32)
         step = compiled_unit(self.options)
-        metrics = step(state, batch, noise, weight, self.hyper, with_actor, bc_filter)
+        metrics = step(state, batch, noise, weight, self.hyper, with_actor, guidance_method)
         if first:
             _SEEN.add(kind)
             seconds = time.perf_counter() - started
@@ -107,13 +107,13 @@ class CompiledUpdate:
         self,
         state: StepState,
         batch_size: int,
-        bc_filter: BCFilter | None,
+        guidance_method: GuidanceMethod | None,
         guide_q: bool,
         units: bool = True,
     ) -> None:
         """Compile now, on copies of ``state`` (the learner's weights, Adam state and RNG
         are untouched): with ``units`` the unit of ``policy_delay`` steps a round runs,
-        else the single steps; with ``bc_filter``'s BC term, or none."""
+        else the single steps; with ``guidance_method``'s BC term, or none."""
         scratch = StepState(
             actor=[t.clone() for t in state.actor],
             critic=[t.clone() for t in state.critic],
@@ -135,12 +135,14 @@ class CompiledUpdate:
                 reward=torch.zeros(k, batch_size),
                 next_x=torch.zeros(k, batch_size, in_dim),
                 terminated=torch.zeros(k, batch_size),
-                guide_action=None if bc_filter is None else torch.zeros(k, batch_size, act_dim),
+                guide_action=None
+                if guidance_method is None
+                else torch.zeros(k, batch_size, act_dim),
                 q_guide=torch.zeros(k, batch_size) if guide_q else None,
             )
             noise = torch.zeros(k, batch_size, act_dim)
-            use_bc = bc_filter is not None and any(plan)
-            self.unit(scratch, batch, noise, plan, 1.0, bc_filter if use_bc else None)
+            use_bc = guidance_method is not None and any(plan)
+            self.unit(scratch, batch, noise, plan, 1.0, guidance_method if use_bc else None)
 
 
 def unit_plan(policy_delay: int) -> tuple[bool, ...]:
@@ -148,12 +150,12 @@ def unit_plan(policy_delay: int) -> tuple[bool, ...]:
     return (False,) * (policy_delay - 1) + (True,)
 
 
-def _describe(with_actor: tuple[bool, ...], bc_filter: str | None) -> str:
+def _describe(with_actor: tuple[bool, ...], guidance_method: str | None) -> str:
     if len(with_actor) > 1:
         what = f"{len(with_actor)} steps in one graph"
     else:
         what = "critics, actor and targets" if with_actor[0] else "critics"
-    return what + ("" if bc_filter is None else f", BC filter '{bc_filter}'")
+    return what + ("" if guidance_method is None else f", method '{guidance_method}'")
 
 
 def _cloned(moments: AdamMoments) -> AdamMoments:

@@ -203,7 +203,7 @@ class GuidanceConfig(_Frozen):
 
 
 def _method_help() -> str:
-    return f"Guidance, a BC filter of agent.guidance: {guidance.describe_methods()}."
+    return f"Guidance, a method of agent.guidance: {guidance.describe_methods()}."
 
 
 def _method_schema(schema: dict[str, Any]) -> None:
@@ -328,7 +328,7 @@ class TrainConfig(_Frozen):
     @field_validator("method")
     @classmethod
     def _registered_method(cls, method: str) -> str:
-        guidance.filter_of(method)  # an unknown one raises, listing the registered ones
+        guidance.method_of(method)  # an unknown one raises, listing the registered ones
         return method
 
     @property
@@ -340,12 +340,12 @@ class TrainConfig(_Frozen):
     @property
     def uses_guide_q(self) -> bool:
         """Whether the run needs Q^G: for the filter, or to initialise its critics."""
-        return guidance.filter_of(self.method).needs_guide_q or self.init_critic_from_qg
+        return guidance.method_of(self.method).needs_guide_q or self.init_critic_from_qg
 
     @property
     def init_critic_from_qg(self) -> bool:
         flag = self.guidance.init_critic_from_qg
-        return guidance.filter_of(self.method).init_critic_from_qg if flag is None else flag
+        return guidance.method_of(self.method).init_critic_from_qg if flag is None else flag
 
     @classmethod
     def build(cls, data: dict[str, Any]) -> TrainConfig:

@@ -1,10 +1,19 @@
-"""The behaviour-cloning filters of Bøhn et al. (Sec. III-B): one registry, method name -> filter.
+"""The guidance methods of Bøhn et al. (Sec. III-B): one registry, method name -> method.
 
     L_BC = sum_i ||a_G(s_i) - pi(s_i)||_2 * 1[reference_i > Q1(s_i, pi(s_i))]
 
-added to the actor loss with a weight (paper: 2). A filter says what the indicator
-compares against (its reference; none means the indicator is 1), how the weight
-changes over a run, and what else the run needs (a guide, Q^G). The methods:
+added to the actor loss with a weight (paper: 2). The words, each for one thing:
+
+- a *method* (``GuidanceMethod``, the config's ``method``): how a run is guided: its
+  filter, how the BC weight changes over a run, and what else the run needs (a guide, Q^G);
+- its *filter*: the indicator above, given by what it compares against (its reference;
+  none means the indicator is 1); the *filter fraction* (metric ``qfilter_fraction``) is
+  the share of a minibatch where it holds;
+- an *ablation* (``Ablation``): a method with some of its settings set, which the paper's
+  Fig. 2 sets beside it;
+- a *variant*: a column of the experiment grid, a method or an ablation.
+
+The methods:
 
 - ``none``: plain TD3 + HER; no guide, no BC term.
 - ``linear``: no reference (always imitate); the weight decays linearly to 0.
@@ -15,7 +24,7 @@ changes over a run, and what else the run needs (a guide, Q^G). The methods:
   the comparison with ``Q1(s, pi(s))`` is made by one estimator too.
 
 Everything else (config validation, the learner, the experiment grid, the figures)
-asks this registry; a new filter is one ``register_filter`` call. The tensor formulas
+asks this registry; a new method is one ``register_method`` call. The tensor formulas
 (the indicator, the BC loss) are in ``agent.td3``: this module imports no torch, so
 a config can be validated where torch is not loaded (the service, simulator workers).
 """
@@ -52,7 +61,7 @@ def learner_q1_reference(inputs: BCInputs) -> torch.Tensor:
 def guide_q_reference(inputs: BCInputs) -> torch.Tensor:
     """``Q^G(s, a_G)``, which the learner puts in the batch for a filter that needs Q^G."""
     if inputs.q_guide is None:
-        raise ValueError("this filter needs the guide's Q-values")
+        raise ValueError("this method's filter needs the guide's Q-values")
     return inputs.q_guide
 
 
@@ -86,7 +95,7 @@ def zero_weight(_g: GuidanceConfig, _env_steps: int) -> float:
 
 @dataclass(frozen=True)
 class Ablation:
-    """A variant of a method for the experiment grid: the method with some settings set."""
+    """An ablation of a method for the experiment grid: the method with some settings set."""
 
     name: str
     settings: Mapping[str, Any]
@@ -96,7 +105,7 @@ class Ablation:
 
 
 @dataclass(frozen=True)
-class BCFilter:
+class GuidanceMethod:
     """Everything the rest of the code asks about one guidance method."""
 
     name: str
@@ -121,27 +130,27 @@ class BCFilter:
         return self.weight(g, env_steps)
 
 
-_FILTERS: dict[str, BCFilter] = {}
+_METHODS: dict[str, GuidanceMethod] = {}
 
 
-def register_filter(bc_filter: BCFilter) -> BCFilter:
+def register_method(guidance_method: GuidanceMethod) -> GuidanceMethod:
     """Add a method; its name must be new (and unlike any ablation's). Returns it."""
-    taken = {a.name for f in _FILTERS.values() for a in f.ablations} | set(_FILTERS)
-    clash = {bc_filter.name, *(a.name for a in bc_filter.ablations)} & taken
+    taken = {a.name for f in _METHODS.values() for a in f.ablations} | set(_METHODS)
+    clash = {guidance_method.name, *(a.name for a in guidance_method.ablations)} & taken
     if clash:
-        raise ValueError(f"BC filter names already registered: {', '.join(sorted(clash))}")
-    _FILTERS[bc_filter.name] = bc_filter
-    return bc_filter
+        raise ValueError(f"guidance method names already registered: {', '.join(sorted(clash))}")
+    _METHODS[guidance_method.name] = guidance_method
+    return guidance_method
 
 
-def unregister_filter(name: str) -> None:
+def unregister_method(name: str) -> None:
     """Remove a method (a test's toy entry); unknown names raise KeyError."""
-    del _FILTERS[name]
+    del _METHODS[name]
 
 
-def filters() -> tuple[BCFilter, ...]:
+def methods() -> tuple[GuidanceMethod, ...]:
     """Every registered method, in registration order."""
-    return tuple(_FILTERS.values())
+    return tuple(_METHODS.values())
 
 
 GUIDED_DEFAULT_METHOD = "qfilter-min"
@@ -150,35 +159,35 @@ measured best across slow and fast guides (the README's "Slow guides" runs)."""
 
 
 def method_names() -> tuple[str, ...]:
-    return tuple(_FILTERS)
+    return tuple(_METHODS)
 
 
 def variant_names() -> tuple[str, ...]:
     """The experiment grid's variants: every method, then the ablations each declares."""
-    return method_names() + tuple(a.name for f in _FILTERS.values() for a in f.ablations)
+    return method_names() + tuple(a.name for f in _METHODS.values() for a in f.ablations)
 
 
-def filter_of(method: str) -> BCFilter:
-    """The method's filter; an unknown name raises ValueError listing the known ones."""
+def method_of(method: str) -> GuidanceMethod:
+    """The registered method of that name; an unknown name raises ValueError naming the rest."""
     try:
-        return _FILTERS[method]
+        return _METHODS[method]
     except KeyError:
         raise ValueError(_unknown_method(method)) from None
 
 
 def _unknown_method(method: str) -> str:
-    known = [f"'{name}'" for name in _FILTERS]
+    known = [f"'{name}'" for name in _METHODS]
     choices = known[0] if len(known) == 1 else f"{', '.join(known[:-1])} or {known[-1]}"
-    return f"Input should be {choices} (the registered BC filters), not '{method}'"
+    return f"Input should be {choices} (the registered guidance methods), not '{method}'"
 
 
 def describe_methods() -> str:
     """The methods and what each imitates, for help strings."""
-    return "; ".join(f"'{f.name}': {f.description}" for f in _FILTERS.values())
+    return "; ".join(f"'{f.name}': {f.description}" for f in _METHODS.values())
 
 
-register_filter(
-    BCFilter(
+register_method(
+    GuidanceMethod(
         "none",
         "plain TD3 + HER, no guide",
         "tab:gray",
@@ -186,16 +195,16 @@ register_filter(
         needs_guide=False,
     )
 )
-register_filter(
-    BCFilter(
+register_method(
+    GuidanceMethod(
         "linear",
         "always imitates the guide, with a weight decaying linearly to 0",
         "tab:green",
         weight=linear_weight,
     )
 )
-register_filter(
-    BCFilter(
+register_method(
+    GuidanceMethod(
         "naive",
         "imitates where the learner's Q1 prefers the guide's action (Nair et al. 2018)",
         "tab:orange",
@@ -203,8 +212,8 @@ register_filter(
         ablations=(Ablation("naive-qginit", {"guidance.init_critic_from_qg": True}, "tab:red"),),
     )
 )
-register_filter(
-    BCFilter(
+register_method(
+    GuidanceMethod(
         "qfilter",
         "imitates where the guide's own fitted Q^G prefers its action (the paper)",
         "tab:blue",
@@ -214,8 +223,8 @@ register_filter(
         ablations=(Ablation("qfilter-nobc", {"guidance.bc_term": False}, "tab:purple"),),
     )
 )
-register_filter(
-    BCFilter(
+register_method(
+    GuidanceMethod(
         "qfilter-min",
         "imitates where both Q^G and the learner's Q1 prefer the guide's action",
         "tab:cyan",

@@ -7,7 +7,7 @@ import torch
 
 from agent.config import TrainConfig
 from agent.episode import Episode
-from agent.guidance import filter_of
+from agent.guidance import method_of
 from agent.guide_q import GuideQ
 from agent.normalizer import Normalizer
 from agent.policy import PolicySnapshot
@@ -27,16 +27,16 @@ class Learner:
         guide: Actor | None = None,
         guide_q: GuideQ | None = None,
     ) -> None:
-        self.bc_filter = filter_of(cfg.method)
-        if self.bc_filter.needs_guide and guide is None:
+        self.guidance_method = method_of(cfg.method)
+        if self.guidance_method.needs_guide and guide is None:
             raise ValueError(f"method '{cfg.method}' needs a guide")
         if cfg.uses_guide_q and guide_q is None:
             raise ValueError(f"method '{cfg.method}' with these settings needs Q^G")
         # Batches carry Q^G's values only for a filter that compares against them.
-        self.guide_q = guide_q if self.bc_filter.needs_guide_q else None
+        self.guide_q = guide_q if self.guidance_method.needs_guide_q else None
         self.cfg = cfg
         self.task = task
-        self.guide = guide if self.bc_filter.needs_guide else None
+        self.guide = guide if self.guidance_method.needs_guide else None
         torch.set_flush_denormal(True)  # denormal Adam state slows CPU matmuls severalfold
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 0x5EED]))
@@ -64,9 +64,11 @@ class Learner:
             self.goal_norm.load_state_dict(guide_q.goal_norm.state_dict())
         if self.td3.compiled is not None:
             # Compile now, once per process, rather than inside the first round's timing.
-            uses_bc = self.guide is not None and self.bc_filter.bc_weight(cfg.guidance, 0) > 0
+            uses_bc = self.guide is not None and self.guidance_method.bc_weight(cfg.guidance, 0) > 0
             self.td3.warm_up(
-                cfg.td3.batch_size, self.bc_filter if uses_bc else None, self.guide_q is not None
+                cfg.td3.batch_size,
+                self.guidance_method if uses_bc else None,
+                self.guide_q is not None,
             )
 
     def add_episodes(self, episodes: list[Episode]) -> None:
@@ -115,14 +117,14 @@ class Learner:
         """Run ``gradient_steps`` TD3 updates; return the round's mean of each metric."""
         if gradient_steps == 0:
             return {}
-        weight = self.bc_filter.bc_weight(self.cfg.guidance, env_steps)
+        weight = self.guidance_method.bc_weight(self.cfg.guidance, env_steps)
         # Which of the round's updates step the actor too (TD3's counter, as it will run).
         with_actor = actor_steps(self.td3.updates, gradient_steps, self.cfg.td3.policy_delay)
         stacked = self.to_tensors(
             self.buffer.sample(self.cfg.td3.batch_size, self.rng, n_batches=gradient_steps),
             with_actor,
         )
-        sums = self.td3.update_stacked(stacked, weight, self.bc_filter)
+        sums = self.td3.update_stacked(stacked, weight, self.guidance_method)
         self.version += 1
         # One value per unit of steps (a step eagerly), in the steps' order.
         metrics = {

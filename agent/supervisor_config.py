@@ -6,7 +6,7 @@ in ``agent.supervisor_section``): validated as that class and dumped with its fi
 module names no estimator: each one's settings live beside it, in the layer above
 (``supervisor/estimators/``), and ``supervisor.estimators.register_estimator`` registers
 them here. Importing ``supervisor.estimators`` registers the built-in ones; the code that
-builds configs does (the ``shepherd`` CLI, ``service.jobs.compose``, the tests'
+builds configs does (the ``shepherd`` CLI, ``service.runs.compose``, the tests'
 ``conftest.py``), and until a process has, no config can be built (``settings_of`` says so).
 """
 

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch.optim.adam import adam as torch_adam
 
-from agent.guidance import BCFilter
+from agent.guidance import GuidanceMethod
 from agent.networks import ActorWeights, CriticWeights, Tensors
 
 
@@ -205,16 +205,16 @@ def bc_term(
     with_actor: tuple[bool, ...],
     guide_action: torch.Tensor | None,
     bc_weight: float,
-    bc_filter: BCFilter | None,
-) -> BCFilter | None:
+    guidance_method: GuidanceMethod | None,
+) -> GuidanceMethod | None:
     """The filter of the BC term that a unit of steps adds to its actor's loss, or None
     for none: a unit with an actor step, the guide's actions and a positive weight. So a
     zero weight (``linear`` past its end, or no guide) is exactly TD3's actor loss."""
     if not any(with_actor) or guide_action is None or bc_weight <= 0.0:
         return None
-    if bc_filter is None:
-        raise ValueError("a BC weight needs a BC filter")
-    return bc_filter
+    if guidance_method is None:
+        raise ValueError("a BC weight needs a guidance method")
+    return guidance_method
 
 
 def actor_loss(
@@ -225,15 +225,15 @@ def actor_loss(
     *,
     guide_action: torch.Tensor | None = None,
     bc_weight: float | torch.Tensor = 0.0,
-    bc_filter: BCFilter | None = None,
+    guidance_method: GuidanceMethod | None = None,
     q_guide: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``-mean Q1(s, pi(s)) + action_l2 * mean(pre_activation^2) + bc_weight * L_BC``.
 
     Only the first critic is maximised (TD3), and only the actor learns from this loss:
     ``critic`` holds fixed weights (``CriticWeights.detached``), so gradients reach the
-    actor through the critic's input alone. ``bc_filter`` None leaves the BC term out:
-    the loss is then exactly TD3's. Otherwise ``bc_filter`` gives the reference the
+    actor through the critic's input alone. ``guidance_method`` None leaves the BC term out:
+    the loss is then exactly TD3's. Otherwise ``guidance_method`` gives the reference the
     indicator compares ``Q1(s, pi(s))`` against, and ``q_guide`` is ``Q^G(s, a_G)`` for a
     filter that needs it.
     """
@@ -242,11 +242,11 @@ def actor_loss(
     q1 = critic.q1(torch.cat([x, pi], dim=-1))
     loss = -q1.mean() + action_l2 * pre.pow(2).mean()
     metrics = {"q_pi_mean": q1.detach().mean()}
-    if bc_filter is not None:
+    if guidance_method is not None:
         if guide_action is None:
             raise ValueError("the BC term needs the guide's actions")
         with torch.no_grad():
-            reference = bc_filter.reference(BCInputs(critic, x, guide_action, q_guide))
+            reference = guidance_method.reference(BCInputs(critic, x, guide_action, q_guide))
             mask = bc_indicator(reference, q1.detach())
         bc = bc_loss(pi, guide_action, mask)
         loss = loss + bc_weight * bc
@@ -453,11 +453,11 @@ def actor_step(
     s: StepState,
     batch: TensorBatch,
     c: StepConstants,
-    bc_filter: BCFilter | None,
+    guidance_method: GuidanceMethod | None,
     bc_weight: float | torch.Tensor,
 ) -> dict[str, torch.Tensor]:
     """``actor_loss``, its gradient, the actor's Adam step, and the polyak step of every
-    target. ``bc_filter`` None leaves the BC term out."""
+    target. ``guidance_method`` None leaves the BC term out."""
     critic = CriticWeights.of(s.critic, c.bf16).detached()
 
     def loss_of(params: Tensors) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -468,7 +468,7 @@ def actor_step(
             c.action_l2,
             guide_action=batch.guide_action,
             bc_weight=bc_weight,
-            bc_filter=bc_filter,
+            guidance_method=guidance_method,
             q_guide=batch.q_guide,
         )
 
@@ -485,7 +485,7 @@ def unit_step(
     bc_weight: float | torch.Tensor,
     c: StepConstants,
     with_actor: tuple[bool, ...],
-    bc_filter: BCFilter | None,
+    guidance_method: GuidanceMethod | None,
 ) -> dict[str, torch.Tensor]:
     """``len(with_actor)`` TD3 updates in order, on a stacked batch (``[K, B, ...]``) and
     its smoothing noise (``[K, B, act]``): the critics' step each time, and where
@@ -497,7 +497,7 @@ def unit_step(
             one = batch_at(batch, k)
             metrics = critic_step(s, one, noise[k], c)
             if actor_too:
-                metrics.update(actor_step(s, one, c, bc_filter, bc_weight))
+                metrics.update(actor_step(s, one, c, guidance_method, bc_weight))
             for name, value in metrics.items():
                 steps.setdefault(name, []).append(value)
     return {name: torch.stack(values) for name, values in steps.items()}

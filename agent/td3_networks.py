@@ -15,7 +15,7 @@ import torch
 
 from agent.compiled_update import MAX_UNIT, CompiledUpdate
 from agent.config import TD3Config
-from agent.guidance import BCFilter
+from agent.guidance import GuidanceMethod
 from agent.networks import Actor, TwinCritic
 from agent.td3 import (
     AdamMoments,
@@ -105,26 +105,36 @@ class TD3Networks:
         return {**self.__dict__, "_state": None}
 
     def warm_up(
-        self, batch_size: int, bc_filter: BCFilter | None, guide_q: bool, units: bool = True
+        self,
+        batch_size: int,
+        guidance_method: GuidanceMethod | None,
+        guide_q: bool,
+        units: bool = True,
     ) -> None:
         """Compile the update's graphs now (nothing to do eagerly); the learner's weights,
         Adam state and RNG are untouched. ``units``: the units a round runs
         (``update_stacked``), else the single steps ``update`` runs."""
         if self.compiled is not None:
-            self.compiled.warm_up(self.step_state(), batch_size, bc_filter, guide_q, units)
+            self.compiled.warm_up(self.step_state(), batch_size, guidance_method, guide_q, units)
 
     def update(
-        self, batch: TensorBatch, bc_weight: float = 0.0, bc_filter: BCFilter | None = None
+        self,
+        batch: TensorBatch,
+        bc_weight: float = 0.0,
+        guidance_method: GuidanceMethod | None = None,
     ) -> dict[str, torch.Tensor]:
         """One update (``update_stacked`` on one minibatch): the critics' gradient step;
         every ``policy_delay`` updates also the actor's (with the BC term where
         ``bc_weight > 0``) and a polyak step of both targets. Returns detached metrics."""
         stacked = map_batch(batch, lambda t: t.unsqueeze(0))
-        values = self.update_stacked(stacked, bc_weight, bc_filter)
+        values = self.update_stacked(stacked, bc_weight, guidance_method)
         return {name: value[0].reshape(()) for name, value in values.items()}
 
     def update_stacked(
-        self, stacked: TensorBatch, bc_weight: float = 0.0, bc_filter: BCFilter | None = None
+        self,
+        stacked: TensorBatch,
+        bc_weight: float = 0.0,
+        guidance_method: GuidanceMethod | None = None,
     ) -> dict[str, list[torch.Tensor]]:
         """The updates of a stacked batch's minibatches (``[n, B, ...]``) in order; each
         metric's values, one tensor per unit of steps, in the steps' order.
@@ -141,7 +151,7 @@ class TD3Networks:
             with_actor = tuple(bool(a) for a in actor_steps(self.updates, size, delay))
             part = map_batch(stacked, lambda t: t[k : k + size])  # noqa: B023
             noise = smoothing_noise(size, stacked.action.shape[1:], self.cfg.target_noise)
-            term = bc_term(with_actor, part.guide_action, bc_weight, bc_filter)
+            term = bc_term(with_actor, part.guide_action, bc_weight, guidance_method)
             if self.compiled is not None:
                 state = self.step_state()
                 metrics = self.compiled.unit(state, part, noise, with_actor, bc_weight, term)

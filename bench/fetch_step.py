@@ -34,7 +34,7 @@ from transport import random_policy
 from agent.config import ExplorationConfig
 from agent.policy import PolicySnapshot
 from controllers.tasks import GymTask, UnknownTaskError
-from service.jobs.collection import LocalCollector
+from service.runs.collection import LocalCollector
 
 
 def stock_task(env_id: str) -> GymTask:

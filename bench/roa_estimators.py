@@ -1,7 +1,7 @@
 """The data-driven RoA estimates compared on held-out states: value threshold against classifier.
 
 On each task, guide rollouts that start with up to ``perturb_steps`` random actions (as the
-supervisor's calibration runs them, ``service.jobs.roa_store.perturbed_states``) give labelled
+supervisor's calibration runs them, ``service.runs.roa_store.perturbed_states``) give labelled
 states: recovered when the episode ends in success without entering the unsafe set. The
 first ``--train`` of them calibrate the value threshold on ``V^G = Q^G(s, a_G)`` (Q^G from
 the cache, or fitted with the default settings) and fit the classifier (which holds a
@@ -33,9 +33,9 @@ import torch
 from agent.config import TrainConfig
 from controllers.guides import resolve_guide
 from controllers.tasks import GymTask
-from service.jobs.guide_q_store import cache_dir as guide_q_cache_dir
-from service.jobs.guide_q_store import load_or_fit
-from service.jobs.roa_store import perturbed_states
+from service.runs.guide_q_store import cache_dir as guide_q_cache_dir
+from service.runs.guide_q_store import load_or_fit
+from service.runs.roa_store import perturbed_states
 from supervisor.classifier_estimate import (
     ClassifierEstimate,
     ClassifierSettings,

@@ -42,8 +42,8 @@ from agent.progress import no_progress  # noqa: E402
 from clients.cli.spec import parse_sets  # noqa: E402
 from controllers.protocols import Supervisor  # noqa: E402
 from controllers.tasks import GymTask  # noqa: E402
-from service.jobs.collection import LocalCollector  # noqa: E402
-from service.jobs.compose import supervisor_for  # noqa: E402
+from service.runs.collection import LocalCollector  # noqa: E402
+from service.runs.compose import supervisor_for  # noqa: E402
 
 TASK = "FetchPush-v4"
 

@@ -15,7 +15,7 @@ Per task (FetchPush-v4 and FetchPickAndPlace-v4 by default), with the run defaul
    replay checks that every observation equals the recorded one: the lookahead leaves
    the environment exactly as it found it.
 3. The cost: env steps per second of collection (an untrained actor with the run's
-   exploration noise, ``service.jobs.LocalCollector``, in this process) supervised by the
+   exploration noise, ``service.runs.LocalCollector``, in this process) supervised by the
    simulator lookahead at each horizon in ``--cost-horizons`` and by the risk critic,
    against the same episodes unsupervised, alternated ``--repeats`` times; the median
    ratio is printed.
@@ -49,8 +49,8 @@ from agent.training import use_threads
 from controllers.guides import Guide, resolve_guide
 from controllers.protocols import Supervisor
 from controllers.tasks import GymTask
-from service.jobs.collection import LocalCollector
-from service.jobs.roa_store import JobFitContext
+from service.runs.collection import LocalCollector
+from service.runs.roa_store import JobFitContext
 from supervisor.estimators.risk import RiskSupervisorConfig, load_or_fit_risk
 from supervisor.risk_critic import RiskEstimate, RiskNet, held_out_pairs, measure_threshold
 from supervisor.risk_rollouts import (

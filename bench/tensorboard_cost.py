@@ -30,7 +30,7 @@ from agent import tensorboard_log
 from agent.config import TrainConfig
 from agent.run_dir import RunDirectory
 from clients.cli.spec import parse_sets
-from service.jobs.compose import start_run
+from service.runs.compose import start_run
 
 TASK = "FetchPush-v4"
 

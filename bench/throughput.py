@@ -142,7 +142,7 @@ def run_shepherd(
     steps: int, seed: int, method: str, overlap: bool, update: str = "eager", precision="fp32"
 ) -> dict:
     from agent.config import TrainConfig
-    from service.jobs.compose import start_run
+    from service.runs.compose import start_run
 
     cfg = TrainConfig.build(
         {

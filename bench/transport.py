@@ -39,7 +39,7 @@ import numpy as np
 from agent.config import ExplorationConfig
 from agent.policy import PolicySnapshot
 from controllers.tasks import GymTask
-from service.jobs.collection import LocalCollector
+from service.runs.collection import LocalCollector
 from service.transport.checks import EpisodeDims
 from service.transport.collector import WorkerOptions, ZenohCollector
 
@@ -82,7 +82,7 @@ def training_rate(task: str, steps: int, workers: WorkerOptions | None, overlap:
     import tempfile
 
     from agent.config import TrainConfig
-    from service.jobs.compose import start_run
+    from service.runs.compose import start_run
 
     cfg = TrainConfig.build(
         {

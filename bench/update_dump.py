@@ -38,13 +38,13 @@ def learner_class() -> Any:
 
 def dump(update: str, method: str, out: str) -> None:
     from agent.config import TD3Config
-    from agent.guidance import filter_of
+    from agent.guidance import method_of
     from agent.td3 import TensorBatch
 
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
     torch.manual_seed(0)
-    bc_filter = filter_of(method)
+    guidance_method = method_of(method)
     td3 = learner_class()(TD3Config(), IN, ACT, (-50.0, 0.0), update=update)
     g = torch.Generator().manual_seed(1)
 
@@ -58,10 +58,10 @@ def dump(update: str, method: str, out: str) -> None:
         reward=-torch.rand(n, BATCH, generator=g).round(),
         next_x=torch.randn(n, BATCH, IN, generator=g),
         terminated=torch.zeros(n, BATCH),
-        guide_action=uniform(n, BATCH, ACT) if bc_filter.needs_guide else None,
-        q_guide=uniform(n, BATCH) * 3 - 1 if bc_filter.needs_guide_q else None,
+        guide_action=uniform(n, BATCH, ACT) if guidance_method.needs_guide else None,
+        q_guide=uniform(n, BATCH) * 3 - 1 if guidance_method.needs_guide_q else None,
     )
-    weight = 2.0 if bc_filter.needs_guide else 0.0
+    weight = 2.0 if guidance_method.needs_guide else 0.0
 
     def part(select: Any) -> Any:
         fields: dict[str, Any] = {
@@ -70,16 +70,16 @@ def dump(update: str, method: str, out: str) -> None:
         return TensorBatch(**fields)
 
     if update == "compiled":
-        guide = bc_filter if bc_filter.needs_guide else None
+        guide = guidance_method if guidance_method.needs_guide else None
         warm_up = getattr(td3, "warm_up", None) or td3.compiled.warm_up
         started = time.perf_counter()
-        warm_up(BATCH, guide, bc_filter.needs_guide_q)
+        warm_up(BATCH, guide, guidance_method.needs_guide_q)
         print(f"compiled in {time.perf_counter() - started:.1f} s", file=sys.stderr)
     torch.manual_seed(5)
     half = n // 2
-    round_metrics = td3.update_stacked(part(slice(0, half)), weight, bc_filter)
+    round_metrics = td3.update_stacked(part(slice(0, half)), weight, guidance_method)
     flat = {k: torch.cat([v.reshape(-1) for v in vs]) for k, vs in round_metrics.items()}
-    single = [td3.update(part(k), weight, bc_filter) for k in range(half, n)]
+    single = [td3.update(part(k), weight, guidance_method) for k in range(half, n)]
     state = {"state": td3.state_dict(), "round": flat, "single": single}
     torch.save({**state, "rng": torch.get_rng_state()}, out)
     print(f"wrote {out}")
@@ -108,7 +108,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("-o", "--out", help="where the state goes")
     parser.add_argument("--update", default="eager", choices=("eager", "compiled"))
-    parser.add_argument("--method", default="qfilter", help="a BC filter's name")
+    parser.add_argument("--method", default="qfilter", help="a guidance method's name")
     parser.add_argument("--compare", nargs=2, metavar="FILE", help="two dumps to compare")
     args = parser.parse_args()
     if args.compare:

@@ -30,18 +30,18 @@ STEPS = 200
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--update", default="eager", choices=("eager", "compiled"))
-    parser.add_argument("--method", default="none", help="a BC filter's name")
+    parser.add_argument("--method", default="none", help="a guidance method's name")
     parser.add_argument("--rounds", type=int, default=8, help="timed rounds of 200 steps")
     args = parser.parse_args()
 
     from agent.config import TD3Config
-    from agent.guidance import filter_of
+    from agent.guidance import method_of
     from agent.td3 import TensorBatch
 
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
     torch.manual_seed(0)
-    bc_filter = filter_of(args.method)
+    guidance_method = method_of(args.method)
     td3 = learner_class()(TD3Config(), IN, 4, (-50.0, 0.0), update=args.update)
     g = torch.Generator().manual_seed(1)
 
@@ -55,20 +55,24 @@ def main() -> None:
         reward=-torch.rand(n, BATCH, generator=g).round(),
         next_x=torch.randn(n, BATCH, IN, generator=g),
         terminated=torch.zeros(n, BATCH),
-        guide_action=uniform(n, BATCH, 4) if bc_filter.needs_guide else None,
-        q_guide=uniform(n, BATCH) - 1 if bc_filter.needs_guide_q else None,
+        guide_action=uniform(n, BATCH, 4) if guidance_method.needs_guide else None,
+        q_guide=uniform(n, BATCH) - 1 if guidance_method.needs_guide_q else None,
     )
-    weight = 2.0 if bc_filter.needs_guide else 0.0
+    weight = 2.0 if guidance_method.needs_guide else 0.0
     if args.update == "compiled":
         started = time.perf_counter()
         warm_up = getattr(td3, "warm_up", None) or td3.compiled.warm_up
-        warm_up(BATCH, bc_filter if bc_filter.needs_guide else None, bc_filter.needs_guide_q)
+        warm_up(
+            BATCH,
+            guidance_method if guidance_method.needs_guide else None,
+            guidance_method.needs_guide_q,
+        )
         print(f"compiled in {time.perf_counter() - started:.1f} s", file=sys.stderr)
-    td3.update_stacked(stacked, weight, bc_filter)
+    td3.update_stacked(stacked, weight, guidance_method)
     rates = []
     for _ in range(args.rounds):
         started = time.perf_counter()
-        td3.update_stacked(stacked, weight, bc_filter)
+        td3.update_stacked(stacked, weight, guidance_method)
         rates.append(n / (time.perf_counter() - started))
     print(f"{args.update} {args.method}: rounds {[round(r) for r in rates]}")
     print(f"steps_per_second={statistics.median(rates):.1f}")

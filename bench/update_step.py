@@ -37,7 +37,7 @@ import torch
 from throughput import peak_gflops, td3_step_flops
 
 from agent.config import TD3Config
-from agent.guidance import BCFilter, filter_of, method_names
+from agent.guidance import GuidanceMethod, method_names, method_of
 from agent.td3 import TensorBatch
 from agent.td3_networks import TD3Networks
 
@@ -45,7 +45,7 @@ OBS, GOAL, ACT = 25, 3, 4
 """FetchPush-v4's sizes."""
 
 
-def batches(n: int, batch: int, bc_filter: BCFilter) -> list[TensorBatch]:
+def batches(n: int, batch: int, guidance_method: GuidanceMethod) -> list[TensorBatch]:
     g = torch.Generator().manual_seed(0)
     in_dim = OBS + GOAL
 
@@ -59,8 +59,8 @@ def batches(n: int, batch: int, bc_filter: BCFilter) -> list[TensorBatch]:
             reward=-torch.rand(batch, generator=g).round(),
             next_x=torch.randn(batch, in_dim, generator=g),
             terminated=torch.zeros(batch),
-            guide_action=uniform(batch, ACT) if bc_filter.needs_guide else None,
-            q_guide=uniform(batch) - 1 if bc_filter.needs_guide_q else None,
+            guide_action=uniform(batch, ACT) if guidance_method.needs_guide else None,
+            q_guide=uniform(batch) - 1 if guidance_method.needs_guide_q else None,
         )
         for _ in range(n)
     ]
@@ -76,14 +76,14 @@ def stack(data: list[TensorBatch]) -> TensorBatch:
 
 
 def run(
-    learner: TD3Networks, data: list[TensorBatch], steps: int, bc_filter: BCFilter
+    learner: TD3Networks, data: list[TensorBatch], steps: int, guidance_method: GuidanceMethod
 ) -> tuple[float, float]:
     """Wall-clock and CPU seconds of this process for ``steps`` updates, cycling
     through ``data``."""
-    weight = 2.0 if bc_filter.needs_guide else 0.0
+    weight = 2.0 if guidance_method.needs_guide else 0.0
     wall, cpu = time.perf_counter(), time.process_time()
     for k in range(steps):
-        learner.update(data[k % len(data)], weight, bc_filter)
+        learner.update(data[k % len(data)], weight, guidance_method)
     return time.perf_counter() - wall, time.process_time() - cpu
 
 
@@ -123,16 +123,16 @@ def timed(
     data: list[TensorBatch],
     stacked: TensorBatch,
     steps: int,
-    bc_filter: BCFilter,
+    guidance_method: GuidanceMethod,
 ) -> tuple[float, float]:
     """``run`` for the compiled update step by step; ``update_stacked`` in rounds of
     ``len(data)`` for the others, as training runs them."""
     if side == "compiled":
-        return run(learner, data, steps, bc_filter)
-    weight = 2.0 if bc_filter.needs_guide else 0.0
+        return run(learner, data, steps, guidance_method)
+    weight = 2.0 if guidance_method.needs_guide else 0.0
     wall, cpu = time.perf_counter(), time.process_time()
     for _ in range(steps // len(data)):
-        learner.update_stacked(stacked, weight, bc_filter)
+        learner.update_stacked(stacked, weight, guidance_method)
     return time.perf_counter() - wall, time.process_time() - cpu
 
 
@@ -148,26 +148,28 @@ def main() -> None:
         raise SystemExit(f"--steps at least 200, --repeats positive, --sides from {SIDES}")
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)  # as the learner sets it
-    bc_filter = filter_of(args.method)
+    guidance_method = method_of(args.method)
     cfg = TD3Config()
     sided = learners(cfg, sides)
-    guide = bc_filter if bc_filter.needs_guide else None
+    guide = guidance_method if guidance_method.needs_guide else None
     for side, learner in sided.items():
         if learner.compiled is not None:
             started = time.perf_counter()
             learner.warm_up(
-                cfg.batch_size, guide, bc_filter.needs_guide_q, units=side != "compiled"
+                cfg.batch_size, guide, guidance_method.needs_guide_q, units=side != "compiled"
             )
             print(f"compile {side}: {time.perf_counter() - started:.1f} s", flush=True)
-    data = batches(200, cfg.batch_size, bc_filter)
+    data = batches(200, cfg.batch_size, guidance_method)
     stacked = stack(data)
     first20 = stack(data[:20])
     for side, learner in sided.items():
         torch.manual_seed(1)
         if side == "compiled":
-            run(learner, data, 20, bc_filter)
+            run(learner, data, 20, guidance_method)
         else:
-            learner.update_stacked(first20, 2.0 if bc_filter.needs_guide else 0.0, bc_filter)
+            learner.update_stacked(
+                first20, 2.0 if guidance_method.needs_guide else 0.0, guidance_method
+            )
         if side != "eager":
             diff = largest_difference(sided["eager"], learner)
             print(f"max_abs_diff_after_20 {side}={diff:.2e}", flush=True)
@@ -178,7 +180,7 @@ def main() -> None:
     steps = args.steps // len(data) * len(data)
     for repeat in range(args.repeats):
         for side in sides if repeat % 2 == 0 else sides[::-1]:
-            wall, cpu = timed(side, sided[side], data, stacked, steps, bc_filter)
+            wall, cpu = timed(side, sided[side], data, stacked, steps, guidance_method)
             rates[side].append(steps / wall)
             cpu_rates[side].append(steps / cpu)
     median = {side: statistics.median(r) for side, r in rates.items()}

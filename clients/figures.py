@@ -19,11 +19,11 @@ from typing import Any
 
 import numpy as np
 
-from agent.guidance import filters
+from agent.guidance import methods
 from clients.figure_png import pyplot, save_figure
 from clients.seed_tables import Rows, read_rows, success_by_step, write_seed_tables
 from clients.sweep_figure import render_sweep
-from service.jobs.experiment import Cell, GridSpec, ablation_of, variants
+from service.runs.experiment import Cell, GridSpec, ablation_of, variants
 
 METRICS = {
     "success_rate": "test success rate",
@@ -39,7 +39,7 @@ def main_variants() -> tuple[str, ...]:
 
 def unguided_variants() -> tuple[str, ...]:
     """The methods that train without a guide: figure 2's floor."""
-    return tuple(f.name for f in filters() if not f.needs_guide)
+    return tuple(f.name for f in methods() if not f.needs_guide)
 
 
 @dataclass(frozen=True)

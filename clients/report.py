@@ -31,7 +31,7 @@ from agent.config import ConfigError
 from agent.run_dir import RunDirectory, RunDirError
 from clients.figures import collect_series, figure1, figure2, write_csv
 from clients.seed_tables import Rows, filter_fraction_bins, seed_tables, success_by_step
-from service.jobs.experiment import Cell, variants
+from service.runs.experiment import Cell, variants
 
 BLOCK = re.compile(r"<!-- report:([a-z-]+) -->\n.*?<!-- /report:\1 -->", re.S)
 """A generated block of a page, as a render writes it (its name, then anything up to its end)."""

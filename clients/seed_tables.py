@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from agent.run_dir import RunDirectory
-from service.jobs.experiment import Cell
+from service.runs.experiment import Cell
 
 SHOWN_EVALUATIONS = 7
 FRACTION_BINS = 6

@@ -13,7 +13,7 @@ import numpy as np
 
 from clients.figure_png import pyplot, save_figure
 from clients.seed_tables import Rows, read_rows, success_by_step
-from service.jobs.experiment import Cell, GridSpec, guide_success_by_point, variants
+from service.runs.experiment import Cell, GridSpec, guide_success_by_point, variants
 
 
 @dataclass(frozen=True)

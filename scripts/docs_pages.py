@@ -35,7 +35,7 @@ PACKAGES = (
     "supervisor/estimators",
     "service",
     "service/rest",
-    "service/jobs",
+    "service/runs",
     "service/transport",
     "clients",
     "clients/cli",

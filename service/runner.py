@@ -2,7 +2,7 @@
 
 One thread (not the event loop) starts queued jobs up to the concurrency limit, watches
 its children and records how each ended. A child gets its spec on stdin, as
-``service/jobs/experiment.py`` starts grid cells, and resumes with ``shepherd train --resume``
+``service/runs/experiment.py`` starts grid cells, and resumes with ``shepherd train --resume``
 when its run directory already holds a run. A job with workers gets ``--workers N`` (and
 ``--connect`` to the service's router, when it runs one for remote workers); its process
 writes its workers to ``RUN_DIR/workers/status.json``, which ``live()`` reads. A child

@@ -26,7 +26,7 @@ LAYERS = ("controllers", "agent", "supervisor", "service", "clients", "bench")
 """Lowest first: each may import those before it in this tuple, and itself."""
 
 REST = PurePosixPath("service/rest")
-JOB_CODE = "service.jobs"
+JOB_CODE = "service.runs"
 
 AGENT_FORBIDDEN = ("gymnasium", "zenoh", "fastapi")
 
@@ -108,7 +108,7 @@ def test_the_scan_finds_nested_relative_and_type_only_imports():
     source = (
         "from typing import TYPE_CHECKING\n"
         "if TYPE_CHECKING:\n"
-        "    from ...jobs.compose import supervisor_for\n"
+        "    from ...runs.compose import supervisor_for\n"
         "def handler():\n"
         "    import clients.cli\n"
         "from .. import jobs\n"
@@ -117,7 +117,7 @@ def test_the_scan_finds_nested_relative_and_type_only_imports():
     found = imports_in(source, PurePosixPath("service/rest/routes/jobs.py"))
     modules = {(imp.line, imp.module) for imp in found}
     assert {
-        (3, "service.jobs.compose"),
+        (3, "service.runs.compose"),
         (5, "clients.cli"),
         (6, "service.rest.jobs"),
         (7, "service.rest.routes.models"),
@@ -140,7 +140,7 @@ def test_the_rest_app_never_imports_the_job_code():
             imp.module == JOB_CODE or imp.module.startswith(JOB_CODE + ".")
         )
 
-    # Filtered first: ``from service import jobs`` is a match as ``service.jobs`` only.
+    # Filtered first: ``from service import runs`` is a match as ``service.runs`` only.
     offenders = [str(imp) for imp in one_per_statement(filter(job_code, all_imports()))]
     assert not offenders, report(offenders)
 

@@ -75,7 +75,7 @@ def _supervisor(loaded: LoadedPolicy, task: GymTask, wanted: bool | None) -> Sup
             "holds no fitted estimate"
         )
     from agent.progress import no_progress
-    from service.jobs.compose import supervisor_for
+    from service.runs.compose import supervisor_for
 
     # The run's stored estimate is read back, so there is no fit to show progress of.
     return supervisor_for(loaded.run_dir, cfg, task, task.info().shape, no_progress).supervisor
@@ -96,7 +96,7 @@ def test_set_episodes(
 ) -> list[Episode]:
     """The policy, without noise, on the first ``count`` test pairs: training's evaluation."""
     from agent.config import ExplorationConfig
-    from service.jobs.collection import LocalCollector
+    from service.runs.collection import LocalCollector
 
     # The run seed and exploration only shape training episodes, never the test pairs.
     collector = LocalCollector(task, 0, ExplorationConfig(), count, supervisor, True)

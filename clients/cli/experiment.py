@@ -34,7 +34,7 @@ def _sigterm_as_interrupt() -> Iterator[None]:
 
 def cmd_experiment(args: argparse.Namespace) -> int:
     from clients.figures import render
-    from service.jobs.experiment import (
+    from service.runs.experiment import (
         GridSpec,
         build_cells,
         parse_list,
@@ -67,7 +67,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     if not args.figures_only:
         from tqdm import tqdm
 
-        from service.jobs.experiment import write_spec
+        from service.runs.experiment import write_spec
 
         write_spec(spec, out)
         parallel = args.parallel or len(os.sched_getaffinity(0))

@@ -12,7 +12,7 @@ from agent.config import ConfigError
 def cmd_guide_eval(args: argparse.Namespace) -> int:
     from controllers.guides import Proficiency, resolve_guide
     from controllers.tasks import GymTask
-    from service.jobs.guide_eval import evaluate_guide
+    from service.runs.guide_eval import evaluate_guide
 
     proficiency = Proficiency(args.gain_scale, args.noise, args.random_prob)
     guide = resolve_guide(args.task, args.guide, proficiency)

@@ -24,8 +24,8 @@ def _job_line(job: dict[str, Any]) -> str:
 
 
 def cmd_submit(args: argparse.Namespace) -> int:
-    from service.jobs.compose import DEFAULT_JOB
-    from service.jobs.experiment import parse_list
+    from service.runs.compose import DEFAULT_JOB
+    from service.runs.experiment import parse_list
 
     if args.config is not None:
         base = TrainConfig.build(read_config(args.config))

@@ -56,7 +56,7 @@ def estimate_settings(args: argparse.Namespace) -> ModelSupervisorConfig:
 
 def cmd_roa_estimate(args: argparse.Namespace) -> int:
     from clients.roa_plot import plot_roa_slice
-    from service.jobs.roa_store import load_or_estimate, load_or_measure_predicted
+    from service.runs.roa_store import load_or_estimate, load_or_measure_predicted
     from supervisor.models import model_problem
 
     cfg = estimate_settings(args)

@@ -104,7 +104,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace, failure: _FailureReport) -> int:
-    from service.jobs.compose import DEFAULT_JOB, start_run
+    from service.runs.compose import DEFAULT_JOB, start_run
 
     overrides = train_overrides(args)
     if args.resume is not None:
@@ -184,7 +184,7 @@ def _worker_options(args: argparse.Namespace) -> Any:
 
 def _print_fit_reports(cfg: TrainConfig, run_dir: Path) -> None:
     """What the run's Q^G and its supervisor's estimate cost and how good they are."""
-    from service.jobs.guide_q_store import GuideQReport
+    from service.runs.guide_q_store import GuideQReport
 
     report_path = run_dir / "guide_q.json"
     if report_path.exists():

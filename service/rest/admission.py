@@ -8,7 +8,7 @@ from collections.abc import Sequence
 from functools import cache
 
 from agent.config import TrainConfig
-from agent.guidance import filter_of
+from agent.guidance import method_of
 from controllers.guides import GuideError, Proficiency, resolve_guide
 from controllers.registry import split_task_id
 from controllers.tasks import GymTask, UnknownTaskError
@@ -66,7 +66,7 @@ def check_runnable(
     g = cfg.guidance
     # The imitated guide and the fallback pass the same allow-list: both are imported here.
     guides: list[tuple[str, str | None, Proficiency]] = []
-    if filter_of(cfg.method).needs_guide:
+    if method_of(cfg.method).needs_guide:
         guides.append(
             ("guidance.guide", g.guide, Proficiency(g.gain_scale, g.noise_std, g.random_prob))
         )

@@ -22,7 +22,7 @@ from service.rest.fastpath import CachedJobReads
 from service.rest.feed import JobFeed
 from service.rest.limits import document_limits
 from service.rest.public import JobViews
-from service.rest.routes import ROUTERS
+from service.rest.routes import RESOURCES
 from service.runner import JobRunner, RunnerSettings
 from service.settings import ServiceSettings
 from service.store import JobStore, exclusive_data_dir
@@ -40,8 +40,8 @@ def create_app(settings: ServiceSettings) -> FastAPI:
     app.state.settings = settings
     add_problem_handlers(app)
     app.add_middleware(CachedJobReads)
-    for router in ROUTERS:
-        app.include_router(router)
+    for routes in RESOURCES:
+        app.include_router(routes)
     app.mount("/static", StaticFiles(packages=[("service.rest", "static")]), name="static")
 
     def openapi() -> dict[str, Any]:

@@ -163,4 +163,4 @@ async def reject_unknown_query(request: Request) -> None:
 
 
 ROUTE_CHECKS: list[DependsParam] = [Depends(reject_unknown_query)]
-"""Every router's own dependencies, solved before any route's."""
+"""Every resource's own dependencies (its APIRouter's), solved before any route's."""

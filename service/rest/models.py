@@ -11,7 +11,7 @@ from pydantic import BaseModel, Field, computed_field
 # The estimators register their settings, which a job spec's supervisor section names.
 import supervisor.estimators  # noqa: F401
 from agent.config import TrainConfig
-from agent.guidance import filter_of
+from agent.guidance import method_of
 from service.progress import Progress
 from service.settings import MAX_LOCAL_WORKERS
 
@@ -54,7 +54,7 @@ class JobGuides(BaseModel):
     @classmethod
     def of(cls, spec: TrainConfig) -> JobGuides:
         imitated = None
-        if filter_of(spec.method).needs_guide:
+        if method_of(spec.method).needs_guide:
             imitated = spec.guidance.guide or BUILT_IN
         fallback = (spec.fallback_guide or BUILT_IN) if spec.supervisor.enabled else None
         return cls(imitated=imitated, fallback=fallback)

@@ -1,5 +1,5 @@
 """The compiled TD3 update against the eager one: same weights and batches in, the same
-networks, targets and Adam state out, for every registered BC filter; checkpoints resume
+networks, targets and Adam state out, for every registered guidance method; checkpoints resume
 across the two.
 
 Every test uses FetchReach's shapes with ``tiny_config``'s networks (in 13, act 4,
@@ -15,14 +15,14 @@ import torch
 
 from agent.config import ConfigError, TrainConfig
 from agent.episode import Episode
-from agent.guidance import BCFilter, filter_of, method_names
+from agent.guidance import GuidanceMethod, method_names, method_of
 from agent.learner import Learner
 from agent.td3 import TensorBatch
 from agent.td3_networks import TD3Networks
 from controllers.guides import resolve_guide
 from controllers.tasks import GymTask
-from service.jobs.compose import start_run
-from service.jobs.guide_q_store import cache_key
+from service.runs.compose import start_run
+from service.runs.guide_q_store import cache_key
 from tests.conftest import tiny_config
 
 IN, ACT, BATCH = 13, 4, 32
@@ -55,7 +55,7 @@ def flat(values: dict[str, list[torch.Tensor]]) -> dict[str, torch.Tensor]:
     return {name: torch.cat([v.reshape(-1) for v in vs]) for name, vs in values.items()}
 
 
-def batches(n: int, bc_filter: BCFilter, seed: int = 1) -> list[TensorBatch]:
+def batches(n: int, guidance_method: GuidanceMethod, seed: int = 1) -> list[TensorBatch]:
     g = torch.Generator().manual_seed(seed)
 
     def uniform(*shape: int) -> torch.Tensor:
@@ -68,20 +68,20 @@ def batches(n: int, bc_filter: BCFilter, seed: int = 1) -> list[TensorBatch]:
             reward=-torch.rand(BATCH, generator=g).round(),
             next_x=torch.randn(BATCH, IN, generator=g),
             terminated=torch.zeros(BATCH),
-            guide_action=uniform(BATCH, ACT) if bc_filter.needs_guide else None,
+            guide_action=uniform(BATCH, ACT) if guidance_method.needs_guide else None,
             # Q^G's values around Q1(s, pi(s)) at the start, so the indicator is mixed.
-            q_guide=uniform(BATCH) if bc_filter.needs_guide_q else None,
+            q_guide=uniform(BATCH) if guidance_method.needs_guide_q else None,
         )
         for _ in range(n)
     ]
 
 
 def train(
-    learner: TD3Networks, data: list[TensorBatch], bc_filter: BCFilter, seed: int
+    learner: TD3Networks, data: list[TensorBatch], guidance_method: GuidanceMethod, seed: int
 ) -> list[dict[str, torch.Tensor]]:
     torch.manual_seed(seed)  # the target smoothing noise
-    weight = 2.0 if bc_filter.needs_guide else 0.0
-    return [learner.update(b, weight, bc_filter) for b in data]
+    weight = 2.0 if guidance_method.needs_guide else 0.0
+    return [learner.update(b, weight, guidance_method) for b in data]
 
 
 def max_difference(a: TD3Networks, b: TD3Networks) -> dict[str, float]:
@@ -115,12 +115,12 @@ SLOW_SINGLES = [m for m in method_names() if m not in ("none", "qfilter")]
     ],
 )
 def test_compiled_update_matches_eager_for_20_steps(method):
-    bc_filter = filter_of(method)
+    guidance_method = method_of(method)
     eager, compiled = twins()
     start = copy.deepcopy(eager.actor.state_dict())
-    data = batches(20, bc_filter)
-    m_eager = train(eager, data, bc_filter, seed=5)
-    m_compiled = train(compiled, data, bc_filter, seed=5)
+    data = batches(20, guidance_method)
+    m_eager = train(eager, data, guidance_method, seed=5)
+    m_compiled = train(compiled, data, guidance_method, seed=5)
     differences = max_difference(eager, compiled)
     assert max(differences.values()) < TOLERANCE, differences
     assert compiled.updates == eager.updates == 20
@@ -130,7 +130,7 @@ def test_compiled_update_matches_eager_for_20_steps(method):
         assert step_eager.keys() == step_compiled.keys()
         for name, value in step_eager.items():
             torch.testing.assert_close(step_compiled[name], value, rtol=1e-4, atol=1e-5)
-    if bc_filter.needs_guide:
+    if guidance_method.needs_guide:
         fractions = [float(m["qfilter_fraction"]) for m in m_compiled if "qfilter_fraction" in m]
         assert len(fractions) == 10 and np.mean(fractions) > 0.0
 
@@ -139,14 +139,14 @@ def test_compiled_update_matches_eager_for_20_steps(method):
 def test_units_of_steps_in_one_graph_match_eager_for_20_steps(method):
     """A round's path: pairs of steps (policy delay 2) in one graph each, and single steps
     where a call starts off a pair's start or ends inside one (3 steps, then 17)."""
-    bc_filter = filter_of(method)
+    guidance_method = method_of(method)
     eager, compiled = twins()
-    data = batches(20, bc_filter)
-    m_eager = train(eager, data, bc_filter, seed=5)
+    data = batches(20, guidance_method)
+    m_eager = train(eager, data, guidance_method, seed=5)
     torch.manual_seed(5)
-    weight = 2.0 if bc_filter.needs_guide else 0.0
-    first = compiled.update_stacked(stacked(data[:3]), weight, bc_filter)
-    second = compiled.update_stacked(stacked(data[3:]), weight, bc_filter)
+    weight = 2.0 if guidance_method.needs_guide else 0.0
+    first = compiled.update_stacked(stacked(data[:3]), weight, guidance_method)
+    second = compiled.update_stacked(stacked(data[3:]), weight, guidance_method)
     assert compiled.updates == 20
     assert max(max_difference(eager, compiled).values()) < TOLERANCE
     got = {name: torch.cat([flat(first)[name], flat(second)[name]]) for name in flat(first)}
@@ -157,13 +157,13 @@ def test_units_of_steps_in_one_graph_match_eager_for_20_steps(method):
 
 
 def test_the_eager_update_stacked_is_update_step_by_step_bit_for_bit():
-    bc_filter = filter_of("qfilter")
+    guidance_method = method_of("qfilter")
     eager, _ = twins()
     other = copy.deepcopy(eager)
-    data = batches(6, bc_filter)
-    steps = train(eager, data, bc_filter, seed=2)
+    data = batches(6, guidance_method)
+    steps = train(eager, data, guidance_method, seed=2)
     torch.manual_seed(2)
-    values = flat(other.update_stacked(stacked(data), 2.0, bc_filter))
+    values = flat(other.update_stacked(stacked(data), 2.0, guidance_method))
     assert values.keys() == steps[1].keys()
     for name, vs in values.items():
         assert torch.equal(vs, torch.stack([m[name] for m in steps if name in m]))
@@ -180,16 +180,16 @@ other way: the largest single difference is of the order of the movement itself.
 @pytest.mark.slow
 @pytest.mark.parametrize("method", method_names())
 def test_bf16_matrix_products_stay_near_fp32_for_20_steps(method):
-    bc_filter = filter_of(method)
+    guidance_method = method_of(method)
     _, fp32 = twins()
     _, bf16 = twins(precision="bf16")
     assert bf16.compiled is not None and bf16.compiled.hyper.bf16
     start = copy.deepcopy(fp32.state_dict())
-    data = stacked(batches(20, bc_filter))
-    weight = 2.0 if bc_filter.needs_guide else 0.0
+    data = stacked(batches(20, guidance_method))
+    weight = 2.0 if guidance_method.needs_guide else 0.0
     for learner in (fp32, bf16):
         torch.manual_seed(5)
-        learner.update_stacked(data, weight, bc_filter)
+        learner.update_stacked(data, weight, guidance_method)
     for name in ("actor", "critic", "actor_target", "critic_target"):
         ours, theirs = getattr(fp32, name).state_dict(), getattr(bf16, name).state_dict()
         moved = sum(float((ours[k] - start[name][k]).pow(2).sum()) for k in ours) ** 0.5
@@ -212,12 +212,12 @@ def test_bf16_needs_the_compiled_update():
 
 
 def test_a_zero_bc_weight_leaves_the_bc_term_out_as_eager_does():
-    bc_filter = filter_of("linear")
+    guidance_method = method_of("linear")
     eager, compiled = twins()
-    data = batches(4, bc_filter)
+    data = batches(4, guidance_method)
     for learner in (eager, compiled):
         torch.manual_seed(3)
-        metrics = [learner.update(b, 0.0, bc_filter) for b in data]
+        metrics = [learner.update(b, 0.0, guidance_method) for b in data]
         assert "bc_loss" not in metrics[1] and "actor_loss" in metrics[1]
     assert max(max_difference(eager, compiled).values()) < TOLERANCE
 
@@ -226,13 +226,13 @@ def test_a_zero_bc_weight_leaves_the_bc_term_out_as_eager_does():
 def test_a_checkpoint_resumes_with_the_other_update(first):
     """Ten steps with one update, a checkpoint, ten with the other: the same as twenty
     with the eager update alone."""
-    bc_filter = filter_of("qfilter")
+    guidance_method = method_of("qfilter")
     eager, compiled = twins()
     reference = copy.deepcopy(eager)
-    data = batches(20, bc_filter, seed=7)
-    train(reference, data, bc_filter, seed=11)
+    data = batches(20, guidance_method, seed=7)
+    train(reference, data, guidance_method, seed=11)
     before, after = (eager, compiled) if first == "eager" else (compiled, eager)
-    train(before, data[:10], bc_filter, seed=11)
+    train(before, data[:10], guidance_method, seed=11)
     rng = torch.get_rng_state()
     state = before.state_dict()
     assert state.keys() == reference.state_dict().keys()
@@ -240,18 +240,18 @@ def test_a_checkpoint_resumes_with_the_other_update(first):
     torch.set_rng_state(rng)
     weight = 2.0
     for b in data[10:]:
-        after.update(b, weight, bc_filter)
+        after.update(b, weight, guidance_method)
     assert after.updates == 20
     assert max(max_difference(reference, after).values()) < TOLERANCE
 
 
 def test_warm_up_compiles_without_touching_weights_optimiser_or_rng():
-    bc_filter = filter_of("qfilter")
+    guidance_method = method_of("qfilter")
     _, compiled = twins()
     assert compiled.compiled is not None
     weights = copy.deepcopy(compiled.state_dict())
     rng = torch.get_rng_state()
-    compiled.warm_up(BATCH, bc_filter, guide_q=True)
+    compiled.warm_up(BATCH, guidance_method, guide_q=True)
     assert torch.equal(torch.get_rng_state(), rng)
     for name in ("actor", "critic", "actor_target", "critic_target"):
         for key, value in getattr(compiled, name).state_dict().items():
@@ -259,11 +259,13 @@ def test_warm_up_compiles_without_touching_weights_optimiser_or_rng():
     for state in compiled.critic_opt.state.values():
         assert float(state["step"]) == 0.0 and not state["exp_avg"].any()
     graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
-    compiled.update_stacked(stacked(batches(4, bc_filter)), 2.0, bc_filter)  # a round's units
+    compiled.update_stacked(
+        stacked(batches(4, guidance_method)), 2.0, guidance_method
+    )  # a round's units
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs  # no recompile
-    compiled.warm_up(BATCH, bc_filter, guide_q=True, units=False)
+    compiled.warm_up(BATCH, guidance_method, guide_q=True, units=False)
     graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
-    train(compiled, batches(4, bc_filter), bc_filter, seed=0)  # update's single steps
+    train(compiled, batches(4, guidance_method), guidance_method, seed=0)  # update's single steps
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs
 
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from agent.guidance import filter_of, linear_bc_weight
+from agent.guidance import linear_bc_weight, method_of
 from agent.learner import Learner
 from agent.networks import Actor, TwinCritic
 from agent.td3 import BCInputs, actor_loss, bc_indicator, bc_loss, bc_term
@@ -13,7 +13,7 @@ from controllers.tasks import GymTask
 from tests.agent.test_replay import make_episode
 from tests.conftest import tiny_config
 
-NAIVE = filter_of("naive")
+NAIVE = method_of("naive")
 
 
 def test_indicator_is_strict_so_ties_do_not_imitate():
@@ -22,8 +22,8 @@ def test_indicator_is_strict_so_ties_do_not_imitate():
     # The references as the registered filters give them: Q^G's values for qfilter,
     # none (imitate everywhere) for linear; naive's is the learner's Q1, as q_guide here.
     inputs = BCInputs(TwinCritic(3, (4,)), torch.zeros(4, 1), torch.zeros(4, 2), q_guide)
-    qfilter = filter_of("qfilter").reference(inputs)
-    always = filter_of("linear").reference(inputs)
+    qfilter = method_of("qfilter").reference(inputs)
+    always = method_of("linear").reference(inputs)
     assert bc_indicator(q_guide, q_actor).tolist() == [1.0, 0.0, 0.0, 1.0]
     assert bc_indicator(qfilter, q_actor).tolist() == [1.0, 0.0, 0.0, 1.0]
     assert bc_indicator(always, q_actor).tolist() == [1.0, 1.0, 1.0, 1.0]
@@ -39,15 +39,15 @@ def test_qfilter_min_imitates_only_where_both_critics_prefer_the_guide():
     q_guide = torch.tensor([1.0, 1.0, -1.0, 0.5, 0.5])  # Q^G(s, a_G)
     q_actor = torch.tensor([0.0, 0.0, 0.0, 0.5, 0.0])  # Q1(s, pi(s))
     inputs = BCInputs(critic, torch.zeros(5, 1), q1_guide, q_guide)
-    reference = filter_of("qfilter-min").reference(inputs)
+    reference = method_of("qfilter-min").reference(inputs)
     assert reference is not None
     assert reference.tolist() == [1.0, -1.0, -1.0, 0.5, 0.5]
     # both prefer the guide; only Q^G does; only Q1 does; a tie; both, Q^G the smaller
     assert bc_indicator(reference, q_actor).tolist() == [1.0, 0.0, 0.0, 0.0, 1.0]
     # the paper's qfilter imitates in the second case too, naive in the third
-    assert bc_indicator(filter_of("qfilter").reference(inputs), q_actor)[1] == 1.0
+    assert bc_indicator(method_of("qfilter").reference(inputs), q_actor)[1] == 1.0
     assert bc_indicator(NAIVE.reference(inputs), q_actor)[2] == 1.0
-    assert filter_of("qfilter-min").needs_guide_q and filter_of("qfilter-min").init_critic_from_qg
+    assert method_of("qfilter-min").needs_guide_q and method_of("qfilter-min").init_critic_from_qg
 
 
 def test_bc_loss_is_the_l2_norm_not_its_square_summed_over_the_batch():
@@ -77,11 +77,11 @@ def test_bc_weight_zero_is_exactly_the_td3_actor_loss():
     assert bc_term((False, False), guide_action, 2.0, NAIVE) is None
     assert bc_term((False, True), None, 2.0, NAIVE) is None
     assert bc_term((False, True), guide_action, 2.0, NAIVE) is NAIVE
-    with pytest.raises(ValueError, match="a BC weight needs a BC filter"):
+    with pytest.raises(ValueError, match="a BC weight needs a guidance method"):
         bc_term((True,), guide_action, 2.0, None)
     term = bc_term((True,), guide_action, 0.0, NAIVE)
     zero, metrics = actor_loss(
-        actor, critic, x, 0.01, guide_action=guide_action, bc_weight=0.0, bc_filter=term
+        actor, critic, x, 0.01, guide_action=guide_action, bc_weight=0.0, guidance_method=term
     )
     assert torch.equal(plain, zero)
     assert "bc_loss" not in metrics and metrics.keys() == plain_metrics.keys()
@@ -91,7 +91,7 @@ def test_actor_loss_adds_weighted_bc_where_the_filter_holds():
     actor, critic, x, guide_action = nets()
     plain, _ = actor_loss(actor, critic, x, 0.01)
     loss, metrics = actor_loss(
-        actor, critic, x, 0.01, guide_action=guide_action, bc_weight=2.0, bc_filter=NAIVE
+        actor, critic, x, 0.01, guide_action=guide_action, bc_weight=2.0, guidance_method=NAIVE
     )
     with torch.no_grad():
         pi = actor(x)
@@ -108,7 +108,7 @@ def test_actor_loss_adds_weighted_bc_where_the_filter_holds():
 def test_qfilter_compares_against_the_given_guide_q_values():
     actor, critic, x, guide_action = nets()
     high = torch.full((6,), 100.0)
-    qfilter = filter_of("qfilter")
+    qfilter = method_of("qfilter")
     _, metrics = actor_loss(
         actor,
         critic,
@@ -116,13 +116,13 @@ def test_qfilter_compares_against_the_given_guide_q_values():
         0.0,
         guide_action=guide_action,
         bc_weight=2.0,
-        bc_filter=qfilter,
+        guidance_method=qfilter,
         q_guide=high,
     )
     assert metrics["qfilter_fraction"].item() == 1.0
     with pytest.raises(ValueError, match="needs the guide's Q-values"):
         actor_loss(
-            actor, critic, x, 0.0, guide_action=guide_action, bc_weight=2.0, bc_filter=qfilter
+            actor, critic, x, 0.0, guide_action=guide_action, bc_weight=2.0, guidance_method=qfilter
         )
 
 

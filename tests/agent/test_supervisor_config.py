@@ -10,7 +10,7 @@ import pytest
 
 from agent.config import ConfigError, TrainConfig
 from agent.run_dir import RunDirectory
-from service.jobs.compose import ResumeMismatchError, resolve_resume
+from service.runs.compose import ResumeMismatchError, resolve_resume
 from supervisor.estimators.classifier import ClassifierSupervisorConfig
 from supervisor.estimators.model import ModelSupervisorConfig
 from supervisor.estimators.value import ValueSupervisorConfig

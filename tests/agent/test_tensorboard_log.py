@@ -15,9 +15,9 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from agent.config import TrainConfig
 from agent.run_dir import FORMAT, RunDirectory
 from agent.tensorboard_log import EVENT_FILE_GLOB, scalars
-from service.jobs.compose import start_run
+from service.runs.compose import start_run
 from tests.conftest import tiny_config
-from tests.service.jobs.test_jobs import train_until_killed
+from tests.service.runs.test_jobs import train_until_killed
 
 
 def events(run_dir: Path) -> dict[str, list[tuple[int, float]]]:

@@ -10,7 +10,7 @@ from agent.episode import Episode
 from agent.policy import PolicySnapshot
 from agent.run_dir import RunDirectory
 from agent.training import Collector, PendingEpisodes
-from service.jobs.compose import start_run
+from service.runs.compose import start_run
 from tests.conftest import tiny_config
 
 

@@ -15,8 +15,8 @@ from clients.cli import main
 from clients.cli.eval import evaluate
 from clients.cli.export import load_source, snapshot_of
 from controllers.tasks import GymTask
-from service.jobs.collection import LocalCollector, ProcessCollector
-from service.jobs.compose import start_run, supervisor_for
+from service.runs.collection import LocalCollector, ProcessCollector
+from service.runs.compose import start_run, supervisor_for
 from tests.conftest import SMALL_RISK_FIT, tiny_config
 
 TASK = "FetchPush-v4"

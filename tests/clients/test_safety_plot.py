@@ -12,7 +12,7 @@ import pytest
 
 from clients.cli import main
 from clients.safety_figure import SafetyCurve, successes_per_violation, summary_lines
-from service.jobs.compose import start_run
+from service.runs.compose import start_run
 from tests.conftest import SMALL_RISK_FIT, tiny_config
 
 SUPERVISED = {

@@ -2,7 +2,7 @@
 
 from agent.run_dir import RunDirectory
 from clients.seed_tables import chosen_evaluations, filter_fraction_bins, seed_tables
-from service.jobs.experiment import GridSpec, build_cells
+from service.runs.experiment import GridSpec, build_cells
 
 
 def test_seven_evaluations_are_the_first_the_last_and_evenly_between():

@@ -10,7 +10,7 @@ from agent.rollout import run_episode
 from controllers import fetch_guides
 from controllers.guides import Guide, resolve_guide
 from controllers.tasks import GymTask, fixed_test_seeds
-from service.jobs.guide_q_store import cache_key
+from service.runs.guide_q_store import cache_key
 from tests.conftest import tiny_config
 
 SEEDS = fixed_test_seeds(100)

@@ -4,7 +4,7 @@ import pytest
 from agent.rollout import run_episode
 from controllers.guides import GuideError, Proficiency, load_by_path, resolve_guide
 from controllers.tasks import GymTask, fixed_test_seeds
-from service.jobs.guide_eval import evaluate_guide
+from service.runs.guide_eval import evaluate_guide
 
 
 @pytest.mark.parametrize(

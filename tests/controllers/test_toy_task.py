@@ -18,8 +18,8 @@ from agent.rollout import run_episode
 from controllers.guides import resolve_guide
 from controllers.registry import TaskFamily, register_task, unregister_task
 from controllers.tasks import GymTask, fixed_test_seeds
-from service.jobs.compose import start_run
-from service.jobs.guide_eval import evaluate_guide
+from service.runs.compose import start_run
+from service.runs.guide_eval import evaluate_guide
 from supervisor.models import NoModelError, model_problem
 from tests.conftest import tiny_config
 

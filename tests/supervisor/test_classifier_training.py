@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.jobs.compose import start_run
+from service.runs.compose import start_run
 from supervisor.classifier_estimate import ClassifierEstimate
 from supervisor.estimators.classifier import CLASSIFIER_FILE, load_classifier
 from tests.conftest import tiny_config

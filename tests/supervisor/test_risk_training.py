@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from clients.cli import main
-from service.jobs.compose import start_run
+from service.runs.compose import start_run
 from supervisor.estimators import roa_report
 from supervisor.estimators.risk import RISK_DATA_FILE, RISK_FILE, RiskReport
 from supervisor.risk_critic import RiskEstimate

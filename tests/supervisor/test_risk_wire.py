@@ -12,7 +12,7 @@ import pytest
 from agent.config import ExplorationConfig
 from controllers.guides import resolve_guide
 from controllers.tasks import GymTask
-from service.jobs.collection import LocalCollector
+from service.runs.collection import LocalCollector
 from service.transport.checks import EpisodeDims
 from service.transport.collector import WorkerOptions, ZenohCollector
 from service.transport.supervisor_spec import build_supervisor, spec_of

@@ -14,7 +14,7 @@ from agent.episode import Episode
 from agent.rollout import episode_seeds, run_episode
 from controllers.guides import resolve_guide
 from controllers.tasks import GymTask
-from service.jobs.compose import start_run
+from service.runs.compose import start_run
 from supervisor.estimators import precheck, roa_report
 from supervisor.estimators.simulator import SimulatorReport, SimulatorSupervisorConfig
 from supervisor.lyapunov import EstimateError

@@ -13,7 +13,7 @@ from agent.config import ExplorationConfig
 from agent.policy import PolicySnapshot
 from controllers.guides import resolve_guide
 from controllers.tasks import GymTask
-from service.jobs.collection import LocalCollector, ProcessCollector
+from service.runs.collection import LocalCollector, ProcessCollector
 from service.transport.checks import EpisodeDims
 from service.transport.collector import WorkerOptions, ZenohCollector
 from service.transport.supervisor_spec import build_supervisor, spec_of

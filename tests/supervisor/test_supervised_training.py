@@ -12,8 +12,8 @@ from agent.config import ConfigError, TrainConfig
 from agent.rollout import episode_seeds, run_episode
 from controllers.guides import resolve_guide
 from controllers.tasks import GymTask
-from service.jobs.compose import start_run
-from service.jobs.roa_store import load_or_estimate
+from service.runs.compose import start_run
+from service.runs.roa_store import load_or_estimate
 from supervisor.models import NoModelError
 from supervisor.takeover import GuideSupervisor, TakeoverRule
 from tests.conftest import tiny_config

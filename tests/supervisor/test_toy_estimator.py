@@ -21,7 +21,7 @@ from pydantic import Field
 from agent.config import TrainConfig
 from agent.supervisor_config import SupervisorConfig
 from controllers.guides import Guide
-from service.jobs.compose import start_run
+from service.runs.compose import start_run
 from supervisor.estimate import RoAEstimate
 from supervisor.estimators import (
     FitContext,

@@ -11,7 +11,7 @@ import torch
 
 from agent.guide_q import GuideQ
 from controllers.guides import resolve_guide
-from service.jobs.compose import start_run
+from service.runs.compose import start_run
 from supervisor.estimators.registry import DEFAULT_TAKEOVER_MARGIN
 from supervisor.value_estimate import ValueEstimate
 from tests.conftest import tiny_config

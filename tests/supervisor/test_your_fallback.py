@@ -23,8 +23,8 @@ import pytest
 from agent.config import TrainConfig
 from agent.run_dir import RunDirectory
 from controllers.guides import Guide, GuideError, import_path, resolve_guide
-from service.jobs.compose import start_run
-from service.jobs.run_guides import RunGuides, run_guides
+from service.runs.compose import start_run
+from service.runs.run_guides import RunGuides, run_guides
 from service.transport.collector import WorkerOptions
 from tests.conftest import tiny_config
 from tests.controllers.reach_target import ReachTarget
@@ -209,7 +209,7 @@ def test_on_a_fetch_task_the_users_guide_takes_over_not_the_built_in() -> None:
     from agent.progress import no_progress
     from agent.rollout import run_episode
     from controllers.tasks import GymTask
-    from service.jobs.compose import supervisor_for
+    from service.runs.compose import supervisor_for
 
     cfg = tiny_config(
         method="none",

@@ -1,4 +1,6 @@
-"""One router per resource; ``ROUTERS`` is the order the app includes them in.
+"""One FastAPI ``APIRouter`` per resource, each module's ``routes``; ``RESOURCES`` is the
+order the app includes them in. (In this code ``router`` names Zenoh's router alone:
+``service/transport/router.py``.)
 
 The order is the OpenAPI document's (its paths, as ``/docs`` lists them) and the order in
 which paths are matched; the paths do not overlap, so it changes no answer. A job's own
@@ -25,17 +27,17 @@ from service.rest.routes import (
     workers,
 )
 
-ROUTERS: tuple[APIRouter, ...] = (
-    jobs.router,
-    metrics.router,
-    events.router,
-    plot.router,
-    roa.router,
-    video.router,
-    logs.router,
-    lifecycle.router,
-    workers.router,
-    health.router,
-    compare.router,
-    dashboard.router,
+RESOURCES: tuple[APIRouter, ...] = (
+    jobs.routes,
+    metrics.routes,
+    events.routes,
+    plot.routes,
+    roa.routes,
+    video.routes,
+    logs.routes,
+    lifecycle.routes,
+    workers.routes,
+    health.routes,
+    compare.routes,
+    dashboard.routes,
 )

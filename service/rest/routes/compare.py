@@ -29,7 +29,9 @@ MAX_COMPARED = 100
 """Jobs one comparison reads at most."""
 _JOB_IDS = r"^j[0-9a-f]{12}(,j[0-9a-f]{12})*$"
 
-api = APIRouter(prefix="/compare", tags=["compare"], responses=PROBLEMS, dependencies=ROUTE_CHECKS)
+routes = APIRouter(
+    prefix="/compare", tags=["compare"], responses=PROBLEMS, dependencies=ROUTE_CHECKS
+)
 
 
 class BandPublic(BaseModel):
@@ -159,7 +161,7 @@ def comparison(curves: Curves) -> Comparison:
     )
 
 
-@api.get("/curves", response_model=Comparison, dependencies=READ)
+@routes.get("/curves", response_model=Comparison, dependencies=READ)
 def compare_curves(
     request: Request, store: StoreDep, jobs: JobsQuery = None, task: TaskQuery = None
 ) -> Comparison:
@@ -168,7 +170,7 @@ def compare_curves(
     return comparison(curves_of(request, chosen_jobs(store, jobs, task)))
 
 
-@api.get(
+@routes.get(
     "/curves.csv",
     dependencies=READ,
     response_class=Response,
@@ -193,6 +195,3 @@ def compare_curves_csv(
         text = series_csv((job.id, label, series) for job, label, series in curves.jobs)
     disposition = f'attachment; filename="shepherd-compare-{seeds}.csv"'
     return Response(text, media_type="text/csv", headers={"Content-Disposition": disposition})
-
-
-router = api

@@ -25,7 +25,7 @@ from service.rest.session import (
 )
 from service.settings import ServiceSettings
 
-router = APIRouter(include_in_schema=False)
+routes = APIRouter(include_in_schema=False)
 
 _HEADERS = {
     "Cache-Control": "no-store",
@@ -60,22 +60,22 @@ def _login(status: int, message: str) -> Response:
     return HTMLResponse(body, status_code=status, headers=_HEADERS)
 
 
-@router.get("/", response_class=HTMLResponse)
+@routes.get("/", response_class=HTMLResponse)
 def jobs_page(request: Request, settings: SettingsDep) -> Response:
     return _page(request, settings, "jobs.html")
 
 
-@router.get("/job/{job_id}", response_class=HTMLResponse)
+@routes.get("/job/{job_id}", response_class=HTMLResponse)
 def job_page(job_id: JobId, request: Request, settings: SettingsDep) -> Response:
     return _page(request, settings, "job.html")
 
 
-@router.get("/compare", response_class=HTMLResponse)
+@routes.get("/compare", response_class=HTMLResponse)
 def compare_page(request: Request, settings: SettingsDep) -> Response:
     return _page(request, settings, "compare.html")
 
 
-@router.post("/logout", status_code=204)
+@routes.post("/logout", status_code=204)
 def logout(request: Request) -> Response:
     """Ends the browser's session (its cookie); only the dashboard's own page may ask."""
     check_same_origin(request)

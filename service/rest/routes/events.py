@@ -25,10 +25,10 @@ gone, be noticed."""
 EVENT_ID = r"^[0-9]{0,18}$"
 """What ``Last-Event-ID`` may be: an id this stream sent (a row number), or empty (none)."""
 
-router = APIRouter(tags=["jobs"], responses=PROBLEMS, dependencies=ROUTE_CHECKS)
+routes = APIRouter(tags=["jobs"], responses=PROBLEMS, dependencies=ROUTE_CHECKS)
 
 
-@router.get(
+@routes.get(
     "/jobs/{job_id}/events",
     dependencies=READ,
     responses={200: {"content": {"text/event-stream": {}}}},
@@ -88,7 +88,7 @@ async def _event_stream(
             idle = 0.0
 
 
-@router.get(
+@routes.get(
     "/events",
     dependencies=READ,
     response_class=StreamingResponse,

@@ -7,9 +7,9 @@ from fastapi import APIRouter
 from service.rest.deps import ROUTE_CHECKS, SettingsDep, StoreDep
 from service.rest.models import Health
 
-router = APIRouter(tags=["service"], dependencies=ROUTE_CHECKS)
+routes = APIRouter(tags=["service"], dependencies=ROUTE_CHECKS)
 
 
-@router.get("/healthz", response_model=Health)
+@routes.get("/healthz", response_model=Health)
 def healthz(store: StoreDep, settings: SettingsDep) -> Health:
     return Health(status="ok", jobs=store.counts(), max_jobs=settings.max_jobs)

@@ -23,10 +23,10 @@ from service.rest.models import JobCreate, JobPage, JobPublic, Status
 from service.rest.public import job_or_404, public, public_json
 from service.store import IdempotencyConflict
 
-router = APIRouter(prefix="/jobs", tags=["jobs"], responses=PROBLEMS, dependencies=ROUTE_CHECKS)
+routes = APIRouter(prefix="/jobs", tags=["jobs"], responses=PROBLEMS, dependencies=ROUTE_CHECKS)
 
 
-@router.post(
+@routes.post(
     "",
     status_code=201,
     response_model=JobPublic,
@@ -77,7 +77,7 @@ def submit_job(
 # JSON made once per change (public.JobViews), cost less than a thread hop each.
 
 
-@router.get("", response_model=JobPage, dependencies=READ)
+@routes.get("", response_model=JobPage, dependencies=READ)
 async def list_jobs(
     request: Request,
     store: StoreDep,
@@ -92,7 +92,7 @@ async def list_jobs(
     return Response(b'{"items":[' + items + tail, media_type="application/json")
 
 
-@router.get("/{job_id}", response_model=JobPublic, dependencies=READ)
+@routes.get("/{job_id}", response_model=JobPublic, dependencies=READ)
 async def get_job(job_id: JobId, request: Request, store: StoreDep) -> Response:
     body = public_json(request, job_or_404(store, job_id))
     return Response(body, media_type="application/json")

@@ -12,10 +12,10 @@ from service.rest.models import JobPublic
 from service.rest.public import job_or_404, public
 from service.runner import log_of, run_dir_of
 
-router = APIRouter(prefix="/jobs", tags=["jobs"], responses=PROBLEMS, dependencies=ROUTE_CHECKS)
+routes = APIRouter(prefix="/jobs", tags=["jobs"], responses=PROBLEMS, dependencies=ROUTE_CHECKS)
 
 
-@router.post("/{job_id}/stop", response_model=JobPublic, dependencies=WRITE)
+@routes.post("/{job_id}/stop", response_model=JobPublic, dependencies=WRITE)
 def stop_job(job_id: JobId, request: Request, store: StoreDep, runner: RunnerDep) -> JobPublic:
     """A queued job stops at once; a running one is interrupted and keeps its last
     checkpoint (status stopping, then stopped). Stopping a stopped job changes nothing."""
@@ -29,7 +29,7 @@ def stop_job(job_id: JobId, request: Request, store: StoreDep, runner: RunnerDep
     return public(request, job)
 
 
-@router.post("/{job_id}/resume", response_model=JobPublic, dependencies=WRITE)
+@routes.post("/{job_id}/resume", response_model=JobPublic, dependencies=WRITE)
 def resume_job(job_id: JobId, request: Request, store: StoreDep, runner: RunnerDep) -> JobPublic:
     """A stopped or failed job is queued again and continues from its last checkpoint
     (its metrics rows up to it kept, once each); its reason is cleared. A job that is
@@ -46,7 +46,7 @@ def resume_job(job_id: JobId, request: Request, store: StoreDep, runner: RunnerD
     return public(request, job_or_404(store, job_id))
 
 
-@router.delete("/{job_id}", status_code=204, dependencies=WRITE)
+@routes.delete("/{job_id}", status_code=204, dependencies=WRITE)
 def delete_job(job_id: JobId, store: StoreDep, settings: SettingsDep) -> Response:
     """A finished job, its run directory and its log; a job still going is refused."""
     job = job_or_404(store, job_id)

@@ -13,10 +13,10 @@ from service.rest.errors import PROBLEMS
 from service.rest.public import job_or_404
 from service.runner import log_of
 
-router = APIRouter(prefix="/jobs", tags=["jobs"], responses=PROBLEMS, dependencies=ROUTE_CHECKS)
+routes = APIRouter(prefix="/jobs", tags=["jobs"], responses=PROBLEMS, dependencies=ROUTE_CHECKS)
 
 
-@router.get(
+@routes.get(
     "/{job_id}/log",
     dependencies=READ,
     response_class=PlainTextResponse,

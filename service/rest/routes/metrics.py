@@ -12,10 +12,10 @@ from service.rest.errors import PROBLEMS
 from service.rest.models import MetricsPage
 from service.rest.public import job_or_404, metrics_rows
 
-router = APIRouter(prefix="/jobs", tags=["jobs"], responses=PROBLEMS, dependencies=ROUTE_CHECKS)
+routes = APIRouter(prefix="/jobs", tags=["jobs"], responses=PROBLEMS, dependencies=ROUTE_CHECKS)
 
 
-@router.get("/{job_id}/metrics", response_model=MetricsPage, dependencies=READ)
+@routes.get("/{job_id}/metrics", response_model=MetricsPage, dependencies=READ)
 def get_metrics(
     job_id: JobId,
     request: Request,

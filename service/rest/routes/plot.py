@@ -9,10 +9,10 @@ from service.rest.deps import READ, ROUTE_CHECKS, JobId, StoreDep
 from service.rest.errors import PROBLEMS, Problem
 from service.rest.public import job_or_404, metrics_rows
 
-router = APIRouter(prefix="/jobs", tags=["jobs"], responses=PROBLEMS, dependencies=ROUTE_CHECKS)
+routes = APIRouter(prefix="/jobs", tags=["jobs"], responses=PROBLEMS, dependencies=ROUTE_CHECKS)
 
 
-@router.get(
+@routes.get(
     "/{job_id}/plot.png",
     dependencies=READ,
     responses={200: {"content": {"image/png": {}}}},

@@ -29,7 +29,7 @@ drawing normally takes seconds; a cleared cache means estimating again)."""
 FOLDER = "dashboard"
 """The run folder's subfolder that keeps the drawn slice."""
 
-router = APIRouter(prefix="/jobs", tags=["jobs"], responses=PROBLEMS, dependencies=ROUTE_CHECKS)
+routes = APIRouter(prefix="/jobs", tags=["jobs"], responses=PROBLEMS, dependencies=ROUTE_CHECKS)
 
 
 def has_roa_slice(spec: dict[str, Any]) -> bool:
@@ -82,7 +82,7 @@ async def draw(cmd: list[str], drawing: Path, out: Path) -> None:
     os.replace(drawing, out)
 
 
-@router.get(
+@routes.get(
     "/{job_id}/roa.png",
     dependencies=READ,
     responses={200: {"content": {"image/png": {}}}},

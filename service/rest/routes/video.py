@@ -40,7 +40,7 @@ _FAILURES: dict[int | str, dict[str, Any]] = {
     ]
 }
 
-router = APIRouter(prefix="/jobs", tags=["jobs"], responses=PROBLEMS, dependencies=ROUTE_CHECKS)
+routes = APIRouter(prefix="/jobs", tags=["jobs"], responses=PROBLEMS, dependencies=ROUTE_CHECKS)
 
 
 @dataclass
@@ -59,7 +59,7 @@ def _renders(app: FastAPI) -> _Renders:
     return renders
 
 
-@router.get(
+@routes.get(
     "/{job_id}/video",
     dependencies=READ,
     response_class=FileResponse,

@@ -13,10 +13,10 @@ from service.transport.keys import JobToken
 
 # No prefix or tags of its own: the token is a job's (under /jobs, tagged with them), the
 # list the service's.
-router = APIRouter(dependencies=ROUTE_CHECKS)
+routes = APIRouter(dependencies=ROUTE_CHECKS)
 
 
-@router.get(
+@routes.get(
     "/jobs/{job_id}/worker-token",
     tags=["jobs"],
     response_model=WorkerToken,
@@ -53,7 +53,7 @@ def worker_token(job_id: JobId, store: StoreDep, settings: SettingsDep) -> Worke
     )
 
 
-@router.get(
+@routes.get(
     "/workers", tags=["service"], response_model=Workers, dependencies=READ, responses=PROBLEMS
 )
 def workers(runner: RunnerDep, settings: SettingsDep) -> Workers:

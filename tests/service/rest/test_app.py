@@ -12,7 +12,7 @@ from fastapi.testclient import TestClient
 
 import service.rest.app as app_module
 from service.rest import create_app
-from service.rest.routes import ROUTERS
+from service.rest.routes import RESOURCES
 from service.settings import ServiceSettings
 from service.transport.router import RouterError
 
@@ -104,9 +104,9 @@ def test_a_runner_that_cannot_start_closes_the_store_and_is_kept_for_serve(recor
     assert isinstance(app.state.startup_error, RouterError)
 
 
-def test_one_router_per_resource_in_the_documented_order(tmp_path):
+def test_one_apirouter_per_resource_in_the_documented_order(tmp_path):
     owned = [
-        [(sorted(route.methods)[0], route.path) for route in router.routes] for router in ROUTERS
+        [(sorted(route.methods)[0], route.path) for route in routes.routes] for routes in RESOURCES
     ]
     assert owned == [
         [("POST", "/jobs"), ("GET", "/jobs"), ("GET", "/jobs/{job_id}")],

@@ -7,7 +7,7 @@ import pytest
 from agent.config import ExplorationConfig
 from agent.learner import Learner
 from controllers.tasks import GymTask
-from service.jobs.collection import LocalCollector
+from service.runs.collection import LocalCollector
 from service.transport.checks import EpisodeDims
 from service.transport.collector import WorkerOptions, ZenohCollector
 from tests.conftest import tiny_config

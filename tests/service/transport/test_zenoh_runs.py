@@ -3,7 +3,7 @@ paper's synchronous schedule and overlapped."""
 
 import json
 
-from service.jobs.compose import start_run
+from service.runs.compose import start_run
 from service.transport.collector import WorkerOptions
 from tests.conftest import tiny_config
 

@@ -21,8 +21,8 @@ from clients.cli import main
 from clients.worker import Worker
 from controllers.guides import resolve_guide
 from controllers.tasks import GymTask
-from service.jobs.collection import LocalCollector
-from service.jobs.roa_store import load_or_estimate
+from service.runs.collection import LocalCollector
+from service.runs.roa_store import load_or_estimate
 from service.transport.checks import EpisodeDims
 from service.transport.collector import WorkerOptions, ZenohCollector, free_port
 from service.transport.keys import JobKeys, JobToken, zenoh_config
@@ -65,7 +65,7 @@ def own_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
 
 @pytest.fixture(scope="module")
 def level_set_supervisor() -> GuideSupervisor:
-    """The supervisor of a supervised CartPoleGoal run, built as ``service.jobs.compose`` does."""
+    """The supervisor of a supervised CartPoleGoal run, built as ``service.runs.compose`` does."""
     cfg = tiny_config(task=CARTPOLE, **{"supervisor.enabled": True}, **FAST)
     estimate, report = load_or_estimate(CARTPOLE, cfg.supervisor)
     rule = TakeoverRule(report.takeover_margin, cfg.supervisor.release_margin)

@@ -5,7 +5,7 @@ import json
 import pytest
 
 from agent.config import TrainConfig
-from service.jobs.compose import start_run
+from service.runs.compose import start_run
 
 
 @pytest.mark.slow

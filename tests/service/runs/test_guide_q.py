@@ -8,8 +8,8 @@ from agent.guide_q import value_horizon
 from agent.learner import Learner
 from controllers.guides import Guide, resolve_guide
 from controllers.tasks import GymTask
-from service.jobs.compose import start_run
-from service.jobs.guide_q_store import GuideQReport, cache_key, load_or_fit
+from service.runs.compose import start_run
+from service.runs.guide_q_store import GuideQReport, cache_key, load_or_fit
 from tests.conftest import tiny_config
 
 QG_TINY = {"guidance.qg_collect_steps": 1000, "guidance.qg_gradient_steps": 1500}
@@ -128,7 +128,7 @@ def test_a_qfilter_min_run_starts_from_q_g_and_logs_its_filter(tmp_path, cache):
 
 
 def test_a_resumed_qfilter_run_uses_its_own_copy_of_q_g(tmp_path, cache):
-    from tests.service.jobs.test_jobs import learning_rows, train_until_killed
+    from tests.service.runs.test_jobs import learning_rows, train_until_killed
 
     cfg = tiny_config(method="qfilter", **QG_TINY)
     full, _ = start_run(tmp_path / "full", cfg)

@@ -8,7 +8,7 @@ from agent.config import ExplorationConfig
 from agent.learner import Learner
 from agent.training import CollectorError
 from controllers.tasks import GymTask
-from service.jobs.collection import LocalCollector, ProcessCollector
+from service.runs.collection import LocalCollector, ProcessCollector
 from tests.conftest import tiny_config
 
 

@@ -24,11 +24,11 @@ from agent.training import LearnsOnline, Progress, Trainer, use_threads
 from controllers.guides import Guide, import_path
 from controllers.protocols import TaskShape
 from controllers.tasks import GymTask
-from service.jobs.collection import LocalCollector, ProcessCollector
-from service.jobs.guide_check import check_guides
-from service.jobs.guide_q_store import load_or_fit
-from service.jobs.roa_store import JobFitContext
-from service.jobs.run_guides import RunGuides, fallback_guide, run_guides
+from service.runs.collection import LocalCollector, ProcessCollector
+from service.runs.guide_check import check_guides
+from service.runs.guide_q_store import load_or_fit
+from service.runs.roa_store import JobFitContext
+from service.runs.run_guides import RunGuides, fallback_guide, run_guides
 from service.transport.checks import EpisodeDims
 from service.transport.collector import WorkerOptions, ZenohCollector
 from service.transport.supervisor_spec import spec_of

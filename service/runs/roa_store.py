@@ -22,9 +22,9 @@ from agent.rollout import episode_seeds, run_episode
 from controllers.guides import Guide
 from controllers.protocols import Actor, TaskShape
 from controllers.tasks import GymTask
-from service.jobs.guide_q_store import cache_dir as guide_q_cache_dir
-from service.jobs.guide_q_store import cache_key as guide_q_cache_key
-from service.jobs.guide_q_store import load_or_fit
+from service.runs.guide_q_store import cache_dir as guide_q_cache_dir
+from service.runs.guide_q_store import cache_key as guide_q_cache_key
+from service.runs.guide_q_store import load_or_fit
 from supervisor.estimate import LevelSetEstimate
 from supervisor.estimators import model
 from supervisor.estimators.model import ModelSupervisorConfig

@@ -26,9 +26,9 @@ from agent.progress import JUDGING_GUIDE, ProgressFn, no_progress
 from controllers.guides import Guide, GuideError, source_fingerprint
 from controllers.registry import unsafe_predicates
 from controllers.tasks import GymTask
-from service.jobs.guide_eval import GuideReport, evaluate_guide
-from service.jobs.guide_q_store import cache_dir as guide_q_cache_dir
-from service.jobs.run_guides import RunGuides
+from service.runs.guide_eval import GuideReport, evaluate_guide
+from service.runs.guide_q_store import cache_dir as guide_q_cache_dir
+from service.runs.run_guides import RunGuides
 from supervisor.estimators.store import Folder
 
 ALLOW_UNSAFE_SETTING = "guidance.allow_unsafe_guide"

@@ -15,15 +15,15 @@ from clients.cli import main
 from controllers import fetch_guides
 from controllers.guides import Guide
 from controllers.tasks import GymTask
-from service.jobs.compose import start_run
-from service.jobs.guide_check import (
+from service.runs.compose import start_run
+from service.runs.guide_check import (
     ALLOW_UNSAFE_SETTING,
     UnsafeGuideError,
     check_guides,
     guides_of,
     load_or_measure,
 )
-from service.jobs.run_guides import run_guides
+from service.runs.run_guides import run_guides
 from tests.conftest import tiny_config
 
 UNSAFE = "tests.controllers.example_unsafe_guide:off_the_edge"

@@ -5,7 +5,7 @@ import pytest
 
 from agent.episode import Episode
 from agent.training import TrainingDiverged, non_finite_episode
-from service.jobs.compose import start_run
+from service.runs.compose import start_run
 from tests.conftest import tiny_config
 
 

@@ -158,7 +158,7 @@ def test_cache_keys_are_those_the_estimates_were_cached_under_before(monkeypatch
     assert named  # FetchReach's gripper predicates: its labels are not those of before
     monkeypatch.setattr(registry, "unsafe_predicates", lambda env_id: {})
     from controllers.guides import resolve_guide
-    from service.jobs.roa_store import JobFitContext
+    from service.runs.roa_store import JobFitContext
     from supervisor.estimators.classifier import classifier_key
     from supervisor.estimators.model import cache_key, lyapunov_settings
     from supervisor.estimators.value import calibration_key

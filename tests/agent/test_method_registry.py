@@ -1,4 +1,4 @@
-"""The BC filter registry: what the built-in methods answer, and a toy filter registered from
+"""The guidance-method registry: what the built-in methods answer, and a toy method registered from
 this file alone that configs accept, a learner and a real run train with, and the
 experiment grid and its figures list."""
 
@@ -13,19 +13,19 @@ from agent.config import ConfigError, TrainConfig
 from agent.episode import Episode
 from agent.guidance import (
     Ablation,
-    BCFilter,
-    filter_of,
+    GuidanceMethod,
     method_names,
-    register_filter,
-    unregister_filter,
+    method_of,
+    register_method,
+    unregister_method,
 )
 from agent.learner import Learner
 from agent.td3 import BCInputs
 from clients.figures import main_variants
 from controllers.guides import resolve_guide
 from controllers.tasks import GymTask
-from service.jobs.compose import start_run
-from service.jobs.experiment import Cell, GridSpec, ablation_of, build_cells, variants
+from service.runs.compose import start_run
+from service.runs.experiment import Cell, GridSpec, ablation_of, build_cells, variants
 from tests.conftest import tiny_config
 
 HUGE = 1e9
@@ -39,7 +39,7 @@ def first_half_reference(inputs: BCInputs) -> torch.Tensor:
     return reference
 
 
-HALF = BCFilter(
+HALF = GuidanceMethod(
     "toy-half",
     "imitates the first half of every batch",
     "tab:brown",
@@ -50,22 +50,22 @@ HALF = BCFilter(
 
 @pytest.fixture
 def toy():
-    register_filter(HALF)
+    register_method(HALF)
     yield HALF
-    unregister_filter(HALF.name)
+    unregister_method(HALF.name)
 
 
 def test_the_built_in_methods_answer_as_the_paper_sets_them():
     assert method_names() == ("none", "linear", "naive", "qfilter", "qfilter-min")
-    assert not filter_of("none").needs_guide
-    needs_q = [filter_of(m).needs_guide_q for m in method_names()]
+    assert not method_of("none").needs_guide
+    needs_q = [method_of(m).needs_guide_q for m in method_names()]
     assert needs_q == [False, False, False, True, True]
     g = tiny_config().guidance
-    assert filter_of("none").bc_weight(g, 0) == 0.0
-    assert filter_of("naive").bc_weight(g, 10**9) == 2.0
-    assert filter_of("linear").bc_weight(g, 250_000) == pytest.approx(1.0)
-    assert filter_of("linear").bc_weight(g, 500_000) == 0.0
-    assert filter_of("qfilter").bc_weight(g.model_copy(update={"bc_term": False}), 0) == 0.0
+    assert method_of("none").bc_weight(g, 0) == 0.0
+    assert method_of("naive").bc_weight(g, 10**9) == 2.0
+    assert method_of("linear").bc_weight(g, 250_000) == pytest.approx(1.0)
+    assert method_of("linear").bc_weight(g, 500_000) == 0.0
+    assert method_of("qfilter").bc_weight(g.model_copy(update={"bc_term": False}), 0) == 0.0
     # Q^G is needed for qfilter's reference, or to start the critics from it.
     grid = cells("none,linear,naive,qfilter,qfilter-nobc,naive-qginit")
     assert {v: c.cfg.uses_guide_q for v, c in grid.items()} == {
@@ -82,10 +82,10 @@ def test_an_unknown_method_is_refused_naming_the_field_and_the_known_ones():
     with pytest.raises(ConfigError, match="method: .*'qfilter' or 'qfilter-min'.*not 'toy-half'"):
         TrainConfig.build({"method": "toy-half"})
     with pytest.raises(ValueError, match="already registered: qfilter"):
-        register_filter(BCFilter("qfilter", "again", "k"))
+        register_method(GuidanceMethod("qfilter", "again", "k"))
 
 
-def test_a_registered_toy_filter_is_a_method_the_config_and_the_grid_know(toy):
+def test_a_registered_toy_method_is_one_the_config_and_the_grid_know(toy):
     assert TrainConfig.build({"method": "toy-half"}).method == "toy-half"
     schema = TrainConfig.model_json_schema()["properties"]["method"]
     assert schema["enum"] == ["none", "linear", "naive", "qfilter", "qfilter-min", "toy-half"]
@@ -112,7 +112,7 @@ def test_a_learner_imitates_exactly_where_the_toy_filter_says(toy):
     assert metrics["bc_loss"] > 0.0
 
 
-def test_a_real_run_trains_with_the_toy_filter(toy, tmp_path, monkeypatch):
+def test_a_real_run_trains_with_the_toy_method(toy, tmp_path, monkeypatch):
     monkeypatch.setenv("SHEPHERD_CACHE", str(tmp_path / "cache"))
     trainer, _ = start_run(tmp_path / "run", tiny_config(method="toy-half", steps=300))
     try:

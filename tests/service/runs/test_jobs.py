@@ -6,7 +6,7 @@ import pytest
 
 from agent.config import ConfigError
 from agent.run_dir import RunDirError
-from service.jobs.compose import ResumeMismatchError, start_run
+from service.runs.compose import ResumeMismatchError, start_run
 from tests.conftest import tiny_config
 
 TIMING = {"wall_time", "steps_per_second", "train_seconds"}

@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from agent.config import TrainConfig
-from agent.guidance import filter_of
+from agent.guidance import method_of
 from controllers.guides import Guide, Proficiency, resolve_guide
 
 
@@ -38,7 +38,7 @@ def run_guides(cfg: TrainConfig) -> RunGuides:
     """The run's guides, as its config names them (GuideError where one cannot be had)."""
     g = cfg.guidance
     imitated = None
-    if filter_of(cfg.method).needs_guide:
+    if method_of(cfg.method).needs_guide:
         proficiency = Proficiency(g.gain_scale, g.noise_std, g.random_prob)
         imitated = resolve_guide(cfg.task, g.guide, proficiency)
     fallback = None

@@ -21,12 +21,12 @@ from pathlib import Path
 from typing import Any
 
 from agent.config import ConfigError, TrainConfig
-from agent.guidance import filter_of, filters
+from agent.guidance import method_of, methods
 from agent.run_dir import RunDirectory
 from controllers.guides import Proficiency, resolve_guide
 from controllers.tasks import GymTask
-from service.jobs.compose import flatten, resolve_resume
-from service.jobs.guide_eval import evaluate_guide
+from service.runs.compose import flatten, resolve_resume
+from service.runs.guide_eval import evaluate_guide
 from service.transport.lifetime import dying_with
 
 
@@ -45,8 +45,8 @@ class Variant:
 
 def variants() -> dict[str, Variant]:
     """Every registered method as it is, then the ablations each method declares."""
-    table = {f.name: Variant(f.name, f.name, {}, f.color) for f in filters()}
-    for f in filters():
+    table = {f.name: Variant(f.name, f.name, {}, f.color) for f in methods()}
+    for f in methods():
         for a in f.ablations:
             table[a.name] = Variant(a.name, f.name, a.settings, a.color, ablation_of=f.name)
     return table
@@ -307,7 +307,7 @@ def validate_cells(cells: list[Cell]) -> dict[Path, str]:
     for task in sorted({c.task for c in cells}):
         GymTask(task).env.close()  # an unknown id fails here, naming close matches
     for c in cells:
-        if filter_of(c.cfg.method).needs_guide:
+        if method_of(c.cfg.method).needs_guide:
             g = c.cfg.guidance
             resolve_guide(c.task, g.guide, Proficiency(g.gain_scale, g.noise_std, g.random_prob))
     return {c.run_dir: cell_state(c) for c in cells}
@@ -322,7 +322,7 @@ def guide_success_by_point(
     stored: dict[str, float] = json.loads(path.read_text()) if path.exists() else {}
     result: dict[tuple[str, Any], float] = {}
     for c in cells:
-        if c.sweep is None or not filter_of(c.cfg.method).needs_guide:
+        if c.sweep is None or not method_of(c.cfg.method).needs_guide:
             continue
         if (c.task, c.sweep[1]) in result:
             continue
