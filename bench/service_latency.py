@@ -8,8 +8,10 @@ service, and the plain run as ``shepherd train`` with the same spec.
     python bench/service_latency.py                          # 50 clients x 40 requests
     python bench/service_latency.py --clients 20 --requests 20 --steps 2000
 
-Printed: p50, p99 and max latency and the request rate; then the env steps per second of
-each run's training rounds (evaluation excluded) and their ratio, ``rate_ratio=X``.
+Printed: p50, p99 and max latency and the request rate under load; then the env steps per
+second of each run's training rounds (evaluation excluded), a service job against plain
+``shepherd train`` in ``--pairs`` pairs (alternately first), and the median pair's ratio,
+``rate_ratio=X``.
 
 Each client is one keep-alive HTTP/1.1 connection that sends its requests one after the
 other, as a browser tab polling a job does. By default they are plain asyncio streams:
@@ -126,6 +128,19 @@ def main() -> None:
     parser.add_argument("--requests", type=int, default=40, help="per client")
     parser.add_argument("--steps", type=int, default=4000, help="env steps of each run")
     parser.add_argument(
+        "--pairs",
+        type=int,
+        default=3,
+        help="service and plain runs, alternately first (a single pair's ratio moves by 0.2 "
+        "on a shared machine); rate_ratio is the median pair's",
+    )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="the service job's local simulator workers (default: the service's own default)",
+    )
+    parser.add_argument(
         "--client",
         choices=("raw", "httpx"),
         default="raw",
@@ -175,10 +190,26 @@ def main() -> None:
             def ended(job_id: str) -> bool:
                 return http.get(f"/jobs/{job_id}").json()["status"] in ("succeeded", "failed")
 
-            # 1. A job trains with nothing else asking: its rate under the service.
-            quiet = http.post("/jobs", json=spec(args.steps, 0)).json()["id"]
-            wait_for("the quiet job", lambda: ended(quiet))
-            service_rate = rate(job_rows(quiet))
+            job_spec = spec(args.steps, 0)
+            if args.workers is not None:
+                job_spec["workers"] = args.workers
+
+            def service_rate() -> float:
+                """A job trains with nothing else asking: its rate under the service."""
+                quiet = http.post("/jobs", json=job_spec).json()["id"]
+                wait_for("the quiet job", lambda: ended(quiet))
+                return rate(job_rows(quiet))
+
+            # 1. The same spec under the service and by plain shepherd train, in pairs.
+            pairs: list[tuple[float, float]] = []
+            for i in range(args.pairs):
+                if i % 2 == 0:
+                    served = service_rate()
+                    plain = plain_rate(env, args.steps, Path(tmp) / f"plain{i}")
+                else:
+                    plain = plain_rate(env, args.steps, Path(tmp) / f"plain{i}")
+                    served = service_rate()
+                pairs.append((served, plain))
 
             # 2. Another job trains while the clients ask for it.
             # Long enough to outlast the load; stopped after it.
@@ -209,35 +240,27 @@ def main() -> None:
         print(f"latency p50 {statistics.median(ms):.1f} ms, p99 {p99:.1f} ms, max {ms[-1]:.1f} ms")
         print(f"p99_ms={p99:.1f}", flush=True)
 
-        # 3. The same spec as job 1, by plain shepherd train.
-        cmd = [
-            sys.executable,
-            "-m",
-            "clients.cli",
-            "train",
-            "--no-progress",
-            "--config",
-            "-",
-            "--run-dir",
-            f"{tmp}/plain",
-        ]
-        subprocess.run(
-            cmd,
-            input=json.dumps(spec(args.steps, 0)).encode(),
-            env=env,
-            check=True,
-            stdout=subprocess.DEVNULL,
-        )
-        plain_rows = [
-            json.loads(x) for x in Path(f"{tmp}/plain/metrics.jsonl").read_text().splitlines()
-        ]
-        plain_rate = rate(plain_rows)
+    workers = "the service's default" if args.workers is None else f"{args.workers}"
+    print(f"training rate (env steps/s), service job (workers: {workers}) against plain train:")
+    for served, plain in pairs:
+        print(f"  {served:.1f} against {plain:.1f}: {served / plain:.3f}")
+    ratios = sorted(served / plain for served, plain in pairs)
+    print(f"rate_ratio_range={ratios[0]:.3f}-{ratios[-1]:.3f}")
+    print(f"rate_ratio={statistics.median(ratios):.3f}")
 
-    print(
-        f"training rate: under the service {service_rate:.1f} env steps/s, plain shepherd "
-        f"train {plain_rate:.1f} env steps/s"
+
+def plain_rate(env: dict[str, str], steps: int, run_dir: Path) -> float:
+    """The service job's spec by plain ``shepherd train``: its training rate."""
+    cmd = [sys.executable, "-m", "clients.cli", "train", "--no-progress", "--config", "-"]
+    subprocess.run(
+        [*cmd, "--run-dir", str(run_dir)],
+        input=json.dumps(spec(steps, 0)).encode(),
+        env=env,
+        check=True,
+        stdout=subprocess.DEVNULL,
     )
-    print(f"rate_ratio={service_rate / plain_rate:.3f}")
+    rows = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    return rate(rows)
 
 
 if __name__ == "__main__":

@@ -74,11 +74,12 @@ class ServiceSettings(BaseModel):
         60.0, gt=0.0, description="How long a stopping job may take before it is killed."
     )
     workers: int = Field(
-        1,
+        0,
         ge=0,
         le=MAX_LOCAL_WORKERS,
         description="Local simulator worker processes of a job whose spec names none "
-        "(0: the job process collects its own episodes).",
+        "(0, the default: the job process collects its own episodes, as shepherd train does; "
+        "a job that asks for workers gets them, and remote ones may join it).",
     )
     max_workers_per_job: int = Field(
         default_factory=default_workers_per_job,

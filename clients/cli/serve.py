@@ -107,9 +107,9 @@ def add_commands(sub: Any) -> None:
     serve.add_argument(
         "--workers",
         type=int,
-        default=1,
-        help="local simulator worker processes per job whose spec asks for none (default 1; "
-        "0: each job collects in its own process)",
+        default=0,
+        help="local simulator worker processes per job whose spec asks for none (default 0: "
+        "each job collects in its own process, as shepherd train does)",
     )
     serve.add_argument(
         "--worker-listen",

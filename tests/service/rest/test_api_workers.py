@@ -195,8 +195,8 @@ def test_the_worker_token_needs_the_write_token_and_a_job_with_workers(idle):
     in_process = http.post("/jobs", json={**tiny_spec(), "workers": 0}).json()
     refused = http.get(f"/jobs/{in_process['id']}/worker-token")
     assert refused.status_code == 409 and "workers 0" in refused.json()["detail"]
-    # A spec that names none gets the service's default: one local worker.
-    assert http.post("/jobs", json=tiny_spec(seed=2)).json()["workers"] == 1
+    # A spec that names none gets the service's default: none, it collects in its process.
+    assert http.post("/jobs", json=tiny_spec(seed=2)).json()["workers"] == 0
     assert http.get("/jobs/j000000000000/worker-token").status_code == 404
     # Same key, other workers: another request, not the job made before.
     first = http.post("/jobs", json=tiny_spec(seed=3), headers={"Idempotency-Key": "w"})
