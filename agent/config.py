@@ -258,7 +258,8 @@ class TrainConfig(_Frozen):
         description="How the TD3 update runs: 'eager' (torch ops one by one) or 'compiled' "
         "(forward, backward, Adam and polyak as one torch.compile graph; the same maths, "
         "compiled once per process, when the learner is built: 20 s to 2 min on a 2-core "
-        "machine). It changes rounding only, not what is learned, so Q^G's cache key "
+        "machine for its first process, about 10 s for later ones, which read inductor's "
+        "cache in $SHEPHERD_CACHE/inductor). It changes rounding only, not what is learned, so Q^G's cache key "
         "leaves it out; eager keeps seeded runs repeating their metrics exactly.",
     )
     td3_precision: Literal["fp32", "bf16"] = Field(

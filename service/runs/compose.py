@@ -24,6 +24,7 @@ from agent.training import LearnsOnline, Progress, Trainer, use_threads
 from controllers.guides import Guide, import_path
 from controllers.protocols import TaskShape
 from controllers.tasks import GymTask
+from service.runs.cache import use_compile_cache
 from service.runs.collection import LocalCollector, ProcessCollector
 from service.runs.guide_check import check_guides
 from service.runs.guide_q_store import load_or_fit
@@ -248,6 +249,8 @@ def start_run(
                 raise ConfigError("a new run needs a config")
             run = RunDirectory(run_dir)
         use_threads(cfg.torch_threads)  # the fits below run on the run's own thread count too
+        if cfg.td3_update == "compiled":
+            use_compile_cache()
         task = GymTask(cfg.task)
         info = task.info()
         # The run's guides, once: everything below is handed these, never the task id.

@@ -26,6 +26,7 @@ from agent.rollout import episode_seeds, run_episode
 from controllers.guides import Guide, identity
 from controllers.protocols import TaskShape
 from controllers.tasks import GymTask, fixed_test_seeds
+from service.runs.cache import cache_root
 
 QG_SEED_OFFSET = 7_777_777
 """Q^G's data episodes are seeded apart from any run's training episodes."""
@@ -104,7 +105,7 @@ class GuideQReport:
 
 
 def cache_dir() -> Path:
-    return Path(os.environ.get("SHEPHERD_CACHE", Path.home() / ".cache" / "shepherd")) / "guide_q"
+    return cache_root() / "guide_q"
 
 
 def cache_key(cfg: TrainConfig, guide: Guide) -> str:

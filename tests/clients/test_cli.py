@@ -1,5 +1,6 @@
 """The command line as a user meets it: real runs, real files, one-line errors."""
 
+import os
 import subprocess
 import sys
 
@@ -195,8 +196,11 @@ def test_sigkilled_run_resumes_to_the_same_metrics(tmp_path):
 
 def test_a_compiled_run_repeats_its_metrics_in_another_process(tmp_path):
     """The compiled update's rounding is not eager's, but it is its own every time: the
-    same seeded run, in two processes (the second compiles from inductor's cache)."""
+    same seeded run, in two processes (the second compiles from inductor's cache, which a
+    compiled run keeps in ``$SHEPHERD_CACHE/inductor``)."""
     args = ["--task", "FetchReach-v4", *TINY, "--set", "td3_update=compiled"]
+    env = {k: v for k, v in os.environ.items() if k != "TORCHINDUCTOR_CACHE_DIR"}
+    env["SHEPHERD_CACHE"] = str(tmp_path / "cache")
     for name in ("first", "second"):
         subprocess.run(
             [
@@ -210,7 +214,9 @@ def test_a_compiled_run_repeats_its_metrics_in_another_process(tmp_path):
             ],
             check=True,
             timeout=600,
+            env=env,
         )
+        assert any((tmp_path / "cache" / "inductor").rglob("*.so")), "no compiled graphs kept"
     first = learning(tmp_path / "first")
     assert any("critic_loss" in r for r in first)  # it trained
     assert RunDirectory.open(tmp_path / "first").load_config().td3_update == "compiled"
