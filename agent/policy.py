@@ -8,6 +8,7 @@ snapshot, with a version, is what the learner publishes to simulator workers.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Protocol
 
 import numpy as np
@@ -63,10 +64,27 @@ class PolicySnapshot:
             clip=float(arrays["clip"]),
         )
 
+    @cached_property
+    def _input_stats(self) -> tuple[np.ndarray, np.ndarray]:
+        """The normalisers of observation and goal side by side, for the concatenated input."""
+        mean = np.concatenate([self.obs_mean, self.goal_mean]).astype(np.float32)
+        std = np.concatenate([self.obs_std, self.goal_std]).astype(np.float32)
+        return mean, std
+
     def act(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        obs_n = np.clip((obs - self.obs_mean) / self.obs_std, -self.clip, self.clip)
-        goal_n = np.clip((goal - self.goal_mean) / self.goal_std, -self.clip, self.clip)
-        h = np.concatenate([obs_n, goal_n], axis=-1, dtype=np.float32)
+        if obs.dtype == goal.dtype == self.obs_mean.dtype == self.goal_mean.dtype == np.float32:
+            # The episode loop's case, a step at a time: the same float32 operations on
+            # the values side by side, in one pass instead of two (a quarter of its time).
+            mean, std = self._input_stats
+            h = np.concatenate([obs, goal], axis=-1)
+            h -= mean
+            h /= std
+            np.maximum(h, -self.clip, out=h)  # np.clip's own definition, without its wrapper
+            np.minimum(h, self.clip, out=h)
+        else:
+            obs_n = np.clip((obs - self.obs_mean) / self.obs_std, -self.clip, self.clip)
+            goal_n = np.clip((goal - self.goal_mean) / self.goal_std, -self.clip, self.clip)
+            h = np.concatenate([obs_n, goal_n], axis=-1, dtype=np.float32)
         layers = len(self.weights) // 2
         for i in range(layers):
             h = h @ self.weights[2 * i] + self.weights[2 * i + 1]

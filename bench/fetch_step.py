@@ -11,13 +11,15 @@ seeded random weights, as ``bench/transport.py`` uses) on one ``GymTask`` per si
 Both run the same episodes (the same reset seeds and noise), and first the observations
 of both are checked to be equal to the bit. Each side times ``--episodes`` episodes with
 ``time.perf_counter`` (the process's CPU time beside it), the sides interleaved
-``--repeats`` times; the medians are reported, with ``mj_step``'s own share: a step
-cannot cost less than its physics.
+``--repeats`` times; the medians are reported, with ``mj_step``'s own share timed inside
+the same episodes: a step cannot cost less than its physics.
 
     python bench/fetch_step.py                       # FetchPush-v4, 40 episodes x 5
     python bench/fetch_step.py --task FetchPickAndPlace-v4
 
-Its last line is ``address_vs_stock=X``: env steps/s by address over stock.
+Its last lines are ``collection_vs_mj_step=X``, the CPU time of collection by address over
+its ``mj_step`` time (the median repeat's), and ``address_vs_stock=X``: env steps/s by
+address over stock.
 """
 
 from __future__ import annotations
@@ -58,25 +60,24 @@ def collect(task: GymTask, actor: PolicySnapshot, episodes: range) -> tuple[int,
     return sum(len(e.actions) for e in done), [e.obs for e in done]
 
 
-def physics_seconds(task: GymTask, actor: PolicySnapshot, episodes: range) -> tuple[int, float]:
-    """Env steps, and the seconds spent in the environment's ``_mujoco_step`` (its
-    ``n_substeps`` calls of ``mj_step``), over the same episodes the sides ran."""
-    # gymnasium-robotics' MujocoRobotEnv, whose ``_mujoco_step`` ``Env`` does not declare
-    fetch: Any = task.env.unwrapped
-    stock_step = fetch._mujoco_step
-    spent = [0.0]
+class PhysicsClock:
+    """Seconds spent in an environment's ``_mujoco_step`` (its ``n_substeps`` calls of
+    ``mj_step``), timed inside the episodes being timed, so that both figures come from the
+    same steps whatever else the machine is doing (a ``perf_counter`` pair a step: well
+    under a microsecond)."""
 
-    def timed(action: np.ndarray) -> None:
-        start = time.perf_counter()
-        stock_step(action)
-        spent[0] += time.perf_counter() - start
+    def __init__(self, task: GymTask) -> None:
+        # gymnasium-robotics' MujocoRobotEnv, whose ``_mujoco_step`` ``Env`` does not declare
+        fetch: Any = task.env.unwrapped
+        stock_step = fetch._mujoco_step
+        self.seconds = 0.0
 
-    fetch._mujoco_step = timed
-    try:
-        steps, _ = collect(task, actor, episodes)
-    finally:
-        del fetch._mujoco_step
-    return steps, spent[0]
+        def timed(action: np.ndarray) -> None:
+            start = time.perf_counter()
+            stock_step(action)
+            self.seconds += time.perf_counter() - start
+
+        fetch._mujoco_step = timed
 
 
 def main() -> None:
@@ -102,23 +103,28 @@ def main() -> None:
 
     rates: dict[str, list[float]] = {name: [] for name in sides}
     cpu: dict[str, list[float]] = {name: [] for name in sides}
+    physics: dict[str, list[float]] = {name: [] for name in sides}
+    clocks = {name: PhysicsClock(task) for name, task in sides.items()}
     with tqdm(total=args.repeats * len(sides), desc="timing", unit="side") as bar:
         for repeat in range(args.repeats):
             first = 3 + repeat * args.episodes
             for name, task in sides.items():
+                clocks[name].seconds = 0.0
                 wall, cpu0 = time.perf_counter(), time.process_time()
                 steps, _ = collect(task, actor, range(first, first + args.episodes))
                 rates[name].append(steps / (time.perf_counter() - wall))
                 cpu[name].append(1000 * (time.process_time() - cpu0) / steps)
+                physics[name].append(1000 * clocks[name].seconds / steps)
                 bar.update()
-    steps, seconds = physics_seconds(sides["address"], actor, range(3, 3 + args.episodes))
-    physics = 1000 * seconds / steps
     for name in sides:
         print(
             f"{name}: {statistics.median(rates[name]):.1f} env steps/s, "
-            f"{statistics.median(cpu[name]):.3f} CPU ms a step"
+            f"{statistics.median(cpu[name]):.3f} CPU ms a step, of which mj_step "
+            f"{statistics.median(physics[name]):.3f} ms"
         )
-    print(f"mj_step alone: {physics:.3f} ms a step")
+    # Per repeat, over the same steps: what collection costs against its physics alone.
+    over = [c / p for c, p in zip(cpu["address"], physics["address"], strict=True)]
+    print(f"collection_vs_mj_step={statistics.median(over):.2f}")
     ratio = statistics.median(rates["address"]) / statistics.median(rates["stock"])
     print(f"address_vs_stock={ratio:.2f}")
 

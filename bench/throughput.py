@@ -110,7 +110,7 @@ def peak_gflops(n: int = 2048, repeats: int = 10) -> float:
 def physics_ms_per_step(episodes: int = 40) -> float:
     """MuJoCo's own time per env step of the task (its ``n_substeps`` calls of
     ``mj_step``) over ``episodes`` of the episode loop: no learner collects faster."""
-    from fetch_step import physics_seconds
+    from fetch_step import PhysicsClock, collect
     from transport import random_policy
 
     from controllers.tasks import GymTask
@@ -119,10 +119,11 @@ def physics_ms_per_step(episodes: int = 40) -> float:
     try:
         shape = task.info().shape
         actor = random_policy(shape.obs_dim, shape.goal_dim, shape.act_dim)
-        steps, seconds = physics_seconds(task, actor, range(episodes))
+        clock = PhysicsClock(task)
+        steps, _ = collect(task, actor, range(episodes))
     finally:
         task.env.close()
-    return 1000 * seconds / steps
+    return 1000 * clock.seconds / steps
 
 
 def run_sb3(steps: int, seed: int, tuned: bool) -> dict:

@@ -1,4 +1,4 @@
-"""The TD3 gradient step alone, eager against compiled (``td3_update``), at 1 thread.
+"""The TD3 gradient step alone, eager against compiled (``td3_update``), at 1 thread or more.
 
 The paper's networks on FetchPush-v4's shapes (observation 25 + goal 3 in, 4 actions,
 400-300 hidden, batch 100, the config's TD3 defaults), fed seeded random batches. Four
@@ -142,11 +142,14 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5, help="interleaved runs per side")
     parser.add_argument("--method", default="none", choices=method_names())
     parser.add_argument("--sides", default=",".join(SIDES), help="a subset of " + ",".join(SIDES))
+    parser.add_argument(
+        "--threads", type=int, default=1, help="torch threads (default 1, the runs' default)"
+    )
     args = parser.parse_args()
     sides = ["eager"] + [s for s in args.sides.split(",") if s and s != "eager"]
     if args.steps < 200 or args.repeats < 1 or set(sides) - set(SIDES):
         raise SystemExit(f"--steps at least 200, --repeats positive, --sides from {SIDES}")
-    torch.set_num_threads(1)
+    torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)  # as the learner sets it
     guidance_method = method_of(args.method)
     cfg = TD3Config()
@@ -185,7 +188,8 @@ def main() -> None:
             cpu_rates[side].append(steps / cpu)
     median = {side: statistics.median(r) for side, r in rates.items()}
     print(
-        f"method {args.method}, 400-300, batch {cfg.batch_size}, 1 thread; {steps} steps "
+        f"method {args.method}, 400-300, batch {cfg.batch_size}, {args.threads} thread(s); "
+        f"{steps} steps "
         f"x {args.repeats} interleaved repeats; one step = {flops / 1e9:.3f} GFLOP; fp32 peak "
         f"at 1 thread {peak:.1f} GFLOP/s"
     )

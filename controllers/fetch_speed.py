@@ -18,6 +18,7 @@ keeps its own methods and a warning says so.
 
 from __future__ import annotations
 
+import math
 import types
 import warnings
 from typing import Any
@@ -98,7 +99,6 @@ def _observations_by_address(fetch: Any) -> Any:
     grip = _site(model, "robot0:grip")
     obj = _site(model, "object0") if fetch.has_object else -1
     qpos_at, qvel_at = _finger_addresses(fetch)
-    from gymnasium_robotics.utils import rotations
 
     def velocity(self: Any, site: int, *, rotational: bool) -> np.ndarray:
         # get_site_jacp / get_site_jacr, then ``@ qvel``: the stock get_site_xvel* reads.
@@ -116,7 +116,7 @@ def _observations_by_address(fetch: Any) -> Any:
         grip_velp = velocity(self, grip, rotational=False) * dt
         if self.has_object:
             object_pos = data.site_xpos[obj]
-            object_rot = rotations.mat2euler(data.site_xmat[obj].reshape(3, 3))
+            object_rot = mat2euler_one(data.site_xmat[obj])
             object_velp = velocity(self, obj, rotational=False) * dt
             object_velr = velocity(self, obj, rotational=True) * dt
             object_rel_pos = object_pos - grip_pos
@@ -140,9 +140,38 @@ def _observations_by_address(fetch: Any) -> Any:
     return generate
 
 
+def mat2euler_one(xmat: np.ndarray) -> np.ndarray:
+    """gymnasium-robotics' ``rotations.mat2euler`` of one matrix (row-major, 9 values): 12
+    microseconds there, a third of the observation's own time, for the broadcasting over
+    any batch shape. The same products, square root and ``np.arctan2`` on the same float64
+    values; the branch its ``np.where`` would keep is chosen first, and one ufunc call
+    gives the angles (``tests/controllers/test_fetch_speed.py`` compares it with the stock
+    one on random and near-singular matrices, to the bit)."""
+    m00, m01, m02, m10, m11, m12, _, _, m22 = xmat.tolist()
+    cy = math.sqrt(m22 * m22 + m12 * m12)
+    if cy > _EPS4:
+        return -np.arctan2((m12, -m02, m01), (m22, cy, m00))
+    y, z = np.arctan2((-m02, -m10), (cy, m11))
+    return np.array([0.0, -y, -z])
+
+
+_EPS4 = np.finfo(np.float64).eps * 4.0
+"""``rotations._EPS4``: below it the matrix is at gimbal lock."""
+
+
 def _step_callback_by_address(fetch: Any) -> Any:
     """``MujocoFetchEnv._step_callback``: with a blocked gripper, both fingers back to 0
-    after every step, then ``mj_forward``."""
+    after every step, then the positions computed again for the new finger joints.
+
+    The stock callback runs all of ``mj_forward`` there; what is read before the next
+    ``mj_step`` recomputes everything is only positions: the observation (sites' positions
+    and frames, their Jacobians) and the mocap's reset to its body (bodies' positions and
+    frames). ``mj_kinematics`` and ``mj_comPos`` compute exactly those, by the same code,
+    and ``mj_step`` reads nothing that the rest of ``mj_forward`` (collisions, constraint
+    forces, accelerations) leaves behind: its warm start is the last step's accelerations,
+    which ``mj_forward`` does not write. A third of the callback's time is left (about
+    30 of 40 microseconds a step saved on Push); ``tests/controllers/test_fetch_speed.py``
+    checks the state, warm start included, to the bit over whole episodes."""
     model = fetch.model
     fingers = ("robot0:l_gripper_finger_joint", "robot0:r_gripper_finger_joint")
     ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in fingers]
@@ -153,6 +182,7 @@ def _step_callback_by_address(fetch: Any) -> Any:
     def step_callback(self: Any) -> None:
         if self.block_gripper:
             self.data.qpos[qpos_at] = 0.0
-            mujoco.mj_forward(self.model, self.data)
+            mujoco.mj_kinematics(self.model, self.data)
+            mujoco.mj_comPos(self.model, self.data)
 
     return step_callback

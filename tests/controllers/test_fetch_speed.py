@@ -35,8 +35,14 @@ def test_the_same_episodes_to_the_bit(env_id: str) -> None:
             for key in obs_s:
                 assert obs_f[key].dtype == obs_s[key].dtype
                 np.testing.assert_array_equal(obs_f[key], obs_s[key], err_msg=key)
-            np.testing.assert_array_equal(fast.unwrapped.data.qpos, stock.unwrapped.data.qpos)
-            np.testing.assert_array_equal(fast.unwrapped.data.qvel, stock.unwrapped.data.qvel)
+            # The state, and what the next step starts from (the blocked gripper's callback
+            # computes positions only, not all of mj_forward).
+            for field in ("qpos", "qvel", "qacc_warmstart", "mocap_pos", "mocap_quat", "ctrl"):
+                np.testing.assert_array_equal(
+                    getattr(fast.unwrapped.data, field),
+                    getattr(stock.unwrapped.data, field),
+                    err_msg=field,
+                )
             # Wide actions, the fingers opening and closing too: contacts, grasps, pushes.
             action = rng.uniform(-1.0, 1.0, 4).astype(np.float32)
             obs_f, r_f, term_f, trunc_f, info_f = fast.step(action)
@@ -78,3 +84,22 @@ def test_other_environments_are_left_as_they_are() -> None:
     before = dict(vars(env.unwrapped))
     fetch_speed.address_fetch_lookups(env)
     assert vars(env.unwrapped).keys() == before.keys()
+
+
+def test_one_matrix_to_euler_angles_is_gymnasium_roboticss_to_the_bit() -> None:
+    from gymnasium_robotics.utils import rotations
+
+    rng = np.random.default_rng(3)
+    quats = rng.standard_normal((20_000, 4))
+    quats /= np.linalg.norm(quats, axis=1, keepdims=True)
+    mats = list(rotations.quat2mat(quats))
+    # At and near gimbal lock (pitch +-90 degrees), where the other branch is taken.
+    for pitch in (np.pi / 2, -np.pi / 2, np.pi / 2 - 1e-9, np.pi / 2 - 1e-15):
+        for yaw in (0.0, 0.3, -2.0):
+            mats.append(rotations.euler2mat(np.array([0.1, pitch, yaw])))
+    mats.append(np.eye(3))
+    for mat in mats:
+        xmat = np.ascontiguousarray(mat, dtype=np.float64).reshape(9)
+        stock = rotations.mat2euler(mat)
+        fast = fetch_speed.mat2euler_one(xmat)
+        assert fast.dtype == stock.dtype and fast.tobytes() == stock.tobytes(), mat
