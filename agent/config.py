@@ -259,8 +259,9 @@ class TrainConfig(_Frozen):
         "(forward, backward, Adam and polyak as one torch.compile graph; the same maths, "
         "compiled once per process, when the learner is built: 20 s to 2 min on a 2-core "
         "machine for its first process, about 10 s for later ones, which read inductor's "
-        "cache in $SHEPHERD_CACHE/inductor). It changes rounding only, not what is learned, so Q^G's cache key "
-        "leaves it out; eager keeps seeded runs repeating their metrics exactly.",
+        "cache in $SHEPHERD_CACHE/inductor). It changes rounding only, not what is "
+        "learned, so Q^G's cache key leaves it out; eager keeps seeded runs repeating their "
+        "metrics exactly.",
     )
     td3_precision: Literal["fp32", "bf16"] = Field(
         "fp32",

@@ -2,22 +2,26 @@
 
 gymnasium-robotics builds every Fetch observation by name: ``robot_get_obs`` looks up all
 fifteen robot joints by name on every step (twice: positions, then velocities) to keep
-the two finger joints, and every site is looked up again on every read. That is about a
-fifth of a Fetch step's time on this project's CPUs, nearly half of what is not
-``mj_step`` itself. ``address_fetch_lookups`` swaps two methods of one environment for ones
-that read the same arrays at addresses resolved once: the observation and the finger
-reset of the tasks with a blocked gripper (Push, Slide, Reach).
+the two finger joints, and every site is looked up again on every read; each action loops
+over the model's actuators and equality constraints to find the mocap's welded body.
+``address_fetch_lookups`` swaps three methods of one environment for ones that read the
+same arrays at addresses resolved once: the observation (with one matrix's Euler angles
+computed without broadcasting), the action, and the finger reset of the tasks with a
+blocked gripper (Push, Slide, Reach), which computes positions only.
 
 Nothing else changes: every value is computed by the same operations in the same order,
 so observations, rewards and states stay identical to the last bit. That is checked
-when the environment is made (the fast observation against the stock one, in the
-state the scene is made in); where it differs, as with a gymnasium-robotics that builds
-its observation otherwise, or names its joints and sites otherwise, the environment
-keeps its own methods and a warning says so.
+when the environment is made (the fast observation and action against the stock ones, in
+the state the scene is made in) and over whole episodes by
+``tests/controllers/test_fetch_speed.py``; where they differ, as with a gymnasium-robotics
+that builds its observation otherwise, or names its joints and sites otherwise, the
+environment keeps its own methods and a warning says so. ``bench/fetch_step.py`` times a
+step against ``mj_step``'s own share.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 import types
 import warnings
@@ -34,21 +38,48 @@ def address_fetch_lookups(env: gym.Env) -> None:
     if not _is_mujoco_fetch(fetch):
         return
     stock_obs = fetch.generate_mujoco_observations
-    stock_callback = fetch._step_callback
     try:
         fast_obs = _observations_by_address(fetch)
         fast_callback = _step_callback_by_address(fetch)
+        fast_action = _set_action_by_address(fetch)
     except (ValueError, AttributeError) as exc:  # a model or env laid out otherwise
         _keep_stock(fetch, str(exc))
         return
+    # The state gymnasium-robotics leaves after making the scene (its arm settled), so that
+    # no reset, and no draw from the environment's generator, is spent on the checks.
+    if not _same(fast_obs(fetch), stock_obs()):
+        _keep_stock(fetch, "the observation by address differs from the environment's own")
+        return
+    if not _same_action(fetch, fast_action):
+        _keep_stock(fetch, "the action by address differs from the environment's own")
+        return
     fetch.generate_mujoco_observations = types.MethodType(fast_obs, fetch)
     fetch._step_callback = types.MethodType(fast_callback, fetch)
-    # The state gymnasium-robotics leaves after making the scene (its arm settled), so that
-    # no reset, and no draw from the environment's generator, is spent on the check.
-    if not _same(fetch.generate_mujoco_observations(), stock_obs()):
-        fetch.generate_mujoco_observations = stock_obs
-        fetch._step_callback = stock_callback
-        _keep_stock(fetch, "the observation by address differs from the environment's own")
+    fetch._set_action = types.MethodType(fast_action, fetch)
+
+
+def _same_action(fetch: Any, fast_action: Any) -> bool:
+    """The fast action and the stock one, each applied to its own copy of the scene's
+    state, leave the same controls and mocap pose, for the gripper open, closed and still."""
+    from gymnasium_robotics.envs.fetch.fetch_env import MujocoFetchEnv
+    from gymnasium_robotics.utils import mujoco_utils
+
+    if type(fetch)._set_action is not MujocoFetchEnv._set_action:
+        return False  # a subclass's own action: not the one this replaces
+    base: Any = MujocoFetchEnv.__mro__[1]  # BaseFetchEnv, whose _set_action gives the 9-vector
+    stock_set = base._set_action
+    for action in ([0.3, -0.7, 0.9, 1.0], [-1.0, 0.2, 0.0, -1.0], [0.0, 0.0, 0.0, 0.0]):
+        a = np.asarray(action, np.float32)
+        stock, fast = copy.copy(fetch.data), copy.copy(fetch.data)
+        full = stock_set(fetch, a)
+        mujoco_utils.ctrl_set_action(fetch.model, stock, full)
+        mujoco_utils.mocap_set_action(fetch.model, stock, full)
+        fast_action(fetch, a, data=fast)
+        for field in ("ctrl", "mocap_pos", "mocap_quat", "qpos"):
+            x, y = getattr(stock, field), getattr(fast, field)
+            if x.dtype != y.dtype or x.tobytes() != y.tobytes():
+                return False
+    return True
 
 
 def _keep_stock(fetch: Any, why: str) -> None:
@@ -157,6 +188,55 @@ def mat2euler_one(xmat: np.ndarray) -> np.ndarray:
 
 _EPS4 = np.finfo(np.float64).eps * 4.0
 """``rotations._EPS4``: below it the matrix is at gimbal lock."""
+
+
+ROT_CTRL = np.array([1.0, 0.0, 1.0, 0.0])
+"""The end effector's fixed rotation, as a quaternion delta (gymnasium-robotics' ``rot_ctrl``)."""
+
+
+def _set_action_by_address(fetch: Any) -> Any:
+    """``MujocoFetchEnv._set_action`` (the base env's 9-vector, ``ctrl_set_action``,
+    ``mocap_set_action``), with the actuators' joints and the mocap's welded body resolved
+    once instead of looped over by name on every step: the same float32 scaling and the
+    same float64 sums, so controls and mocap pose are the stock ones to the bit."""
+    model = fetch.model
+    if model.nmocap != 1:
+        raise ValueError(f"the Fetch model has {model.nmocap} mocap bodies, not one")
+    welds = []
+    for eq_type, one, two in zip(model.eq_type, model.eq_obj1id, model.eq_obj2id, strict=True):
+        if eq_type != mujoco.mjtEq.mjEQ_WELD:
+            continue
+        mocap = model.body_mocapid[one]
+        welds.append(
+            (int(mocap), int(two)) if mocap != -1 else (int(model.body_mocapid[two]), int(one))
+        )
+    if not welds or any(m == -1 for m, _ in welds):
+        raise ValueError("the Fetch model's mocap is not welded to a body")
+    # ctrl_set_action: the gripper's two values, to actuator 0 and 1; a position actuator
+    # (a bias) gets its joint's position added.
+    if model.nu not in (0, 2):
+        raise ValueError(f"the Fetch model has {model.nu} actuators, not 0 or 2")
+    joints = [
+        None
+        if model.actuator_biastype[i] == 0
+        else int(model.jnt_qposadr[model.actuator_trnid[i, 0]])
+        for i in range(model.nu)
+    ]
+
+    def set_action(self: Any, action: np.ndarray, data: Any = None) -> None:
+        assert action.shape == (4,)
+        data = self.data if data is None else data
+        pos = (action[:3] * 0.05).astype(np.float64)  # float32 scaling, then the float64 vector
+        grip = 0.0 if self.block_gripper else float(action[3])
+        for i, joint in enumerate(joints):
+            data.ctrl[i] = grip if joint is None else data.qpos[joint] + grip
+        for mocap, body in welds:
+            data.mocap_pos[mocap] = data.xpos[body]
+            data.mocap_quat[mocap] = data.xquat[body]
+        data.mocap_pos[:] = data.mocap_pos + pos
+        data.mocap_quat[:] = data.mocap_quat + ROT_CTRL
+
+    return set_action
 
 
 def _step_callback_by_address(fetch: Any) -> Any:
