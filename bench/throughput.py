@@ -15,6 +15,8 @@ each in its own process, at 1 torch thread:
   sample of every batch, Q^G's forward pass), for the guidance overhead;
 - ``shepherd_bf16`` (only when named in ``--configs``): ``shepherd_compiled`` with
   ``td3_precision=bf16`` (matrix products in bfloat16; off by default, see agent/README.md);
+- ``shepherd_2threads`` and ``sb3_tuned_2threads`` (only when named): ``shepherd`` and
+  ``sb3_tuned`` at 2 torch threads, both cores for each side's matrix products;
 - ``shepherd_overlap``: ``--overlap``: a second process collects the next round on the other
   core, with the actor one round staler than the paper's schedule. It uses two cores and
   changes what is learned, so it is reported on its own line, never as the headline.
@@ -48,7 +50,10 @@ learner's round without guidance, alternated in qfilter's process), and
 ``compiled_vs_sb3_tuned=T`` for the compiled update, and ``ceiling_vs_sb3=M`` and
 ``ceiling_vs_sb3_tuned=N``: the env-step rate with every gradient step at the measured
 peak and collection costing MuJoCo's physics alone (timed here over 40 episodes), over
-SB3's. Needs ``pip install -e ".[bench]"`` (stable-baselines3).
+SB3's. The goals read ``default_vs_ceiling`` (the default's env-step rate over that
+ceiling), ``default_vs_sb3_tuned`` (one core each) and, with the two-thread configs named,
+``two_core_vs_sb3_tuned_two_threads`` and ``two_threads_vs_one``. Needs
+``pip install -e ".[bench]"`` (stable-baselines3).
 """
 
 from __future__ import annotations
@@ -75,7 +80,7 @@ CONFIGS = (
     "shepherd_qfilter",
     "shepherd_overlap",
 )
-OPTIONAL = ("shepherd_bf16",)
+OPTIONAL = ("shepherd_bf16", "shepherd_2threads", "sb3_tuned_2threads")
 """Configs run only when named in ``--configs``."""
 
 
@@ -126,11 +131,11 @@ def physics_ms_per_step(episodes: int = 40) -> float:
     return 1000 * clock.seconds / steps
 
 
-def run_sb3(steps: int, seed: int, tuned: bool) -> dict:
+def run_sb3(steps: int, seed: int, tuned: bool, threads: int = 1) -> dict:
     import torch
     from sb3_peer import make_sb3_td3
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(threads)
     if tuned:
         torch.set_flush_denormal(True)
     model = make_sb3_td3(TASK, seed, fused_adam=tuned)
@@ -140,7 +145,13 @@ def run_sb3(steps: int, seed: int, tuned: bool) -> dict:
 
 
 def run_shepherd(
-    steps: int, seed: int, method: str, overlap: bool, update: str = "eager", precision="fp32"
+    steps: int,
+    seed: int,
+    method: str,
+    overlap: bool,
+    update: str = "eager",
+    precision="fp32",
+    threads: int = 1,
 ) -> dict:
     from agent.config import TrainConfig
     from service.runs.compose import start_run
@@ -151,7 +162,7 @@ def run_shepherd(
             "method": method,
             "seed": seed,
             "steps": steps,
-            "torch_threads": 1,
+            "torch_threads": threads,
             "td3_update": update,
             "td3_precision": precision,
             "schedule": {
@@ -277,6 +288,10 @@ RUNNERS = {
         steps, seed, "none", overlap=False, update="compiled", precision="bf16"
     ),
     "shepherd_overlap": lambda steps, seed: run_shepherd(steps, seed, "none", overlap=True),
+    "shepherd_2threads": lambda steps, seed: run_shepherd(
+        steps, seed, "none", overlap=False, threads=2
+    ),
+    "sb3_tuned_2threads": lambda steps, seed: run_sb3(steps, seed, tuned=True, threads=2),
 }
 
 
@@ -359,6 +374,12 @@ def report(rates: dict[str, dict], peak: float, flops: float, physics_ms: float)
         f"{physics_ms:.2f} ms per env step = {ceiling:.1f} env steps/s, the most a "
         "synchronous fp32 learner on one core reaches here"
     )
+    print(f"default_vs_ceiling={rate('shepherd') / ceiling:.2f}")
+    print(f"default_vs_sb3_tuned={rate('shepherd') / rate('sb3_tuned'):.2f}  (one core each)")
+    if "shepherd_2threads" in rates or "sb3_tuned_2threads" in rates:
+        two = rate("shepherd_2threads") / rate("sb3_tuned_2threads")
+        print(f"two_core_vs_sb3_tuned_two_threads={two:.2f}")
+        print(f"two_threads_vs_one={rate('shepherd_2threads') / rate('shepherd'):.2f}")
     print(f"ceiling_vs_sb3={ceiling / rate('sb3'):.2f}")
     print(f"ceiling_vs_sb3_tuned={ceiling / rate('sb3_tuned'):.2f}")
     print(f"sync_vs_sb3={rate('shepherd') / rate('sb3'):.2f}")
