@@ -52,7 +52,9 @@ learner's round without guidance, alternated in qfilter's process), and
 peak and collection costing MuJoCo's physics alone (timed here over 40 episodes), over
 SB3's. The goals read ``default_vs_ceiling`` (the default's env-step rate over that
 ceiling), ``default_vs_sb3_tuned`` (one core each) and, with the two-thread configs named,
-``two_core_vs_sb3_tuned_two_threads`` and ``two_threads_vs_one``. Needs
+``two_core_vs_sb3_tuned_two_threads`` and ``two_threads_vs_one``; ``compile_first_s`` and
+``compile_cached_s`` are the compiled update's compile in a process with an empty inductor
+cache and in the next process, which reads it. Needs
 ``pip install -e ".[bench]"`` (stable-baselines3).
 """
 
@@ -62,6 +64,8 @@ import argparse
 import contextlib
 import itertools
 import json
+import os
+import shutil
 import statistics
 import subprocess
 import sys
@@ -187,6 +191,8 @@ def run_shepherd(
             ]
             guidance = guidance_seconds(trainer.learner)
             in_process = guided_round_ratio(trainer.learner, trainer.counters.env_steps)
+            compiled = trainer.learner.td3.compiled
+            compile_s = None if compiled is None else compiled.compile_seconds
         finally:
             trainer.close()
     result = {
@@ -199,6 +205,8 @@ def run_shepherd(
         result["guidance_round_s"] = guidance
     if in_process is not None:
         result["guided_round_ratio"] = in_process
+    if compile_s is not None:
+        result["compile_s"] = compile_s
     return result
 
 
@@ -315,6 +323,8 @@ def measure(which: str, short: int, long: int, seed: int, bar: tqdm | None = Non
             bar.update()
     a, b = results
     result = {"env_steps_per_s": (long - short) / (b["seconds"] - a["seconds"])}
+    if "compile_s" in a:  # the short run's process compiles first; the long one's reads the cache
+        result["compile_first_s"], result["compile_cached_s"] = a["compile_s"], b["compile_s"]
     for key in ("grad_steps_per_s", "train_round_s", "guidance_round_s", "guided_round_ratio"):
         if key in b:
             result[key] = b[key]
@@ -357,6 +367,11 @@ def report(rates: dict[str, dict], peak: float, flops: float, physics_ms: float)
         "learner's round without guidance, alternated in one process)"
     )
     print(f"compiled_vs_sync={rate('shepherd_compiled') / rate('shepherd'):.2f}")
+    print(
+        f"compile_first_s={field('shepherd_compiled', 'compile_first_s'):.1f}  "
+        f"compile_cached_s={field('shepherd_compiled', 'compile_cached_s'):.1f}  (the compiled "
+        "update's compile, in a process with an empty inductor cache and in the next one)"
+    )
     compiled_grad = field("shepherd_compiled", "grad_steps_per_s")
     print(f"peak_fraction_compiled={compiled_grad * flops / 1e9 / peak:.2f}")
     if "shepherd_bf16" in rates:  # against the fp32 peak; off by default (agent/README.md)
@@ -418,10 +433,15 @@ def main() -> None:
         flush=True,
     )
     runs: dict[str, list[dict]] = {c: [] for c in configs}
+    # Each compiled config's first process starts from an empty inductor cache of this run's.
+    cache = tempfile.TemporaryDirectory()
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = cache.name
     # On stderr, so the printed figures stay as they are.
     with tqdm(total=2 * args.repeats * len(configs), desc="training runs", unit="run") as bar:
         for _ in range(args.repeats):  # interleaved: drift in the machine's load hits all alike
             for which in configs:
+                if which in ("shepherd_compiled", "shepherd_bf16"):
+                    shutil.rmtree(cache.name, ignore_errors=True)
                 runs[which].append(measure(which, args.short, args.long, args.seed, bar))
     rates = {
         which: {k: statistics.median(r[k] for r in rs) for k in rs[0]} for which, rs in runs.items()
