@@ -44,7 +44,7 @@ def stock_task(env_id: str) -> GymTask:
     instance attributes ``speed_up`` set are removed, so the class's methods show."""
     task = GymTask(env_id)
     fetch = task.env.unwrapped
-    for name in ("generate_mujoco_observations", "_step_callback"):
+    for name in ("generate_mujoco_observations", "_step_callback", "_set_action"):
         vars(fetch).pop(name, None)
     return task
 

@@ -33,7 +33,7 @@ import torch
 from agent.config import TrainConfig
 from controllers.guides import resolve_guide
 from controllers.tasks import GymTask
-from service.runs.guide_q_store import cache_dir as guide_q_cache_dir
+from service.runs.cache import cache_root
 from service.runs.guide_q_store import load_or_fit
 from service.runs.roa_store import perturbed_states
 from supervisor.classifier_estimate import (
@@ -70,7 +70,7 @@ def labelled_states(
     cfg: TrainConfig, task: GymTask, n: int, perturb_steps: int
 ) -> tuple[dict, float]:
     """``n`` labelled states (cached) and the seconds they took to gather."""
-    path = guide_q_cache_dir().parent / "roa_bench"
+    path = cache_root() / "roa_bench"
     path /= f"{cfg.task}-seed{cfg.seed}-perturb{perturb_steps}-{n}.npz"
     if path.exists():
         with np.load(path, allow_pickle=False) as data:

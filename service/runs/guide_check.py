@@ -27,7 +27,7 @@ from controllers.guides import Guide, GuideError, source_fingerprint
 from controllers.registry import unsafe_predicates
 from controllers.tasks import GymTask
 from service.runs.guide_eval import GuideReport, evaluate_guide
-from service.runs.guide_q_store import cache_dir as guide_q_cache_dir
+from service.runs.cache import cache_root
 from service.runs.run_guides import RunGuides
 from supervisor.estimators.store import Folder
 
@@ -88,7 +88,7 @@ class GuideCheck:
 
 
 def cache_dir() -> Path:
-    return guide_q_cache_dir().parent / "guide_check"
+    return cache_root() / "guide_check"
 
 
 def check_key(env_id: str, guide: Guide, episodes: int, gamma: float) -> str:

@@ -22,7 +22,7 @@ from agent.rollout import episode_seeds, run_episode
 from controllers.guides import Guide
 from controllers.protocols import Actor, TaskShape
 from controllers.tasks import GymTask
-from service.runs.guide_q_store import cache_dir as guide_q_cache_dir
+from service.runs.cache import cache_root
 from service.runs.guide_q_store import cache_key as guide_q_cache_key
 from service.runs.guide_q_store import load_or_fit
 from supervisor.estimate import LevelSetEstimate
@@ -35,7 +35,7 @@ from supervisor.predicted import PredictedLevelSet
 
 
 def cache_dir() -> Path:
-    return guide_q_cache_dir().parent / "roa"
+    return cache_root() / "roa"
 
 
 def load_or_estimate(
