@@ -32,6 +32,20 @@ def _sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
+def placement(address: str | None, out: Path) -> tuple[Any, str]:
+    """The grid's launcher, and how the first line says where its cells run: this
+    machine, or the Ray cluster at ``address``, whose nodes must all write ``out``."""
+    if not address:
+        return None, ""
+    from service.placement.ray_cluster import RayLauncher, check_storage, nodes
+
+    launcher = RayLauncher(address)
+    check_storage(out)
+    live = nodes()
+    cpus = sum(n["Resources"].get("CPU", 0) for n in live)
+    return launcher, f", placed by the Ray cluster at {address} ({len(live)} nodes, {cpus:g} CPUs)"
+
+
 def cmd_experiment(args: argparse.Namespace) -> int:
     from clients.figures import render
     from service.runs.experiment import (
@@ -69,14 +83,16 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
         from service.runs.experiment import write_spec
 
+        launcher, where = placement(args.ray, out)
         write_spec(spec, out)
-        parallel = args.parallel or len(os.sched_getaffinity(0))
+        # On a cluster every cell is handed to Ray at once, and Ray runs what fits.
+        parallel = args.parallel or (len(cells) if args.ray else len(os.sched_getaffinity(0)))
         if parallel < 1:
             raise ConfigError("--parallel must be at least 1")
         complete = sum(s == "complete" for s in states.values())
         print(
-            f"experiment {out}: {len(cells)} runs ({complete} complete), {parallel} at once; "
-            f"logs beside each run directory"
+            f"experiment {out}: {len(cells)} runs ({complete} complete), {parallel} at once"
+            f"{where}; logs beside each run directory"
         )
         with tqdm(
             total=sum(c.cfg.steps for c in cells),
@@ -94,7 +110,9 @@ def cmd_experiment(args: argparse.Namespace) -> int:
                 )
 
             with _sigterm_as_interrupt():
-                failed = run_grid(cells, parallel, on_update=show, on_event=tqdm.write)
+                failed = run_grid(
+                    cells, parallel, on_update=show, on_event=tqdm.write, launcher=launcher
+                )
     for line in render(spec, cells, out):
         print(line)
     if failed:
@@ -139,6 +157,14 @@ def add_commands(sub: Any) -> None:
         "--figures-only",
         action="store_true",
         help="render the figures from what the runs hold now; train nothing",
+    )
+    exp.add_argument(
+        "--ray",
+        metavar="ADDRESS",
+        default=os.environ.get("SHEPHERD_RAY_ADDRESS"),
+        help="run the cells on this Ray cluster (auto: the one started on this machine; "
+        "default $SHEPHERD_RAY_ADDRESS, else this machine); --out must be on a filesystem "
+        "every node shares",
     )
     exp.add_argument("--no-progress", action="store_true", help="no progress bar")
     exp.set_defaults(func=cmd_experiment)

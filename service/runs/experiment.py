@@ -8,12 +8,11 @@ resumes the others from their checkpoints: an interrupted grid goes on where it 
 
 from __future__ import annotations
 
+import contextlib
 import json
-import os
 import shutil
 import signal
 import subprocess
-import sys
 import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import asdict, dataclass, field
@@ -25,9 +24,9 @@ from agent.guidance import method_of, methods
 from agent.run_dir import RunDirectory
 from controllers.guides import Proficiency, resolve_guide
 from controllers.tasks import GymTask
+from service.placement.process import Launcher, LocalLauncher
 from service.runs.compose import flatten, resolve_resume
 from service.runs.guide_eval import evaluate_guide
-from service.transport.lifetime import dying_with
 
 
 @dataclass(frozen=True)
@@ -182,14 +181,17 @@ def done_steps(cell: Cell) -> int:
     return max((int(r["env_steps"]) for r in rows if r.get("kind") == "train"), default=0)
 
 
-def _train_command(cell: Cell, state: str) -> list[str]:
+def _train_args(cell: Cell, state: str) -> list[str]:
     """``shepherd train`` for the cell; a new run reads its whole config from stdin."""
-    cmd = [sys.executable, "-m", "clients.cli", "train", "--no-progress"]
+    args = ["train", "--no-progress"]
     if state == "new":
-        if cell.run_dir.exists():
-            shutil.rmtree(cell.run_dir)  # left by a run killed before it wrote its config
-        return [*cmd, "--config", "-", "--run-dir", str(cell.run_dir)]
-    return [*cmd, "--resume", str(cell.run_dir), "--steps", str(cell.cfg.steps)]
+        return [*args, "--config", "-", "--run-dir", str(cell.run_dir)]
+    return [*args, "--resume", str(cell.run_dir), "--steps", str(cell.cfg.steps)]
+
+
+def cell_cpus(cell: Cell) -> int:
+    """The cores a cell's process holds: its torch threads (one, the paper's default)."""
+    return max(1, cell.cfg.torch_threads)
 
 
 @dataclass
@@ -202,45 +204,63 @@ class GridProgress:
 
 
 class _Child:
-    """One cell's ``shepherd train`` process, its output going to the cell's log."""
+    """One cell's ``shepherd train`` process, wherever the launcher runs it, its output
+    going to the cell's log."""
 
-    def __init__(self, cell: Cell) -> None:
+    def __init__(self, cell: Cell, launcher: Launcher) -> None:
         self.cell = cell
         state = cell_state(cell)
         self.resumed = state == "partial"
-        cell.run_dir.parent.mkdir(parents=True, exist_ok=True)
-        self.log = open(cell.log_path, "ab")  # noqa: SIM115 (closed when the child ends)
-        self.proc = subprocess.Popen(
-            _train_command(cell, state),
-            stdin=subprocess.PIPE,
-            stdout=self.log,
-            stderr=subprocess.STDOUT,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
-            # A grid killed outright (SIGKILL, the OOM killer) must not leave its cells
-            # training with nobody to stop them or to start the next.
-            preexec_fn=dying_with(os.getpid()),
+        if state == "new" and cell.run_dir.exists():
+            shutil.rmtree(cell.run_dir)  # left by a run killed before it wrote its config
+        stdin = json.dumps(cell.cfg.model_dump(mode="json")).encode() if state == "new" else b""
+        self.proc = launcher.start(
+            _train_args(cell, state), stdin, cell.log_path, {}, cell_cpus(cell)
         )
-        assert self.proc.stdin is not None
-        if state == "new":
-            self.proc.stdin.write(json.dumps(cell.cfg.model_dump(mode="json")).encode())
-        self.proc.stdin.close()
+        self.node_told = False
 
-    def poll(self) -> int | None:
-        rc = self.proc.poll()
-        if rc is not None:
-            self.log.close()
-        return rc
-
-    def stop(self) -> None:
-        """Interrupt, as Ctrl-C would; the run keeps its last checkpoint."""
+    def interrupt(self) -> None:
+        """As Ctrl-C would; the run keeps its last checkpoint."""
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGINT)
-            try:
+
+    def stop(self) -> None:
+        """Interrupt, then wait (and kill what is still running after 30 s)."""
+        self.interrupt()
+        try:
+            self.proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            with contextlib.suppress(subprocess.TimeoutExpired):
                 self.proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self.log.close()
+
+
+def _collect(
+    running: list[_Child],
+    todo: list[Cell],
+    finished: list[str],
+    failed: list[tuple[Cell, int]],
+    say: Callable[[str], None],
+) -> None:
+    """Look at each running cell once: where it was placed, and how it ended (a cell lost
+    with its node goes back to the front of the queue, to resume)."""
+    for child in list(running):
+        if not child.node_told and child.proc.node is not None:
+            child.node_told = True
+            say(f"{child.cell.label} runs on node {child.proc.node}")
+        rc = child.proc.poll()
+        if rc is None:
+            continue
+        running.remove(child)
+        if child.proc.lost is not None:
+            todo.insert(0, child.cell)
+            say(f"{child.cell.label} {child.proc.lost}; it resumes from its checkpoint")
+        elif rc == 0:
+            finished.append(child.cell.label)
+            say(f"finished {child.cell.label}")
+        else:
+            failed.append((child.cell, rc))
+            say(f"FAILED {child.cell.label} (exit {rc}); see {child.cell.log_path}")
 
 
 def run_grid(
@@ -249,12 +269,16 @@ def run_grid(
     on_update: Callable[[GridProgress], None] | None = None,
     on_event: Callable[[str], None] | None = None,
     poll_seconds: float = 2.0,
+    launcher: Launcher | None = None,
 ) -> list[tuple[Cell, int]]:
     """Train every cell that is not complete, ``parallel`` at a time.
 
     Returns the cells that failed with their exit status; a failed cell does not stop the
     others. Interrupting (Ctrl-C) stops the children; their checkpoints stay for a resume.
+    On a cluster (``launcher`` a ``RayLauncher``), a cell whose node is lost resumes from
+    its checkpoint wherever Ray places it next.
     """
+    launcher = launcher or LocalLauncher()
     say = on_event or (lambda _msg: None)
     todo = [c for c in cells if cell_state(c) != "complete"]
     finished = [c.label for c in cells if c not in todo]
@@ -265,20 +289,10 @@ def run_grid(
     try:
         while todo or running:
             while todo and len(running) < parallel:
-                child = _Child(todo.pop(0))
+                child = _Child(todo.pop(0), launcher)
                 running.append(child)
                 say(f"{'resuming' if child.resumed else 'starting'} {child.cell.label}")
-            for child in list(running):
-                rc = child.poll()
-                if rc is None:
-                    continue
-                running.remove(child)
-                if rc == 0:
-                    finished.append(child.cell.label)
-                    say(f"finished {child.cell.label}")
-                else:
-                    failed.append((child.cell, rc))
-                    say(f"FAILED {child.cell.label} (exit {rc}); see {child.cell.log_path}")
+            _collect(running, todo, finished, failed, say)
             if on_update is not None:
                 done = sum(min(done_steps(c), c.cfg.steps) for c in cells)
                 labels = [c.cell.label for c in running]
@@ -287,6 +301,8 @@ def run_grid(
             if running:
                 time.sleep(poll_seconds)
     finally:
+        for child in running:
+            child.interrupt()  # all at once, then each waited for
         for child in running:
             child.stop()
     return failed

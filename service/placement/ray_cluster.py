@@ -1,0 +1,291 @@
+"""Children on the nodes of a Ray cluster: Ray places each, Ray queues what does not fit.
+
+Each child is a Ray actor (``ShepherdChild``) holding the CPUs it asks for, which starts
+the same ``shepherd`` command line a local child runs, under the node's own Python, with
+its output in the log under the storage path. Ray decides where and when: a child that
+does not fit waits in Ray's scheduler, not in ours. The actor keeps the child as a local
+child of its own (``start_local``, dying with the actor's thread), so a killed actor or a
+lost node leaves nothing training, and the child's run directory, on storage every node
+shares, holds the checkpoint that a resume elsewhere continues from.
+
+Ray is an optional extra (``pip install -e ".[cluster]"``); nothing here imports it until
+a cluster is asked for.
+"""
+
+from __future__ import annotations
+
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import uuid
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from agent.config import ConfigError
+
+RAY_MISSING = (
+    "--ray needs Ray, which Shepherd installs as an extra: pip install -e '.[cluster]' "
+    "(ray==2.60.0)"
+)
+
+
+def _ray() -> Any:
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError(RAY_MISSING) from None
+    return ray
+
+
+def connect(address: str) -> None:
+    """Join the Ray cluster at ``address`` (``auto``: the one started on this machine) as
+    a driver; ConfigError in one line if there is none."""
+    ray = _ray()
+    if ray.is_initialized():
+        return
+    _reachable(address)
+    try:
+        ray.init(address=address, logging_level="ERROR", log_to_driver=False)
+    except Exception as exc:  # ConnectionError, ValueError, RuntimeError: all say "none there"
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ConfigError(f"cannot join the Ray cluster at '{address}': {first}") from None
+
+
+def _reachable(address: str) -> None:
+    """A HOST:PORT address answers: Ray itself would retry a dead one for minutes."""
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit() or "://" in address:
+        return  # ``auto``, or a scheme of Ray's: Ray says at once when none is there
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=5).close()
+    except OSError as exc:
+        raise ConfigError(
+            f"cannot join the Ray cluster at '{address}': nothing answers there "
+            f"({exc.strerror or exc}); start one with `ray start --head`"
+        ) from None
+
+
+def nodes() -> list[dict[str, Any]]:
+    """The cluster's live nodes as Ray lists them."""
+    return [n for n in _ray().nodes() if n.get("Alive")]
+
+
+def describe_node(ip: str, node_id: str) -> str:
+    """A node as a job's record shows it: its address, and its id's first characters
+    (two nodes on one machine share the address)."""
+    return f"{ip} ({node_id[:8]})"
+
+
+class _Child:
+    """The actor's side: one ``shepherd`` process, started and waited on by one thread of
+    the actor's own, so that it dies with that thread (``PR_SET_PDEATHSIG``)."""
+
+    def __init__(self) -> None:
+        self._proc: Any = None
+        self._error: BaseException | None = None
+        self._started = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(
+        self, args: Sequence[str], stdin: bytes, log: str, env: Mapping[str, str], own: bool
+    ) -> dict[str, Any]:
+        import ray
+
+        from service.placement.process import start_local
+
+        def run() -> None:
+            try:
+                self._proc = start_local(
+                    sys.executable, args, stdin, Path(log), env, own_session=own
+                )
+            except BaseException as exc:
+                self._error = exc
+            finally:
+                self._started.set()
+            if self._proc is not None:
+                self._proc.wait()
+
+        self._thread = threading.Thread(target=run, name="shepherd-child", daemon=True)
+        self._thread.start()
+        self._started.wait()
+        if self._error is not None:
+            raise self._error
+        context = ray.get_runtime_context()
+        node = describe_node(ray.util.get_node_ip_address(), context.get_node_id())
+        return {"node": node, "pid": self._proc.pid}
+
+    def wait(self) -> int:
+        # Called at once after ``start``, and served beside it: wait for the child first.
+        self._started.wait()
+        assert self._thread is not None
+        self._thread.join()
+        return 127 if self._proc is None else self._proc.poll()
+
+    def signal(self, sig: int) -> None:
+        if self._proc is not None:
+            self._proc.send_signal(sig)
+
+
+_actor_class: Any = None
+
+
+def _actor() -> Any:
+    global _actor_class
+    if _actor_class is None:
+        # Threads: ``wait`` blocks while ``signal`` must still be served.
+        _actor_class = _ray().remote(max_concurrency=4, max_restarts=0)(_Child)
+    return _actor_class
+
+
+class RayProcess:
+    """The starter's side: a child as ``ChildProcess`` describes it, answered by its actor."""
+
+    def __init__(self, actor: Any, started: Any, ended: Any) -> None:
+        self._actor, self._started, self._ended = actor, started, ended
+        self._where: dict[str, Any] | None = None
+        self._rc: int | None = None
+        self._lost: str | None = None
+
+    def _placed(self) -> bool:
+        if self._where is None:
+            ray = _ray()
+            ready, _ = ray.wait([self._started], timeout=0)
+            if ready:
+                try:
+                    self._where = ray.get(self._started)
+                except Exception:  # its start failed, or its node went: poll says how
+                    return False
+        return self._where is not None
+
+    @property
+    def pid(self) -> int | None:
+        return self._where["pid"] if self._placed() and self._where else None
+
+    @property
+    def node(self) -> str | None:
+        return self._where["node"] if self._placed() and self._where else None
+
+    @property
+    def lost(self) -> str | None:
+        return self._lost
+
+    def poll(self) -> int | None:
+        if self._rc is not None:
+            return self._rc
+        ray = _ray()
+        self._placed()
+        ready, _ = ray.wait([self._ended], timeout=0)
+        if ready:
+            self._rc = self._outcome()
+        return self._rc
+
+    def _outcome(self) -> int:
+        ray = _ray()
+        try:
+            return int(ray.get(self._ended))
+        except ray.exceptions.RayActorError as exc:
+            if self._killed:
+                return -signal.SIGKILL
+            where = self.node or "its node"
+            self._lost = f"lost with its node {where} ({type(exc).__name__})"
+            return -signal.SIGKILL
+
+    _killed = False
+
+    def wait(self, timeout: float | None = None) -> int:
+        if self._rc is not None:
+            return self._rc
+        ray = _ray()
+        ready, _ = ray.wait([self._ended], timeout=timeout)
+        if not ready:
+            raise subprocess.TimeoutExpired("shepherd (on Ray)", timeout or 0.0)
+        self._rc = self._outcome()
+        return self._rc
+
+    def send_signal(self, sig: int) -> None:
+        if self._rc is not None:
+            return
+        if not self._placed():
+            # Still waiting for a node: nothing runs yet, so nothing to interrupt.
+            self.kill()
+            return
+        self._actor.signal.remote(sig)
+
+    def kill(self) -> None:
+        """The actor and its child: the child dies with the actor's thread."""
+        self._killed = True
+        _ray().kill(self._actor, no_restart=True)
+
+
+class RayLauncher:
+    """Children placed by the Ray cluster this process joined (``connect``), each holding
+    ``cpus`` of a node's CPUs, spread over the nodes."""
+
+    def __init__(self, address: str) -> None:
+        connect(address)
+        self.address = address
+
+    def start(
+        self,
+        args: Sequence[str],
+        stdin: bytes,
+        log: Path,
+        env: Mapping[str, str],
+        cpus: int,
+        *,
+        own_session: bool = False,
+    ) -> RayProcess:
+        actor = (
+            _actor()
+            .options(
+                num_cpus=cpus,
+                scheduling_strategy="SPREAD",
+                name=f"shepherd-{uuid.uuid4().hex[:12]}",
+            )
+            .remote()
+        )
+        started = actor.start.remote(list(args), stdin, str(log), dict(env), own_session)
+        return RayProcess(actor, started, actor.wait.remote())
+
+
+def check_storage(path: Path) -> None:
+    """Every live node can write under ``path``, and this machine reads what each wrote:
+    the run directories there are shared. ConfigError naming the first node that cannot."""
+    ray = _ray()
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    path.mkdir(parents=True, exist_ok=True)
+    token = uuid.uuid4().hex
+
+    def probe(folder: str, name: str, text: str) -> str | None:
+        try:
+            (Path(folder) / name).write_text(text)
+        except OSError as exc:
+            return f"{type(exc).__name__}: {exc.strerror or exc}"
+        return None
+
+    remote_probe = ray.remote(num_cpus=0, max_retries=0)(probe)
+    checks = []
+    for node in nodes():
+        node_id = node["NodeID"]
+        strategy = NodeAffinitySchedulingStrategy(node_id, soft=False)
+        name = f".shepherd-probe-{token}-{node_id[:12]}"
+        ref = remote_probe.options(scheduling_strategy=strategy).remote(str(path), name, node_id)
+        checks.append((describe_node(node["NodeManagerAddress"], node_id), name, node_id, ref))
+    try:
+        for where, name, node_id, ref in checks:
+            error = ray.get(ref, timeout=120)
+            if error is not None:
+                raise ConfigError(f"--storage '{path}': node {where} cannot write it ({error})")
+            probe_file = path / name
+            if not probe_file.exists() or probe_file.read_text() != node_id:
+                raise ConfigError(
+                    f"--storage '{path}': node {where} wrote it, but this machine does not "
+                    "see what it wrote; every node needs the same shared filesystem there"
+                )
+    finally:
+        for _, name, _, _ in checks:
+            (path / name).unlink(missing_ok=True)

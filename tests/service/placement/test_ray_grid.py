@@ -1,0 +1,74 @@
+"""``shepherd experiment --ray``: a grid's cells placed by a real two-node Ray cluster on
+loopback, in a network namespace of the test's own."""
+
+import re
+import sys
+
+import pytest
+
+from agent.run_dir import RunDirectory
+from tests.service.placement.loopback_cluster import loopback_cluster, why_not
+
+pytestmark = pytest.mark.skipif(why_not() is not None, reason=str(why_not()))
+
+TINY = [
+    "--set", "td3.hidden=[32,32]",
+    "--set", "schedule.train_every=100",
+    "--set", "schedule.gradient_steps=10",
+    "--set", "schedule.learning_starts=100",
+    "--set", "schedule.test_set_size=2",
+    "--set", "replay.capacity=5000",
+    "--set", "schedule.checkpoint_every=100",
+    "--no-progress",
+]  # fmt: skip
+
+
+def grid_argv(out, address, seeds="0,1,2,3"):
+    return [
+        sys.executable, "-m", "clients.cli", "experiment",
+        "--tasks", "FetchReach-v4", "--methods", "none", "--seeds", seeds,
+        "--steps", "200", "--eval-every", "100", "--out", str(out), "--ray", address, *TINY,
+    ]  # fmt: skip
+
+
+def test_a_grid_spreads_over_both_nodes_and_resumes(tmp_path, monkeypatch):
+    monkeypatch.setenv("SHEPHERD_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "grid"
+    with loopback_cluster(cpus=(1, 1)) as cluster:
+        nodes = cluster.nodes()
+        assert len(nodes) == 2
+        assert {n["ip"] for n in nodes} == {"127.0.0.1"}  # nothing past loopback
+        done = cluster.run(grid_argv(out, cluster.address), timeout=600)
+        assert done.returncode == 0, done.stdout + done.stderr
+        printed = done.stdout + done.stderr
+        assert "placed by the Ray cluster at 127.0.0.1:6390 (2 nodes, 2 CPUs)" in printed
+        placed = dict(
+            re.findall(r"FetchReach-v4 none seed (\d) runs on node (\S+ \(\w+\))", printed)
+        )
+        assert sorted(placed) == ["0", "1", "2", "3"]
+        ids = {n["id"][:8] for n in nodes}
+        assert {p.split("(")[1].rstrip(")") for p in placed.values()} == ids  # both nodes
+        for seed in range(4):
+            rows = RunDirectory(
+                out / "runs" / "FetchReach-v4" / "none" / f"seed{seed}"
+            ).read_metrics()
+            steps = [(r["kind"], r["env_steps"]) for r in rows]
+            assert len(steps) == len(set(steps))  # every row once
+            assert ("eval", 200) in steps
+            run = RunDirectory.open(out / "runs/FetchReach-v4/none" / f"seed{seed}")
+            assert run.load_config().seed == seed
+
+        # A rerun skips what is complete and trains the cell it did not have.
+        again = cluster.run(grid_argv(out, cluster.address, seeds="0,1,2,3,4"), timeout=600)
+        assert again.returncode == 0, again.stdout + again.stderr
+        assert "4 of 5 runs already complete" in again.stdout + again.stderr
+        assert (out / "runs/FetchReach-v4/none/seed4/metrics.jsonl").exists()
+
+
+def test_without_a_cluster_it_says_so_in_one_line(tmp_path):
+    with loopback_cluster(cpus=()) as cluster:  # a namespace with no Ray in it
+        done = cluster.run(grid_argv(tmp_path / "g", "127.0.0.1:6390", seeds="0"), timeout=300)
+    assert done.returncode != 0
+    error = done.stderr.strip().splitlines()
+    assert error[-1].startswith("shepherd: error: cannot join the Ray cluster at '127.0.0.1:6390'")
+    assert "Traceback" not in done.stderr
