@@ -64,6 +64,7 @@ nav:
       - The supervisor: guide/supervisor.md
       - Simulator workers: guide/workers.md
       - The service and dashboard: guide/service.md
+      - On a Ray cluster: guide/cluster.md
       - Export and evaluation: guide/export.md
   - Results:
       - results/index.md
@@ -88,6 +89,7 @@ nav:
           - supervisor: reference/packages/supervisor.md
           - supervisor/estimators: reference/packages/supervisor-estimators.md
           - service: reference/packages/service.md
+          - service/placement: reference/packages/service-placement.md
           - service/rest: reference/packages/service-rest.md
           - service/runs: reference/packages/service-runs.md
           - service/transport: reference/packages/service-transport.md

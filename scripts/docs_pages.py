@@ -34,6 +34,7 @@ PACKAGES = (
     "supervisor",
     "supervisor/estimators",
     "service",
+    "service/placement",
     "service/rest",
     "service/runs",
     "service/transport",

@@ -26,14 +26,14 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 from agent.run_dir import FAILURE_FILE, RunFailure
+from service.placement.process import ChildProcess, Launcher, LocalLauncher
 from service.progress import PhaseRecord, read_phase
 from service.store import Job, JobStore
 from service.transport.lifetime import dying_with
@@ -100,11 +100,12 @@ def ensure_no_writer(pid: int | None, run_dir: Path, timeout_s: float = 30.0) ->
 @dataclass
 class _Child:
     job_id: str
-    proc: subprocess.Popen[bytes]
-    log: IO[bytes]
+    proc: ChildProcess
     started_at: float
     workers: int = 0
     interrupted_at: float | None = None
+    recorded: bool = False
+    """Whether the store has its pid and node (a cluster's child has them once placed)."""
 
 
 @dataclass
@@ -121,6 +122,17 @@ class RunnerSettings:
     workers are its local ones only."""
     max_workers_total: int | None = None
     """The most local simulator workers of all running jobs together; None: no cap."""
+    storage: Path | None = None
+    """Where the jobs' run directories, logs and phase files live (``STORAGE/runs``);
+    None: the data directory. On a cluster, a filesystem every node shares."""
+    ray_address: str | None = None
+    """The Ray cluster that places the job processes (each holding 1 + its workers' CPUs,
+    queued by Ray until they fit); None: this machine, ``max_jobs`` at once."""
+
+    @property
+    def runs_root(self) -> Path:
+        """What ``run_dir_of`` and the other paths of a job are under."""
+        return self.storage or self.data_dir
 
 
 class JobProcesses:
@@ -128,16 +140,21 @@ class JobProcesses:
     start with its spec on stdin and its output in its log, and what it writes back (its
     simulator workers, and why it failed)."""
 
-    def __init__(self, settings: RunnerSettings, router: SupervisedRouter | None) -> None:
+    def __init__(
+        self, settings: RunnerSettings, router: SupervisedRouter | None, launcher: Launcher
+    ) -> None:
         self.settings = settings
         self.router = router
+        self.launcher = launcher
 
     def command(self, job: Job) -> tuple[list[str], bytes]:
-        run_dir = run_dir_of(self.settings.data_dir, job.id)
+        """``shepherd train``'s arguments for the job, and what goes to its stdin."""
+        root = self.settings.runs_root
+        run_dir = run_dir_of(root, job.id)
         failure = run_dir / FAILURE_FILE
-        cmd = [sys.executable, "-m", "clients.cli", "train", "--no-progress"]
+        cmd = ["train", "--no-progress"]
         cmd += ["--failure-file", str(failure)]
-        cmd += ["--progress-file", str(progress_file_of(self.settings.data_dir, job.id))]
+        cmd += ["--progress-file", str(progress_file_of(root, job.id))]
         if job.workers:
             # Not part of the spec: where episodes are simulated does not change them, so
             # a resume gets the same flags and its stored config still agrees.
@@ -153,45 +170,30 @@ class JobProcesses:
 
     def start(self, job: Job) -> _Child:
         """The job's process, its spec written; OSError if it cannot start."""
-        cmd, stdin = self.command(job)
+        args, stdin = self.command(job)
         # The phase an earlier attempt reached is not where this one is.
-        progress_file_of(self.settings.data_dir, job.id).unlink(missing_ok=True)
-        log_path = log_of(self.settings.data_dir, job.id)
-        log_path.parent.mkdir(parents=True, exist_ok=True)
-        out = open(log_path, "ab")  # noqa: SIM115 (closed when the child ends)
-        try:
-            proc = self._spawn(cmd, out)
-        except OSError:
-            out.close()
-            raise
-        assert proc.stdin is not None
-        with contextlib.suppress(BrokenPipeError):
-            proc.stdin.write(stdin)
-        proc.stdin.close()
-        return _Child(job.id, proc, out, time.time(), job.workers)
-
-    def _spawn(self, cmd: list[str], out: IO[bytes]) -> subprocess.Popen[bytes]:
-        return subprocess.Popen(
-            cmd,
-            stdin=subprocess.PIPE,
-            stdout=out,
-            stderr=subprocess.STDOUT,
-            env={**os.environ, **self.settings.env, "PYTHONUNBUFFERED": "1"},
+        progress_file_of(self.settings.runs_root, job.id).unlink(missing_ok=True)
+        proc = self.launcher.start(
+            args,
+            stdin,
+            log_of(self.settings.runs_root, job.id),
+            self.settings.env,
+            cpus=1 + job.workers,
             # Its own session: a Ctrl-C at the service's terminal reaches the service, which
             # then decides what its children do.
-            start_new_session=True,
-            preexec_fn=dying_with(os.getpid()),
+            own_session=True,
         )
+        return _Child(job.id, proc, time.time(), job.workers)
 
     def simulators(self, child: _Child) -> list[dict[str, Any]]:
         """The child's simulator workers, live and lost, as it last wrote them."""
         if child.workers == 0:
             return []
-        run_dir = run_dir_of(self.settings.data_dir, child.job_id)
-        return read_status(status_path(run_dir), child.proc.pid)
+        run_dir = run_dir_of(self.settings.runs_root, child.job_id)
+        return read_status(status_path(run_dir), child.proc.pid or 0)
 
     def failure_reason(self, job_id: str, returncode: int) -> str:
-        run_dir, log = (f(self.settings.data_dir, job_id) for f in (run_dir_of, log_of))
+        run_dir, log = (f(self.settings.runs_root, job_id) for f in (run_dir_of, log_of))
         return job_failure_reason(run_dir, log, returncode)
 
 
@@ -215,7 +217,15 @@ class JobRunner:
             if settings.worker_listen
             else None
         )
-        self.processes = JobProcesses(settings, self.router)
+        # On a cluster, joining it (ConfigError if it cannot) comes with the runner.
+        self.processes = JobProcesses(settings, self.router, self._launcher())
+
+    def _launcher(self) -> Launcher:
+        if self.settings.ray_address is None:
+            return LocalLauncher()
+        from service.placement.ray_cluster import RayLauncher
+
+        return RayLauncher(self.settings.ray_address)
 
     # -- lifecycle -----------------------------------------------------------------
 
@@ -243,7 +253,8 @@ class JobRunner:
     def recover(self) -> None:
         """After a restart (or a kill): what the last life left running resumes."""
         for job in self.store.with_status("running", "stopping"):
-            ensure_no_writer(job.pid, run_dir_of(self.settings.data_dir, job.id))
+            if job.node is None:  # a process on this machine; a cluster's died with its owner
+                ensure_no_writer(job.pid, run_dir_of(self.settings.runs_root, job.id))
             if job.status == "stopping":
                 self.store.transition(job.id, ("stopping",), "stopped", pid=None)
             else:
@@ -261,6 +272,7 @@ class JobRunner:
                     "kind": "job-process",
                     "job_id": c.job_id,
                     "pid": c.proc.pid,
+                    "node": c.proc.node,
                     "started_at": c.started_at,
                 }
             )
@@ -276,13 +288,13 @@ class JobRunner:
         if child is None:
             return 0
         if child.workers == 0:
-            return 1
+            return 1 if child.proc.pid is not None else 0  # on a cluster: once placed
         return sum(bool(w.get("live")) for w in self.processes.simulators(child))
 
     def phase(self, job_id: str) -> PhaseRecord | None:
         """The phase the job's process last reported (its last attempt's, once it ended);
         None before it reported one."""
-        return read_phase(progress_file_of(self.settings.data_dir, job_id))
+        return read_phase(progress_file_of(self.settings.runs_root, job_id))
 
     # -- the loop ------------------------------------------------------------------
 
@@ -300,17 +312,26 @@ class JobRunner:
 
     def _tick(self) -> None:
         for child in list(self._children.values()):
+            if not child.recorded and child.proc.pid is not None:
+                child.recorded = True
+                self.store.set_pid(child.job_id, child.proc.pid, child.proc.node)
             rc = child.proc.poll()
             if rc is not None:
                 self._finished(child, rc)
         self._stop_requested()
         if self.router is not None:
             self.router.check()
-        if len(self._children) < self.settings.max_jobs:
-            for job in self.store.with_status("queued"):
-                if len(self._children) >= self.settings.max_jobs or not self._workers_fit(job):
-                    break  # queued jobs start in order: a later one does not overtake
-                self._launch(job)
+        for job in self.store.with_status("queued"):
+            if not self._fits(job):
+                break  # queued jobs start in order: a later one does not overtake
+            self._launch(job)
+
+    def _fits(self, job: Job) -> bool:
+        """Whether the job may start now: on a cluster always (Ray queues what does not
+        fit its nodes), here within ``max_jobs`` and the workers' cap."""
+        if self.settings.ray_address is not None:
+            return True
+        return len(self._children) < self.settings.max_jobs and self._workers_fit(job)
 
     def _workers_fit(self, job: Job) -> bool:
         """Whether the job's local workers fit under the service's total beside those
@@ -336,7 +357,12 @@ class JobRunner:
     def _launch(self, job: Job) -> None:
         # Claim first: a stop that lands between the claim and the start is seen next tick.
         if not self.store.transition(
-            job.id, ("queued",), "running", started_at=time.time(), attempts=job.attempts + 1
+            job.id,
+            ("queued",),
+            "running",
+            started_at=time.time(),
+            attempts=job.attempts + 1,
+            node=None,
         ):
             return
         try:
@@ -346,18 +372,23 @@ class JobRunner:
             reason = f"cannot start the job process: {exc}"
             self.store.transition(job.id, ("running",), "failed", reason=reason)
             return
-        self.store.set_pid(job.id, child.proc.pid)
+        if child.proc.pid is not None:  # here at once; on a cluster once Ray places it
+            child.recorded = True
+            self.store.set_pid(job.id, child.proc.pid, child.proc.node)
         with self._lock:
             self._children[job.id] = child
 
     def _finished(self, child: _Child, rc: int) -> None:
         with self._lock:
             del self._children[child.job_id]
-        child.log.close()
         job = self.store.get(child.job_id)
         if job is None:
             return
-        if rc == 0:
+        if child.proc.lost is not None and job.status == "running":
+            # Not the job's failure: it resumes from its checkpoint where Ray puts it next.
+            logger.warning("job %s %s; queued to resume", job.id, child.proc.lost)
+            self.store.transition(job.id, ("running",), "queued", pid=None)
+        elif rc == 0:
             self.store.transition(job.id, ("running", "stopping"), "succeeded", pid=None)
         elif job.status == "stopping":
             self.store.transition(job.id, ("stopping",), "stopped", pid=None)
@@ -369,18 +400,16 @@ class JobRunner:
         """On shutdown: SIGINT every child, wait, and queue the running jobs again."""
         children = list(self._children.values())
         for child in children:
-            with contextlib.suppress(ProcessLookupError):
-                child.proc.send_signal(signal.SIGINT)
+            child.proc.send_signal(signal.SIGINT)
         deadline = time.monotonic() + self.settings.stop_grace_seconds
         for child in children:
             try:
-                child.proc.wait(timeout=max(deadline - time.monotonic(), 0.1))
+                rc = child.proc.wait(timeout=max(deadline - time.monotonic(), 0.1))
             except subprocess.TimeoutExpired:
                 child.proc.kill()
-                child.proc.wait()
-            child.log.close()
+                rc = child.proc.wait()
             job = self.store.get(child.job_id)
-            if job is not None and child.proc.returncode == 0:
+            if job is not None and rc == 0:
                 self.store.transition(job.id, ("running", "stopping"), "succeeded", pid=None)
             elif job is not None:
                 self.store.transition(job.id, ("stopping",), "stopped", pid=None)

@@ -112,6 +112,18 @@ class ServiceSettings(BaseModel):
         description="The most transitions a job's replay buffer may hold (replay.capacity; "
         "the paper's is 1e6).",
     )
+    storage: Path | None = Field(
+        None,
+        description="Where the jobs' run directories and logs live (STORAGE/runs); default "
+        "the data directory. With ray_address, a filesystem every node of the cluster shares.",
+    )
+    ray_address: str | None = Field(
+        None,
+        min_length=1,
+        description="The Ray cluster whose nodes run the jobs (auto: the one started on this "
+        "machine; needs the cluster extra); each job holds 1 + its workers' CPUs and Ray "
+        "queues what does not fit, so max_jobs does not apply. None: this machine.",
+    )
     worker_listen: tuple[str, ...] = Field(
         (),
         description="Zenoh endpoints (tcp/HOST:PORT) of a router the service runs for "
@@ -149,6 +161,11 @@ class ServiceSettings(BaseModel):
     @property
     def store_path(self) -> Path:
         return self.data_dir / "jobs.sqlite"
+
+    @property
+    def runs_root(self) -> Path:
+        """What the jobs' run directories are under (``runs_root/runs/JOB``)."""
+        return self.storage or self.data_dir
 
     @classmethod
     def build(cls, **values: object) -> ServiceSettings:

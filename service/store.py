@@ -41,13 +41,18 @@ CREATE TABLE IF NOT EXISTS jobs (
     created_at REAL NOT NULL,
     started_at REAL,
     finished_at REAL,
-    workers INTEGER NOT NULL DEFAULT 0
+    workers INTEGER NOT NULL DEFAULT 0,
+    node TEXT
 );
 CREATE INDEX IF NOT EXISTS jobs_status ON jobs (status, seq);
 """
-_MIGRATIONS = {"workers": "ALTER TABLE jobs ADD COLUMN workers INTEGER NOT NULL DEFAULT 0"}
+_MIGRATIONS = {
+    "workers": "ALTER TABLE jobs ADD COLUMN workers INTEGER NOT NULL DEFAULT 0",
+    "node": "ALTER TABLE jobs ADD COLUMN node TEXT",
+}
 """Columns added after the first release, for stores made before them: the default is
-what those jobs did (``workers`` 0: they collected in their own process)."""
+what those jobs did (``workers`` 0: they collected in their own process; ``node`` NULL:
+they ran on the service's machine)."""
 
 
 class DataDirBusy(RuntimeError):
@@ -95,6 +100,9 @@ class Job:
     idempotency_key: str | None
     workers: int = 0
     """Local simulator worker processes of the job (0: it collects in its own process)."""
+    node: str | None = None
+    """The Ray node its process runs on, or last ran on (``ip (node id)``); None on the
+    service's own machine, or before a cluster placed it."""
 
     @property
     def terminal(self) -> bool:
@@ -114,7 +122,7 @@ _ROWS_KEPT = 4096
 
 _COLUMNS = (
     "id, spec, status, reason, pid, attempts, created_at, started_at, finished_at, "
-    "idempotency_key, workers"
+    "idempotency_key, workers, node"
 )
 
 
@@ -131,6 +139,7 @@ def _job(row: tuple[Any, ...]) -> Job:
         finished_at=row[8],
         idempotency_key=row[9],
         workers=row[10],
+        node=row[11],
     )
 
 
@@ -298,9 +307,10 @@ class JobStore:
             self._writes += 1
         return cur.rowcount == 1
 
-    def set_pid(self, job_id: str, pid: int | None) -> None:
+    def set_pid(self, job_id: str, pid: int | None, node: str | None = None) -> None:
+        """The job's process, and the node it runs on (None: this machine)."""
         with self._lock:
-            self._db.execute("UPDATE jobs SET pid = ? WHERE id = ?", (pid, job_id))
+            self._db.execute("UPDATE jobs SET pid = ?, node = ? WHERE id = ?", (pid, node, job_id))
             self._writes += 1
 
     def delete(self, job_id: str) -> bool:

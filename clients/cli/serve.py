@@ -26,6 +26,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
         "task_modules": tuple(args.task_module),
         "workers": args.workers,
         "worker_listen": tuple(args.worker_listen),
+        "storage": Path(args.storage) if args.storage else None,
+        "ray_address": args.ray or None,
     }
     for name in ("max_jobs", "max_workers_per_job", "max_workers_total"):
         if getattr(args, name) is not None:
@@ -33,6 +35,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
     settings = ServiceSettings.build(**values)
     with exclusive_data_dir(data_dir):
         pass  # refused here in one line, rather than by uvicorn's startup with a traceback
+    placed = f"{settings.max_jobs} job(s) at once"
+    if settings.ray_address is not None:
+        placed = join_cluster(settings.ray_address, settings.runs_root)
     where = (
         "$SHEPHERD_TOKEN" if os.environ.get("SHEPHERD_TOKEN") else token_file or data_dir / "token"
     )
@@ -43,13 +48,25 @@ def cmd_serve(args: argparse.Namespace) -> int:
     )
     print(
         f"shepherd service on http://{settings.host}:{settings.port}: data in {data_dir}, "
-        f"token in {where}, {settings.max_jobs} job(s) at once, {settings.workers} local "
+        f"token in {where}, {placed}, {settings.workers} local "
         f"worker(s) per job by default, {remote}",
         flush=True,
     )
     print(f"dashboard: {login_url(settings)}", flush=True)
     serve(settings)
     return 0
+
+
+def join_cluster(address: str, storage: Path) -> str:
+    """Join the Ray cluster and check that every node writes the storage path (each in
+    one line if not); how the first line says where jobs run."""
+    from service.placement.ray_cluster import check_storage, connect, nodes
+
+    connect(address)
+    check_storage(storage)
+    live = nodes()
+    cpus = sum(n["Resources"].get("CPU", 0) for n in live)
+    return f"jobs placed by the Ray cluster at {address} ({len(live)} nodes, {cpus:g} CPUs)"
 
 
 def login_url(settings: Any) -> str:
@@ -118,5 +135,18 @@ def add_commands(sub: Any) -> None:
         metavar="ENDPOINT",
         help="run a Zenoh router here for remote workers, e.g. tcp/0.0.0.0:7447 "
         "(repeatable); they join jobs with workers (shepherd worker-token JOB)",
+    )
+    serve.add_argument(
+        "--ray",
+        metavar="ADDRESS",
+        default=os.environ.get("SHEPHERD_RAY_ADDRESS"),
+        help="run the jobs on this Ray cluster (auto: the one started on this machine; "
+        "default $SHEPHERD_RAY_ADDRESS, else this machine); Ray queues what does not fit",
+    )
+    serve.add_argument(
+        "--storage",
+        metavar="PATH",
+        help="the jobs' run directories and logs (default the data directory); with --ray, "
+        "a filesystem every node shares",
     )
     serve.set_defaults(func=cmd_serve)

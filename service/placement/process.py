@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import subprocess
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import IO, Protocol
 
@@ -118,6 +119,19 @@ class LocalLauncher:
         return start_local(sys.executable, args, stdin, log, env, own_session=own_session)
 
 
+def _interruptible(preexec: Callable[[], None]) -> Callable[[], None]:
+    """``preexec`` and then SIGINT back to its default: a starter that ignores or blocks it
+    (a Ray worker does) would pass that on through exec, and the child could then not be
+    stopped as Ctrl-C stops it, keeping its checkpoint."""
+
+    def run() -> None:
+        preexec()
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+    return run
+
+
 def start_local(
     python: str,
     args: Sequence[str],
@@ -139,7 +153,7 @@ def start_local(
             stderr=subprocess.STDOUT,
             env={**os.environ, **env, "PYTHONUNBUFFERED": "1"},
             start_new_session=own_session,
-            preexec_fn=dying_with(os.getpid()),
+            preexec_fn=_interruptible(dying_with(os.getpid())),
         )
     except OSError:
         out.close()

@@ -17,14 +17,13 @@ from __future__ import annotations
 import signal
 import socket
 import subprocess
-import sys
-import threading
 import uuid
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from agent.config import ConfigError
+from service.placement.ray_actor import describe_node
 
 RAY_MISSING = (
     "--ray needs Ray, which Shepherd installs as an extra: pip install -e '.[cluster]' "
@@ -73,62 +72,6 @@ def nodes() -> list[dict[str, Any]]:
     return [n for n in _ray().nodes() if n.get("Alive")]
 
 
-def describe_node(ip: str, node_id: str) -> str:
-    """A node as a job's record shows it: its address, and its id's first characters
-    (two nodes on one machine share the address)."""
-    return f"{ip} ({node_id[:8]})"
-
-
-class _Child:
-    """The actor's side: one ``shepherd`` process, started and waited on by one thread of
-    the actor's own, so that it dies with that thread (``PR_SET_PDEATHSIG``)."""
-
-    def __init__(self) -> None:
-        self._proc: Any = None
-        self._error: BaseException | None = None
-        self._started = threading.Event()
-        self._thread: threading.Thread | None = None
-
-    def start(
-        self, args: Sequence[str], stdin: bytes, log: str, env: Mapping[str, str], own: bool
-    ) -> dict[str, Any]:
-        import ray
-
-        from service.placement.process import start_local
-
-        def run() -> None:
-            try:
-                self._proc = start_local(
-                    sys.executable, args, stdin, Path(log), env, own_session=own
-                )
-            except BaseException as exc:
-                self._error = exc
-            finally:
-                self._started.set()
-            if self._proc is not None:
-                self._proc.wait()
-
-        self._thread = threading.Thread(target=run, name="shepherd-child", daemon=True)
-        self._thread.start()
-        self._started.wait()
-        if self._error is not None:
-            raise self._error
-        context = ray.get_runtime_context()
-        node = describe_node(ray.util.get_node_ip_address(), context.get_node_id())
-        return {"node": node, "pid": self._proc.pid}
-
-    def wait(self) -> int:
-        # Called at once after ``start``, and served beside it: wait for the child first.
-        self._started.wait()
-        assert self._thread is not None
-        self._thread.join()
-        return 127 if self._proc is None else self._proc.poll()
-
-    def signal(self, sig: int) -> None:
-        if self._proc is not None:
-            self._proc.send_signal(sig)
-
-
 _actor_class: Any = None
 
 
@@ -136,7 +79,9 @@ def _actor() -> Any:
     global _actor_class
     if _actor_class is None:
         # Threads: ``wait`` blocks while ``signal`` must still be served.
-        _actor_class = _ray().remote(max_concurrency=4, max_restarts=0)(_Child)
+        from service.placement.ray_actor import ShepherdChild
+
+        _actor_class = _ray().remote(max_concurrency=4, max_restarts=0)(ShepherdChild)
     return _actor_class
 
 

@@ -77,6 +77,8 @@ async def _store_and_runner(app: FastAPI, settings: ServiceSettings) -> AsyncIte
             stop_grace_seconds=settings.stop_grace_seconds,
             worker_listen=settings.worker_listen,
             max_workers_total=settings.max_workers_total,
+            storage=settings.storage,
+            ray_address=settings.ray_address,
         ),
     )
     try:
@@ -86,7 +88,7 @@ async def _store_and_runner(app: FastAPI, settings: ServiceSettings) -> AsyncIte
         raise
     reader = MetricsReader()
     app.state.store, app.state.runner, app.state.reader = store, runner, reader
-    app.state.views = JobViews(settings.data_dir, runner, reader)
+    app.state.views = JobViews(settings.runs_root, runner, reader)
     app.state.feed = JobFeed(app.state.views)
     try:
         yield

@@ -67,6 +67,9 @@ class JobPublic(BaseModel):
     spec: TrainConfig
     workers: int
     """Its local simulator worker processes (0: it collects in its own process)."""
+    node: str | None = None
+    """The Ray node its process runs on or last ran on (``ip (node id)``); None on the
+    service's own machine, or while the cluster has not placed it yet."""
     attempts: int
     """How many times a process was started for it (a resume after a restart adds one)."""
     created_at: float
@@ -102,7 +105,10 @@ class Worker(BaseModel):
     """A running job's ``shepherd train`` process, or one of its simulator workers."""
     job_id: str
     pid: int | None
-    """The process id on this machine; None for a remote simulator worker."""
+    """The process id on its machine; None for a remote simulator worker, or a job
+    process that waits for a cluster's node."""
+    node: str | None = None
+    """A job process's Ray node (``ip (node id)``); None on the service's machine."""
     started_at: float | None = None
     """When the service started the job process (simulator workers: None)."""
     worker_id: str | None = None

@@ -30,7 +30,7 @@ def metrics_rows(request: Request, job_id: str) -> list[dict[str, Any]]:
     """The job's metrics rows so far, through the app's reader (it parses a file once per
     change)."""
     reader: MetricsReader = request.app.state.reader
-    return reader.rows(run_dir_of(request.app.state.settings.data_dir, job_id) / "metrics.jsonl")
+    return reader.rows(run_dir_of(request.app.state.settings.runs_root, job_id) / "metrics.jsonl")
 
 
 def _file_key(path: Path) -> tuple[int, int] | None:
@@ -45,8 +45,8 @@ class JobViews:
     """Each job as the API shows it (``JobPublic``, as JSON), made again only when it
     changes; its validated spec, which never changes, kept apart."""
 
-    def __init__(self, data_dir: Path, runner: JobRunner, reader: MetricsReader) -> None:
-        self.data_dir, self.runner, self.reader = data_dir, runner, reader
+    def __init__(self, runs_root: Path, runner: JobRunner, reader: MetricsReader) -> None:
+        self.runs_root, self.runner, self.reader = runs_root, runner, reader
         self._views: OrderedDict[str, tuple[tuple[Any, ...], JobPublic, bytes]] = OrderedDict()
         self._specs: OrderedDict[tuple[str, float], TrainConfig] = OrderedDict()
         self._paths: dict[str, tuple[Path, Path, Path, Path]] = {}
@@ -58,8 +58,8 @@ class JobViews:
         checkpoint."""
         files = self._paths.get(job_id)
         if files is None:
-            run_dir = run_dir_of(self.data_dir, job_id)
-            phase = progress_file_of(self.data_dir, job_id)
+            run_dir = run_dir_of(self.runs_root, job_id)
+            phase = progress_file_of(self.runs_root, job_id)
             files = self._paths[job_id] = (
                 run_dir / "metrics.jsonl",
                 status_path(run_dir),
@@ -83,6 +83,7 @@ class JobViews:
             job.started_at,
             job.finished_at,
             job.workers,
+            job.node,
             _file_key(metrics),
             workers,
             _file_key(phase),
@@ -116,6 +117,7 @@ class JobViews:
             reason=job.reason,
             spec=self._spec(job),
             workers=job.workers,
+            node=job.node,
             attempts=job.attempts,
             created_at=job.created_at,
             started_at=job.started_at,

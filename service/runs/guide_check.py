@@ -26,8 +26,8 @@ from agent.progress import JUDGING_GUIDE, ProgressFn, no_progress
 from controllers.guides import Guide, GuideError, source_fingerprint
 from controllers.registry import unsafe_predicates
 from controllers.tasks import GymTask
-from service.runs.guide_eval import GuideReport, evaluate_guide
 from service.runs.cache import cache_root
+from service.runs.guide_eval import GuideReport, evaluate_guide
 from service.runs.run_guides import RunGuides
 from supervisor.estimators.store import Folder
 

@@ -5,6 +5,7 @@ import pytest
 
 from agent.run_dir import FAILURE_FILE, RunFailure
 from clients.cli import main
+from service.placement.process import LocalLauncher
 from service.runner import JobProcesses, JobRunner, RunnerSettings, job_failure_reason, log_of
 from service.store import JobStore
 from tests.clients.test_cli import TINY
@@ -102,7 +103,7 @@ def test_job_processes_that_fail_give_the_runner_their_records(tmp_path, monkeyp
         assert (job.status, job.reason) == ("failed", record.describe())
         assert f"shepherd: error: {record.reason}" in log_of(data, job.id).read_text()
     # Queued again, the diverged run resumes, and how its last attempt ended is gone.
-    processes = JobProcesses(runner.settings, None)
+    processes = JobProcesses(runner.settings, None, LocalLauncher())
     cmd, _ = processes.command(ended[1])
     assert "--resume" in cmd and not (data / "runs" / nan.id / FAILURE_FILE).exists()
     store.close()

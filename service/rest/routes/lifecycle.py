@@ -52,6 +52,6 @@ def delete_job(job_id: JobId, store: StoreDep, settings: SettingsDep) -> Respons
     job = job_or_404(store, job_id)
     if not job.terminal or not store.delete(job_id):
         raise Problem(409, f"job_id: job '{job_id}' is {job.status}; stop it first")
-    shutil.rmtree(run_dir_of(settings.data_dir, job_id), ignore_errors=True)
-    log_of(settings.data_dir, job_id).unlink(missing_ok=True)
+    shutil.rmtree(run_dir_of(settings.runs_root, job_id), ignore_errors=True)
+    log_of(settings.runs_root, job_id).unlink(missing_ok=True)
     return Response(status_code=204)

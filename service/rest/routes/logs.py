@@ -31,7 +31,7 @@ def job_log(
     """The last ``tail_bytes`` of the job process's output, from a whole line; empty
     before its first start."""
     job_or_404(store, job_id)
-    return PlainTextResponse(tail(log_of(settings.data_dir, job_id), tail_bytes))
+    return PlainTextResponse(tail(log_of(settings.runs_root, job_id), tail_bytes))
 
 
 def tail(path: Path, size: int) -> str:

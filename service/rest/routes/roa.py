@@ -100,7 +100,7 @@ async def job_roa_slice(job_id: JobId, request: Request, store: StoreDep) -> Res
             f"job_id: job '{job_id}' has no RoA slice: it is not a supervised run with the "
             "'model' estimator (a task with a model)",
         )
-    run_dir = run_dir_of(request.app.state.settings.data_dir, job_id)
+    run_dir = run_dir_of(request.app.state.settings.runs_root, job_id)
     try:
         version = (run_dir / "checkpoint.pt").stat().st_mtime_ns
     except FileNotFoundError:

@@ -72,7 +72,7 @@ async def job_video(
     animated GIF (the guide's steps framed in orange). The first request after each
     checkpoint renders it (seconds); 409 before the first checkpoint."""
     job_or_404(store, job_id)
-    run_dir = run_dir_of(settings.data_dir, job_id)
+    run_dir = run_dir_of(settings.runs_root, job_id)
     checkpoint, video = run_dir / "checkpoint.pt", run_dir / VIDEO_FILE
     if not checkpoint.exists():
         raise Problem(409, f"job_id: job '{job_id}' has no checkpoint yet")

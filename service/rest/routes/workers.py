@@ -40,7 +40,7 @@ def worker_token(job_id: JobId, store: StoreDep, settings: SettingsDep) -> Worke
             f"job_id: job '{job_id}' collects in its own process (workers 0); "
             "submit it with workers to take remote ones",
         )
-    path = run_dir_of(settings.data_dir, job_id) / "workers" / "job.token"
+    path = run_dir_of(settings.runs_root, job_id) / "workers" / "job.token"
     try:
         token = JobToken.read(path)
     except ValueError:

@@ -52,7 +52,9 @@ function showJob(current) {
     ` · test success ${shepherd.number(p.success_rate)}` +
     (p.success_rate_unsupervised == null ? "" :
       ` (policy alone ${shepherd.number(p.success_rate_unsupervised)})`) +
-    ` · live workers ${p.live_workers}`;
+    ` · live workers ${p.live_workers}` +
+    // On a Ray cluster: where it runs, or that it waits for a node's CPUs.
+    (job.node ? ` · node ${job.node}` : "");
   document.getElementById("stop").disabled = !["queued", "running"].includes(job.status);
   document.getElementById("resume").disabled = !["stopped", "failed"].includes(job.status);
 }

@@ -97,6 +97,26 @@ class LoopbackCluster:
         for n in self.cpus[1:]:
             self._checked([RAY, "start", "--address", self.address, "--num-cpus", str(n), *common])
 
+    def raylets(self) -> set[int]:
+        """The pids of the namespace's raylets (one per node)."""
+        assert self.holder is not None
+        ns = os.readlink(f"/proc/{self.holder.pid}/ns/net")
+        found = set()
+        for pid in self._in_namespace(ns):
+            with contextlib.suppress(OSError):
+                if Path(f"/proc/{pid}/comm").read_text().strip() == "raylet":
+                    found.add(pid)
+        return found
+
+    def add_node(self, cpus: int) -> int:
+        """One more node with ``cpus`` CPUs; its raylet's pid (SIGKILL it to lose the node)."""
+        before = self.raylets()
+        common = ["--node-ip-address", "127.0.0.1", "--disable-usage-stats"]
+        common += ["--object-store-memory", str(100 * 2**20)]
+        self._checked([RAY, "start", "--address", self.address, "--num-cpus", str(cpus), *common])
+        (new,) = self.raylets() - before
+        return new
+
     def _checked(self, argv: Sequence[str]) -> None:
         done = self.run(argv, timeout=180)
         if done.returncode != 0:

@@ -1,12 +1,16 @@
 """``shepherd experiment --ray``: a grid's cells placed by a real two-node Ray cluster on
 loopback, in a network namespace of the test's own."""
 
+import os
 import re
+import signal
+import subprocess
 import sys
 
 import pytest
 
 from agent.run_dir import RunDirectory
+from tests.service.live import wait_for
 from tests.service.placement.loopback_cluster import loopback_cluster, why_not
 
 pytestmark = pytest.mark.skipif(why_not() is not None, reason=str(why_not()))
@@ -72,3 +76,29 @@ def test_without_a_cluster_it_says_so_in_one_line(tmp_path):
     error = done.stderr.strip().splitlines()
     assert error[-1].startswith("shepherd: error: cannot join the Ray cluster at '127.0.0.1:6390'")
     assert "Traceback" not in done.stderr
+
+
+def test_a_cell_whose_node_is_lost_resumes_on_another(tmp_path, monkeypatch):
+    """The node's raylet SIGKILLed mid-run: the cell goes back to Ray and resumes from its
+    checkpoint on a node that joins later, each metrics row once."""
+    monkeypatch.setenv("SHEPHERD_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "grid"
+    run_dir = out / "runs/FetchReach-v4/none/seed0"
+    # The head has no CPUs, so the cell can only run on the nodes added below.
+    with loopback_cluster(cpus=(0,)) as cluster:
+        doomed = cluster.add_node(1)
+        argv = grid_argv(out, cluster.address, seeds="0")
+        argv[argv.index("200")] = "1500"  # --steps: long enough to be cut off
+        log = open(tmp_path / "grid.log", "wb")  # noqa: SIM115
+        grid = cluster.popen(argv, stdout=log, stderr=subprocess.STDOUT)
+        wait_for("a checkpoint", lambda: (run_dir / "checkpoint.pt").exists(), 300)
+        os.kill(doomed, signal.SIGKILL)
+        cluster.add_node(1)
+        assert grid.wait(timeout=600) == 0, (tmp_path / "grid.log").read_text()[-3000:]
+        log.close()
+    printed = (tmp_path / "grid.log").read_text()
+    assert "lost with its node" in printed and "resuming FetchReach-v4 none seed 0" in printed
+    nodes = re.findall(r"seed 0 runs on node (\S+ \(\w+\))", printed)
+    assert len(nodes) == 2 and nodes[0] != nodes[1]  # resumed elsewhere
+    steps = [(r["kind"], r["env_steps"]) for r in RunDirectory(run_dir).read_metrics()]
+    assert len(steps) == len(set(steps)) and ("eval", 1500) in steps
