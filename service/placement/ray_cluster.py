@@ -134,8 +134,11 @@ class RayProcess:
         except ray.exceptions.RayActorError as exc:
             if self._killed:
                 return -signal.SIGKILL
-            where = self.node or "its node"
-            self._lost = f"lost with its node {where} ({type(exc).__name__})"
+            self._lost = (
+                f"lost with its node {self.node} ({type(exc).__name__})"
+                if self.node is not None
+                else f"lost before it started, its node gone ({type(exc).__name__})"
+            )
             return -signal.SIGKILL
 
     _killed = False

@@ -1,11 +1,16 @@
 """Run inside a loopback cluster's namespace (``python -m tests.service.placement.
-cluster_service_driver DATA ADDRESS``): ``shepherd serve --ray``, jobs submitted, one of
-them stopped and resumed, all waited for; prints what happened as one JSON line for the
-test to check. It decides nothing: the test asserts."""
+cluster_service_driver MODE DATA ADDRESS``): ``shepherd serve --ray``, then, by MODE,
+``spread`` (jobs submitted, one of them stopped and resumed, all waited for) or
+``node-loss`` (a job's node lost mid-run by SIGKILL of its raylet, and a new node added);
+prints what happened as one JSON line for the test to check. It asserts nothing of what
+it reports: the test does."""
 
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
 import sys
 from pathlib import Path
 
@@ -13,7 +18,7 @@ from agent.run_dir import RunDirectory
 from tests.service.live import ServiceProcess, tiny_spec, wait_for
 
 
-def main(data: Path, address: str) -> None:
+def spread(data: Path, address: str) -> None:
     service = ServiceProcess(data, "--ray", address).start()
     facts: dict[str, object] = {}
     try:
@@ -61,5 +66,61 @@ def main(data: Path, address: str) -> None:
     print(json.dumps(facts))
 
 
+def raylet_of(node: str) -> int:
+    """The pid of the raylet of ``node`` (a job's ``node``: ``ip (node id's start)``)."""
+    short = node.split("(")[1].rstrip(")")
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            argv = Path(f"/proc/{entry}/cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if Path(argv[0].decode(errors="replace")).name == "raylet" and any(
+            a.startswith(f"--node_id={short}".encode()) for a in argv
+        ):
+            return int(entry)
+    raise LookupError(f"no raylet of node {node}")
+
+
+def node_loss(data: Path, address: str) -> None:
+    service = ServiceProcess(data, "--ray", address).start()
+    facts: dict[str, object] = {}
+    try:
+        with service.client() as http:
+            spec = tiny_spec(seed=5, steps=1500, **{"schedule.checkpoint_every": 100})
+            job = http.post("/jobs", json=spec).json()["id"]
+            run = RunDirectory(data / "runs" / job)
+
+            def placed_and_checkpointed() -> str | None:
+                node = http.get(f"/jobs/{job}").json()["node"]
+                return node if node is not None and run.checkpoint_path.exists() else None
+
+            first = wait_for("a checkpoint on a node", placed_and_checkpointed, 300)
+            os.kill(raylet_of(first), signal.SIGKILL)
+            ray = str(Path(sys.executable).with_name("ray"))
+            subprocess.run(
+                [
+                    *[ray, "start", "--address", address, "--num-cpus", "1"],
+                    *["--node-ip-address", "127.0.0.1", "--disable-usage-stats"],
+                    *["--object-store-memory", str(100 * 2**20)],
+                ],
+                check=True,
+                capture_output=True,
+            )
+
+            def ended() -> dict[str, object] | None:
+                shown = http.get(f"/jobs/{job}").json()
+                return shown if shown["status"] in ("succeeded", "failed") else None
+
+            last = wait_for("the job to end", ended, 500, every_s=1.0)
+            facts["first_node"] = first
+            facts["job"] = {k: last[k] for k in ("status", "reason", "node", "attempts")}
+            facts["rows"] = [[r["kind"], r["env_steps"]] for r in run.read_metrics()]
+    finally:
+        service.stop()
+    print(json.dumps(facts))
+
+
 if __name__ == "__main__":
-    main(Path(sys.argv[1]), sys.argv[2])
+    {"spread": spread, "node-loss": node_loss}[sys.argv[1]](Path(sys.argv[2]), sys.argv[3])

@@ -11,18 +11,25 @@ from tests.service.placement.loopback_cluster import loopback_cluster, why_not
 
 pytestmark = pytest.mark.skipif(why_not() is not None, reason=str(why_not()))
 
+DRIVER = [sys.executable, "-m", "tests.service.placement.cluster_service_driver"]
 
-def test_jobs_land_on_both_nodes_and_stop_and_resume_there(tmp_path, monkeypatch):
+
+def private(tmp_path, monkeypatch):
+    """Job processes import this checkout, and keep their caches to the test."""
     for name, value in child_env().items():
         monkeypatch.setenv(name, value)
     monkeypatch.setenv("SHEPHERD_CACHE", str(tmp_path / "cache"))
     data = tmp_path / "data"
     data.mkdir()
+    return data
+
+
+def test_jobs_land_on_both_nodes_and_stop_and_resume_there(tmp_path, monkeypatch):
+    data = private(tmp_path, monkeypatch)
     with loopback_cluster(cpus=(1, 1)) as cluster:
         nodes = cluster.nodes()
         assert {n["ip"] for n in nodes} == {"127.0.0.1"} and len(nodes) == 2
-        driver = [sys.executable, "-m", "tests.service.placement.cluster_service_driver"]
-        done = cluster.run([*driver, str(data), cluster.address], timeout=900)
+        done = cluster.run([*DRIVER, "spread", str(data), cluster.address], timeout=900)
     assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-4000:]
     facts = json.loads(done.stdout.strip().splitlines()[-1])
     ids = {n["id"][:8] for n in nodes}
@@ -41,3 +48,22 @@ def test_jobs_land_on_both_nodes_and_stop_and_resume_there(tmp_path, monkeypatch
         assert len(rows) == len(set(rows)), job  # every row once, across the resume
         assert ("eval", 200 if job is not long else 2000) in rows
     assert facts["health"]["jobs"]["succeeded"] == 4
+
+
+def test_a_job_whose_node_is_lost_resumes_on_another(tmp_path, monkeypatch):
+    """The node's raylet SIGKILLed mid-job: the service queues the job again, Ray places it
+    on a node that joins later, and it resumes from its checkpoint, each row once."""
+    data = private(tmp_path, monkeypatch)
+    with loopback_cluster(cpus=(0,)) as cluster:  # the head has no CPUs to run it on
+        cluster.add_node(1)
+        done = cluster.run([*DRIVER, "node-loss", str(data), cluster.address], timeout=900)
+    assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-4000:]
+    facts = json.loads(done.stdout.strip().splitlines()[-1])
+    job = facts["job"]
+    assert job["status"] == "succeeded", job
+    # Two at least: Ray may place the next attempt on the lost node before it has noticed
+    # the loss, and that attempt is lost too.
+    assert job["attempts"] >= 2 and job["reason"] is None
+    assert job["node"] != facts["first_node"]  # resumed on the node that joined
+    rows = [tuple(r) for r in facts["rows"]]
+    assert len(rows) == len(set(rows)) and ("eval", 1500) in rows
