@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from agent.run_dir import FAILURE_FILE, RunFailure
+from agent.run_dir import FAILURE_FILE, RunDirectory, RunDirError, RunFailure
 from service.placement.process import ChildProcess, Launcher, LocalLauncher
 from service.progress import PhaseRecord, read_phase
 from service.store import Job, JobStore
@@ -95,6 +95,28 @@ def ensure_no_writer(pid: int | None, run_dir: Path, timeout_s: float = 30.0) ->
         if time.monotonic() > deadline:
             raise RuntimeError(f"process {pid} still writes {run_dir} after SIGKILL")
         time.sleep(0.05)
+
+
+def wait_unheld(run_dir: Path, timeout_s: float = 60.0) -> None:
+    """Wait until no process holds ``run_dir`` for training (``RunDirectory.hold``), as an
+    earlier life's process on a cluster node lets go when Ray ends the actor whose owner,
+    the service, died."""
+    if not run_dir.is_dir():
+        return
+    run = RunDirectory(run_dir)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            run.hold()
+        except RunDirError:
+            if time.monotonic() > deadline:
+                raise RuntimeError(
+                    f"{run_dir} is still trained by an earlier process after {timeout_s:.0f} s"
+                ) from None
+            time.sleep(0.2)
+        else:
+            run.release()
+            return
 
 
 @dataclass
@@ -253,8 +275,11 @@ class JobRunner:
     def recover(self) -> None:
         """After a restart (or a kill): what the last life left running resumes."""
         for job in self.store.with_status("running", "stopping"):
-            if job.node is None:  # a process on this machine; a cluster's died with its owner
-                ensure_no_writer(job.pid, run_dir_of(self.settings.runs_root, job.id))
+            run_dir = run_dir_of(self.settings.runs_root, job.id)
+            if job.node is None:  # a process on this machine
+                ensure_no_writer(job.pid, run_dir)
+            else:  # on a node: it dies with the actor the last life owned, soon after it
+                wait_unheld(run_dir)
             if job.status == "stopping":
                 self.store.transition(job.id, ("stopping",), "stopped", pid=None)
             else:

@@ -1,7 +1,8 @@
 """Run inside a loopback cluster's namespace (``python -m tests.service.placement.
 cluster_service_driver MODE DATA ADDRESS``): ``shepherd serve --ray``, then, by MODE,
 ``spread`` (jobs submitted, one of them stopped and resumed, all waited for) or
-``node-loss`` (a job's node lost mid-run by SIGKILL of its raylet, and a new node added);
+``node-loss`` (a job's node lost mid-run by SIGKILL of its raylet, and a new node added)
+or ``restart`` (the service SIGKILLed mid-job and started again);
 prints what happened as one JSON line for the test to check. It asserts nothing of what
 it reports: the test does."""
 
@@ -122,5 +123,39 @@ def node_loss(data: Path, address: str) -> None:
     print(json.dumps(facts))
 
 
+def restart(data: Path, address: str) -> None:
+    """The service SIGKILLed mid-job and started again on the same data directory."""
+    service = ServiceProcess(data, "--ray", address).start()
+    facts: dict[str, object] = {}
+    try:
+        with service.client() as http:
+            spec = tiny_spec(seed=6, steps=1500, **{"schedule.checkpoint_every": 100})
+            job = http.post("/jobs", json=spec).json()["id"]
+            run = RunDirectory(data / "runs" / job)
+
+            def checkpointed() -> bool:
+                shown = http.get(f"/jobs/{job}").json()
+                return shown["node"] is not None and run.checkpoint_path.exists()
+
+            wait_for("a checkpoint on a node", checkpointed, 300)
+            facts["before"] = http.get(f"/jobs/{job}").json()["progress"]["env_steps"]
+        service.kill()
+        service = ServiceProcess(data, "--ray", address).start()
+        with service.client() as http:
+
+            def ended() -> dict[str, object] | None:
+                shown = http.get(f"/jobs/{job}").json()
+                return shown if shown["status"] in ("succeeded", "failed") else None
+
+            last = wait_for("the job to end", ended, 500, every_s=1.0)
+            facts["job"] = {k: last[k] for k in ("status", "reason", "node", "attempts")}
+            facts["rows"] = [[r["kind"], r["env_steps"]] for r in run.read_metrics()]
+    finally:
+        service.stop()
+    print(json.dumps(facts))
+
+
 if __name__ == "__main__":
-    {"spread": spread, "node-loss": node_loss}[sys.argv[1]](Path(sys.argv[2]), sys.argv[3])
+    {"spread": spread, "node-loss": node_loss, "restart": restart}[sys.argv[1]](
+        Path(sys.argv[2]), sys.argv[3]
+    )

@@ -78,6 +78,7 @@ def test_without_a_cluster_it_says_so_in_one_line(tmp_path):
     assert "Traceback" not in done.stderr
 
 
+@pytest.mark.slow  # over a minute; run with -m slow
 def test_a_cell_whose_node_is_lost_resumes_on_another(tmp_path, monkeypatch):
     """The node's raylet SIGKILLed mid-run: the cell goes back to Ray and resumes from its
     checkpoint on a node that joins later, each metrics row once."""

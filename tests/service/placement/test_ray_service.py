@@ -50,6 +50,7 @@ def test_jobs_land_on_both_nodes_and_stop_and_resume_there(tmp_path, monkeypatch
     assert facts["health"]["jobs"]["succeeded"] == 4
 
 
+@pytest.mark.slow  # a minute and a half each; run with -m slow
 def test_a_job_whose_node_is_lost_resumes_on_another(tmp_path, monkeypatch):
     """The node's raylet SIGKILLed mid-job: the service queues the job again, Ray places it
     on a node that joins later, and it resumes from its checkpoint, each row once."""
@@ -67,3 +68,21 @@ def test_a_job_whose_node_is_lost_resumes_on_another(tmp_path, monkeypatch):
     assert job["node"] != facts["first_node"]  # resumed on the node that joined
     rows = [tuple(r) for r in facts["rows"]]
     assert len(rows) == len(set(rows)) and ("eval", 1500) in rows
+
+
+@pytest.mark.slow  # a minute and a half each; run with -m slow
+def test_a_service_killed_mid_job_resumes_it_once_after_a_restart(tmp_path, monkeypatch):
+    """``shepherd serve --ray`` SIGKILLed: the job's actor dies with the service that owned
+    it, the restarted service waits for the run to be let go, and the job resumes from its
+    checkpoint: one trainer at a time, each row once."""
+    data = private(tmp_path, monkeypatch)
+    with loopback_cluster(cpus=(1, 1)) as cluster:
+        done = cluster.run([*DRIVER, "restart", str(data), cluster.address], timeout=900)
+    assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-4000:]
+    facts = json.loads(done.stdout.strip().splitlines()[-1])
+    job = facts["job"]
+    assert job["status"] == "succeeded" and job["reason"] is None, job
+    assert job["attempts"] == 2
+    rows = [tuple(r) for r in facts["rows"]]
+    assert len(rows) == len(set(rows)) and ("eval", 1500) in rows
+    assert 0 < facts["before"] < 1500
