@@ -130,6 +130,10 @@ class _Child:
     """Whether the store has its pid and node (a cluster's child has them once placed)."""
 
 
+HEAD_CHECK_S = 5.0
+"""How often the runner asks whether a cluster's head still answers (a TCP connect)."""
+
+
 @dataclass
 class RunnerSettings:
     data_dir: Path
@@ -239,6 +243,10 @@ class JobRunner:
             if settings.worker_listen
             else None
         )
+        self._head_checked = -HEAD_CHECK_S
+        self.cluster_lost: str | None = None
+        """Why the cluster's head is gone, once it stopped answering; None while it answers
+        (and always, on one machine)."""
         # On a cluster, joining it (ConfigError if it cannot) comes with the runner.
         self.processes = JobProcesses(settings, self.router, self._launcher())
 
@@ -346,10 +354,36 @@ class JobRunner:
         self._stop_requested()
         if self.router is not None:
             self.router.check()
+        if not self._cluster_answers():
+            return  # nothing can start, and what runs cannot be told from what was lost
         for job in self.store.with_status("queued"):
             if not self._fits(job):
                 break  # queued jobs start in order: a later one does not overtake
             self._launch(job)
+
+    def _cluster_answers(self) -> bool:
+        """On a cluster, whether its head answers; once it does not, every running job says
+        so in its reason, and the service's health (``cluster_lost``) too. A driver cannot
+        join a head that comes back (it is a new cluster), so that lasts until a restart."""
+        now = time.monotonic()
+        if self.cluster_lost is None and now - self._head_checked >= HEAD_CHECK_S:
+            self._head_checked = now
+            answers = self.processes.launcher.head_answers()
+        else:
+            answers = True
+        if self.cluster_lost is None and not answers:
+            self.cluster_lost = (
+                f"the Ray head at {self.settings.ray_address} stopped answering at "
+                f"{time.strftime('%H:%M:%S')}; restart shepherd serve once it is back, and "
+                "the jobs resume from their checkpoints"
+            )
+            logger.error("%s", self.cluster_lost)
+        if self.cluster_lost is None:
+            return True
+        for job in self.store.with_status("running"):
+            if job.reason != self.cluster_lost:
+                self.store.transition(job.id, ("running",), "running", reason=self.cluster_lost)
+        return False
 
     def _fits(self, job: Job) -> bool:
         """Whether the job may start now: on a cluster always (Ray queues what does not
@@ -388,6 +422,7 @@ class JobRunner:
             started_at=time.time(),
             attempts=job.attempts + 1,
             node=None,
+            reason=None,  # why it waited (a lost cluster) is not this attempt's
         ):
             return
         try:

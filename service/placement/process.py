@@ -54,6 +54,9 @@ class ChildProcess(Protocol):
 
 
 class Launcher(Protocol):
+    def head_answers(self) -> bool:
+        """Whether what places the children is there (a cluster's head); always, here."""
+
     def start(
         self,
         args: Sequence[str],
@@ -105,6 +108,10 @@ class LocalProcess:
 class LocalLauncher:
     """Children on this machine, dying with it (``PR_SET_PDEATHSIG``): a starter killed
     outright leaves nothing training. ``cpus`` is not enforced: the starter counts them."""
+
+    def head_answers(self) -> bool:
+        """There is no cluster head to lose."""
+        return True
 
     def start(
         self,

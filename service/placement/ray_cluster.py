@@ -14,6 +14,7 @@ a cluster is asked for.
 
 from __future__ import annotations
 
+import os
 import signal
 import socket
 import subprocess
@@ -46,6 +47,9 @@ def connect(address: str) -> None:
     if ray.is_initialized():
         return
     _reachable(address)
+    # Ray's driver ends its process after 60 s without the head (the GCS); a service must
+    # outlive it, to say so (``RayLauncher.head_answers``) rather than vanish.
+    os.environ.setdefault("RAY_gcs_rpc_server_reconnect_timeout_s", str(10**7))
     try:
         ray.init(address=address, logging_level="ERROR", log_to_driver=False)
     except Exception as exc:  # ConnectionError, ValueError, RuntimeError: all say "none there"
@@ -175,6 +179,16 @@ class RayLauncher:
     def __init__(self, address: str) -> None:
         connect(address)
         self.address = address
+        host, _, port = _ray().get_runtime_context().gcs_address.rpartition(":")
+        self._head = (host, int(port))
+
+    def head_answers(self) -> bool:
+        """Whether the cluster's head (its GCS) takes a connection now."""
+        try:
+            socket.create_connection(self._head, timeout=2).close()
+        except OSError:
+            return False
+        return True
 
     def start(
         self,

@@ -139,6 +139,11 @@ class WorkerToken(BaseModel):
 
 
 class Health(BaseModel):
-    status: Literal["ok"]
+    status: Literal["ok", "cluster-lost"]
+    """``cluster-lost``: the Ray cluster's head stopped answering (``--ray``)."""
     jobs: dict[str, int]
     max_jobs: int
+    cluster: str | None = None
+    """The Ray cluster's address (``--ray``); None on one machine."""
+    cluster_lost: str | None = None
+    """Why the cluster is gone, once its head stopped answering."""

@@ -2,7 +2,8 @@
 cluster_service_driver MODE DATA ADDRESS``): ``shepherd serve --ray``, then, by MODE,
 ``spread`` (jobs submitted, one of them stopped and resumed, all waited for) or
 ``node-loss`` (a job's node lost mid-run by SIGKILL of its raylet, and a new node added)
-or ``restart`` (the service SIGKILLed mid-job and started again);
+, ``restart`` (the service SIGKILLed mid-job and started again) or ``head-lost`` (the
+head's GCS SIGKILLed mid-job);
 prints what happened as one JSON line for the test to check. It asserts nothing of what
 it reports: the test does."""
 
@@ -13,6 +14,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from agent.run_dir import RunDirectory
@@ -155,7 +157,42 @@ def restart(data: Path, address: str) -> None:
     print(json.dumps(facts))
 
 
+def head_lost(data: Path, address: str) -> None:
+    """The head's GCS SIGKILLed mid-job; the service asked past Ray's 60 s."""
+    service = ServiceProcess(data, "--ray", address).start()
+    facts: dict[str, object] = {}
+    try:
+        with service.client() as http:
+            spec = tiny_spec(seed=7, steps=3000, **{"schedule.checkpoint_every": 100})
+            job = http.post("/jobs", json=spec).json()["id"]
+            run = RunDirectory(data / "runs" / job)
+
+            def checkpointed() -> bool:
+                shown = http.get(f"/jobs/{job}").json()
+                return shown["node"] is not None and run.checkpoint_path.exists()
+
+            wait_for("a checkpoint on a node", checkpointed, 300)
+            facts["before"] = http.get("/healthz").json()
+            for entry in os.listdir("/proc"):
+                try:
+                    name = Path(f"/proc/{entry}/comm").read_text().strip()
+                except OSError:
+                    continue
+                if name == "gcs_server":
+                    os.kill(int(entry), signal.SIGKILL)
+            facts["after"] = wait_for(
+                "the health to say so",
+                lambda: (h := http.get("/healthz").json())["status"] != "ok" and h,
+                60,
+            )
+            facts["job_reason"] = http.get(f"/jobs/{job}").json()["reason"]
+            time.sleep(75)  # past the 60 s after which Ray's driver would end the process
+            facts["still"] = http.get("/healthz").json()["status"]
+    finally:
+        service.stop()
+    print(json.dumps(facts))
+
+
 if __name__ == "__main__":
-    {"spread": spread, "node-loss": node_loss, "restart": restart}[sys.argv[1]](
-        Path(sys.argv[2]), sys.argv[3]
-    )
+    modes = {"spread": spread, "node-loss": node_loss, "restart": restart, "head-lost": head_lost}
+    modes[sys.argv[1]](Path(sys.argv[2]), sys.argv[3])

@@ -86,3 +86,21 @@ def test_a_service_killed_mid_job_resumes_it_once_after_a_restart(tmp_path, monk
     rows = [tuple(r) for r in facts["rows"]]
     assert len(rows) == len(set(rows)) and ("eval", 1500) in rows
     assert 0 < facts["before"] < 1500
+
+
+@pytest.mark.slow  # two minutes and a half; run with -m slow
+def test_the_head_going_away_is_reported_and_the_service_stays(tmp_path, monkeypatch):
+    """The head's GCS SIGKILLed mid-job: /healthz and the job's reason say so within
+    seconds, and the service still answers after the 60 s past which Ray's driver would
+    have ended its process."""
+    data = private(tmp_path, monkeypatch)
+    with loopback_cluster(cpus=(1,)) as cluster:
+        done = cluster.run([*DRIVER, "head-lost", str(data), cluster.address], timeout=900)
+    assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-4000:]
+    facts = json.loads(done.stdout.strip().splitlines()[-1])
+    assert facts["before"]["status"] == "ok" and facts["before"]["cluster"] == "127.0.0.1:6390"
+    after = facts["after"]
+    assert after["status"] == "cluster-lost"
+    assert after["cluster_lost"].startswith("the Ray head at 127.0.0.1:6390 stopped answering")
+    assert facts["job_reason"] == after["cluster_lost"]
+    assert facts["still"] == "cluster-lost"
