@@ -40,7 +40,7 @@ def placement(address: str | None, out: Path) -> tuple[Any, str]:
     from service.placement.ray_cluster import RayLauncher, check_storage, nodes
 
     launcher = RayLauncher(address)
-    check_storage(out)
+    check_storage(out, "--out")
     live = nodes()
     cpus = sum(n["Resources"].get("CPU", 0) for n in live)
     return launcher, f", placed by the Ray cluster at {address} ({len(live)} nodes, {cpus:g} CPUs)"

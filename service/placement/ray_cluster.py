@@ -213,13 +213,18 @@ class RayLauncher:
         return RayProcess(actor, started, actor.wait.remote())
 
 
-def check_storage(path: Path) -> None:
+def check_storage(path: Path, option: str = "--storage") -> None:
     """Every live node can write under ``path``, and this machine reads what each wrote:
     the run directories there are shared. ConfigError naming the first node that cannot."""
     ray = _ray()
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
-    path.mkdir(parents=True, exist_ok=True)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(
+            f"{option} '{path}': cannot make it here ({exc.strerror or exc})"
+        ) from None
     token = uuid.uuid4().hex
 
     def probe(folder: str, name: str, text: str) -> str | None:
@@ -241,11 +246,11 @@ def check_storage(path: Path) -> None:
         for where, name, node_id, ref in checks:
             error = ray.get(ref, timeout=120)
             if error is not None:
-                raise ConfigError(f"--storage '{path}': node {where} cannot write it ({error})")
+                raise ConfigError(f"{option} '{path}': node {where} cannot write it ({error})")
             probe_file = path / name
             if not probe_file.exists() or probe_file.read_text() != node_id:
                 raise ConfigError(
-                    f"--storage '{path}': node {where} wrote it, but this machine does not "
+                    f"{option} '{path}': node {where} wrote it, but this machine does not "
                     "see what it wrote; every node needs the same shared filesystem there"
                 )
     finally:

@@ -6,6 +6,7 @@ import re
 import signal
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -61,6 +62,13 @@ def test_a_grid_spreads_over_both_nodes_and_resumes(tmp_path, monkeypatch):
             assert ("eval", 200) in steps
             run = RunDirectory.open(out / "runs/FetchReach-v4/none" / f"seed{seed}")
             assert run.load_config().seed == seed
+
+        # Storage the nodes cannot write is refused before anything starts, in one line.
+        refused = cluster.run(grid_argv(Path("/proc/shepherd-grid"), cluster.address), timeout=300)
+        assert refused.returncode != 0
+        last = refused.stderr.strip().splitlines()[-1]
+        assert last.startswith("shepherd: error: --out '/proc/shepherd-grid': cannot make it")
+        assert "Traceback" not in refused.stderr
 
         # A rerun skips what is complete and trains the cell it did not have.
         again = cluster.run(grid_argv(out, cluster.address, seeds="0,1,2,3,4"), timeout=600)
