@@ -16,6 +16,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from agent.run_dir import RunDirectory
 from tests.service.live import ServiceProcess, tiny_spec, wait_for
@@ -86,20 +87,40 @@ def raylet_of(node: str) -> int:
     raise LookupError(f"no raylet of node {node}")
 
 
+def checkpointed_job(http: Any, data: Path, seed: int, steps: int) -> tuple[str, RunDirectory, str]:
+    """A job submitted and waited for until it runs on a node and has a checkpoint: its
+    id, its run directory and its node."""
+    spec = tiny_spec(seed=seed, steps=steps, **{"schedule.checkpoint_every": 100})
+    job = http.post("/jobs", json=spec).json()["id"]
+    run = RunDirectory(data / "runs" / job)
+
+    def placed_and_checkpointed() -> str | None:
+        node = http.get(f"/jobs/{job}").json()["node"]
+        return node if node is not None and run.checkpoint_path.exists() else None
+
+    return job, run, wait_for("a checkpoint on a node", placed_and_checkpointed, 300)
+
+
+def ended(http: Any, job: str, run: RunDirectory) -> dict[str, object]:
+    """What the job ended as, and its metrics rows, once it ended."""
+
+    def end() -> dict[str, Any] | None:
+        shown = http.get(f"/jobs/{job}").json()
+        return shown if shown["status"] in ("succeeded", "failed") else None
+
+    last = wait_for("the job to end", end, 500, every_s=1.0)
+    return {
+        "job": {k: last[k] for k in ("status", "reason", "node", "attempts")},
+        "rows": [[r["kind"], r["env_steps"]] for r in run.read_metrics()],
+    }
+
+
 def node_loss(data: Path, address: str) -> None:
     service = ServiceProcess(data, "--ray", address).start()
     facts: dict[str, object] = {}
     try:
         with service.client() as http:
-            spec = tiny_spec(seed=5, steps=1500, **{"schedule.checkpoint_every": 100})
-            job = http.post("/jobs", json=spec).json()["id"]
-            run = RunDirectory(data / "runs" / job)
-
-            def placed_and_checkpointed() -> str | None:
-                node = http.get(f"/jobs/{job}").json()["node"]
-                return node if node is not None and run.checkpoint_path.exists() else None
-
-            first = wait_for("a checkpoint on a node", placed_and_checkpointed, 300)
+            job, run, first = checkpointed_job(http, data, seed=5, steps=1500)
             os.kill(raylet_of(first), signal.SIGKILL)
             ray = str(Path(sys.executable).with_name("ray"))
             subprocess.run(
@@ -111,15 +132,7 @@ def node_loss(data: Path, address: str) -> None:
                 check=True,
                 capture_output=True,
             )
-
-            def ended() -> dict[str, object] | None:
-                shown = http.get(f"/jobs/{job}").json()
-                return shown if shown["status"] in ("succeeded", "failed") else None
-
-            last = wait_for("the job to end", ended, 500, every_s=1.0)
-            facts["first_node"] = first
-            facts["job"] = {k: last[k] for k in ("status", "reason", "node", "attempts")}
-            facts["rows"] = [[r["kind"], r["env_steps"]] for r in run.read_metrics()]
+            facts = {"first_node": first, **ended(http, job, run)}
     finally:
         service.stop()
     print(json.dumps(facts))
@@ -131,27 +144,12 @@ def restart(data: Path, address: str) -> None:
     facts: dict[str, object] = {}
     try:
         with service.client() as http:
-            spec = tiny_spec(seed=6, steps=1500, **{"schedule.checkpoint_every": 100})
-            job = http.post("/jobs", json=spec).json()["id"]
-            run = RunDirectory(data / "runs" / job)
-
-            def checkpointed() -> bool:
-                shown = http.get(f"/jobs/{job}").json()
-                return shown["node"] is not None and run.checkpoint_path.exists()
-
-            wait_for("a checkpoint on a node", checkpointed, 300)
+            job, run, _ = checkpointed_job(http, data, seed=6, steps=1500)
             facts["before"] = http.get(f"/jobs/{job}").json()["progress"]["env_steps"]
         service.kill()
         service = ServiceProcess(data, "--ray", address).start()
         with service.client() as http:
-
-            def ended() -> dict[str, object] | None:
-                shown = http.get(f"/jobs/{job}").json()
-                return shown if shown["status"] in ("succeeded", "failed") else None
-
-            last = wait_for("the job to end", ended, 500, every_s=1.0)
-            facts["job"] = {k: last[k] for k in ("status", "reason", "node", "attempts")}
-            facts["rows"] = [[r["kind"], r["env_steps"]] for r in run.read_metrics()]
+            facts.update(ended(http, job, run))
     finally:
         service.stop()
     print(json.dumps(facts))
@@ -163,22 +161,17 @@ def head_lost(data: Path, address: str) -> None:
     facts: dict[str, object] = {}
     try:
         with service.client() as http:
-            spec = tiny_spec(seed=7, steps=3000, **{"schedule.checkpoint_every": 100})
-            job = http.post("/jobs", json=spec).json()["id"]
-            run = RunDirectory(data / "runs" / job)
-
-            def checkpointed() -> bool:
-                shown = http.get(f"/jobs/{job}").json()
-                return shown["node"] is not None and run.checkpoint_path.exists()
-
-            wait_for("a checkpoint on a node", checkpointed, 300)
+            job, _, _ = checkpointed_job(http, data, seed=7, steps=3000)
             facts["before"] = http.get("/healthz").json()
+            # This namespace's GCS only: /proc shows other tests' clusters too.
+            here = os.readlink("/proc/self/ns/net")
             for entry in os.listdir("/proc"):
                 try:
                     name = Path(f"/proc/{entry}/comm").read_text().strip()
+                    ns = os.readlink(f"/proc/{entry}/ns/net")
                 except OSError:
                     continue
-                if name == "gcs_server":
+                if name == "gcs_server" and ns == here:
                     os.kill(int(entry), signal.SIGKILL)
             facts["after"] = wait_for(
                 "the health to say so",
