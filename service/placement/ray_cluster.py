@@ -97,6 +97,8 @@ class RayProcess:
         self._where: dict[str, Any] | None = None
         self._rc: int | None = None
         self._lost: str | None = None
+        self._killed = False
+        """Killed by its starter (a stop, or a grace period run out), not lost."""
 
     def _placed(self) -> bool:
         if self._where is None:
@@ -144,8 +146,6 @@ class RayProcess:
                 else f"lost before it started, its node gone ({type(exc).__name__})"
             )
             return -signal.SIGKILL
-
-    _killed = False
 
     def wait(self, timeout: float | None = None) -> int:
         if self._rc is not None:
