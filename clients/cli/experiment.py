@@ -37,13 +37,11 @@ def placement(address: str | None, out: Path) -> tuple[Any, str]:
     machine, or the Ray cluster at ``address``, whose nodes must all write ``out``."""
     if not address:
         return None, ""
-    from service.placement.ray_cluster import RayLauncher, check_storage, nodes
+    from service.placement.ray_cluster import RayLauncher, check_storage, describe_cluster
 
     launcher = RayLauncher(address)
     check_storage(out, "--out")
-    live = nodes()
-    cpus = sum(n["Resources"].get("CPU", 0) for n in live)
-    return launcher, f", placed by the Ray cluster at {address} ({len(live)} nodes, {cpus:g} CPUs)"
+    return launcher, f", placed by {describe_cluster(address)}"
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:

@@ -60,13 +60,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
 def join_cluster(address: str, storage: Path) -> str:
     """Join the Ray cluster and check that every node writes the storage path (each in
     one line if not); how the first line says where jobs run."""
-    from service.placement.ray_cluster import check_storage, connect, nodes
+    from service.placement.ray_cluster import check_storage, connect, describe_cluster
 
     connect(address)
     check_storage(storage)
-    live = nodes()
-    cpus = sum(n["Resources"].get("CPU", 0) for n in live)
-    return f"jobs placed by the Ray cluster at {address} ({len(live)} nodes, {cpus:g} CPUs)"
+    return f"jobs placed by {describe_cluster(address)}"
 
 
 def login_url(settings: Any) -> str:

@@ -21,11 +21,6 @@ from typing import IO, Protocol
 from service.transport.lifetime import dying_with
 
 
-def shepherd_argv(python: str, args: Sequence[str]) -> list[str]:
-    """The command line of ``shepherd ARGS...`` run by ``python``."""
-    return [python, "-m", "clients.cli", *args]
-
-
 class ChildProcess(Protocol):
     """What a starter needs of its child: Popen's calls, and where the child runs."""
 
@@ -123,7 +118,7 @@ class LocalLauncher:
         *,
         own_session: bool = False,
     ) -> LocalProcess:
-        return start_local(sys.executable, args, stdin, log, env, own_session=own_session)
+        return start_local(args, stdin, log, env, own_session=own_session)
 
 
 def _interruptible(preexec: Callable[[], None]) -> Callable[[], None]:
@@ -140,7 +135,6 @@ def _interruptible(preexec: Callable[[], None]) -> Callable[[], None]:
 
 
 def start_local(
-    python: str,
     args: Sequence[str],
     stdin: bytes,
     log: Path,
@@ -148,13 +142,13 @@ def start_local(
     *,
     own_session: bool = False,
 ) -> LocalProcess:
-    """``shepherd ARGS`` under ``python`` on this machine, from the calling thread (the
+    """``shepherd ARGS`` under this Python on this machine, from the calling thread (the
     child dies when that thread ends: call it from one that lives as long as it should)."""
     log.parent.mkdir(parents=True, exist_ok=True)
     out = open(log, "ab")  # noqa: SIM115 (closed when the child ends)
     try:
         proc = subprocess.Popen(
-            shepherd_argv(python, args),
+            [sys.executable, "-m", "clients.cli", *args],
             stdin=subprocess.PIPE,
             stdout=out,
             stderr=subprocess.STDOUT,

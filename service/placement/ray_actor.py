@@ -9,7 +9,6 @@ a small node what it imports is paid once per job.
 
 from __future__ import annotations
 
-import sys
 import threading
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -41,9 +40,8 @@ class ShepherdChild:
 
         def run() -> None:
             try:
-                self._proc = start_local(
-                    sys.executable, args, stdin, Path(log), env, own_session=own
-                )
+                # Under the node's own Python: sys.executable of the actor's process.
+                self._proc = start_local(args, stdin, Path(log), env, own_session=own)
             except BaseException as exc:
                 self._error = exc
             finally:

@@ -76,6 +76,13 @@ def nodes() -> list[dict[str, Any]]:
     return [n for n in _ray().nodes() if n.get("Alive")]
 
 
+def describe_cluster(address: str) -> str:
+    """The joined cluster as a command's first line names it: its address, nodes, CPUs."""
+    live = nodes()
+    cpus = sum(n["Resources"].get("CPU", 0) for n in live)
+    return f"the Ray cluster at {address} ({len(live)} nodes, {cpus:g} CPUs)"
+
+
 _actor_class: Any = None
 
 
@@ -178,7 +185,6 @@ class RayLauncher:
 
     def __init__(self, address: str) -> None:
         connect(address)
-        self.address = address
         host, _, port = _ray().get_runtime_context().gcs_address.rpartition(":")
         self._head = (host, int(port))
 
